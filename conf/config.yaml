@@ -1,0 +1,30 @@
+# jaxeval: top-level config. Protocol constants live in the groups below (PROTOCOL.md names).
+defaults:
+  - dataset: default
+  - model: probes
+  - metric: d1_accuracy
+  - align: coarse_to_fine
+  - _self_
+
+seed: 0                 # base seed: every sample's PRNG key derives from it and the sample's ids
+n_points: 10000         # surface samples per mesh (PROTOCOL.md 1)
+sampling: area          # area | fps (farthest-point from fps_oversample x n_points area samples)
+fps_oversample: 4
+batch_size: 1           # samples per kernel launch (padded to this so shapes stay fixed; raise on GPUs)
+chunk_size: 16          # samples per checkpoint shard (the unit of resume)
+buckets: null           # mesh padding sizes (null = jaxeval.types.DEFAULT_BUCKETS)
+resume: true            # reuse finished shards in the run directory (false: start afresh)
+progress: true
+summary_print: true
+
+hydra:
+  run:
+    dir: outputs/${dataset.name}/${hydra:job.override_dirname}
+  sweep:
+    dir: multirun/${dataset.name}
+    subdir: ${hydra:job.override_dirname}
+  job:
+    chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [resume, progress, summary_print, dataset, hydra.verbose]

@@ -1,0 +1,5 @@
+# One probe model: inflated
+kind: probes
+seed: 0
+names: [inflated]
+params: {}

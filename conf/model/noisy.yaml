@@ -1,0 +1,5 @@
+# One probe model: noisy
+kind: probes
+seed: 0
+names: [noisy]
+params: {}

@@ -1,0 +1,221 @@
+"""Probe "reconstruction models": the ground truth degraded in known ways, as ``ReconSource``s.
+
+Each probe degrades the ground truth in its object frame (metres), then puts the result in a random
+similarity frame ``x -> s R x + t`` (scale log-uniform in [``scale_min``, ``scale_max``], rotation
+uniform, translation uniform in a ball of ``max_translation`` metres) that alignment must undo. The
+rng is seeded from (seed, probe name, dataset, scene id, object id), so every output is reproducible. The
+applied similarity is recorded in ``mesh.metadata["probe_similarity"]`` as ``{"scale": float,
+"R": [3, 3], "t": [3], "matrix": [4, 4]}``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import zlib
+
+import numpy as np
+import trimesh
+
+from .base import ObjectRecord, Scene
+
+
+def random_similarity(
+    rng: np.random.Generator, scale_min: float = 0.5, scale_max: float = 2.0, max_translation: float = 0.5
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """Random ``(s, R [3, 3], t [3])``: s log-uniform, R uniform on SO(3), t uniform in a ball (metres)."""
+    s = float(np.exp(rng.uniform(np.log(scale_min), np.log(scale_max))))
+    q = rng.normal(size=4)
+    w, x, y, z = q / np.linalg.norm(q)
+    R = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+    d = rng.normal(size=3)
+    t = d / np.linalg.norm(d) * max_translation * rng.uniform() ** (1 / 3)
+    return s, R, t
+
+
+def similarity_matrix(s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """4x4 matrix of ``x -> s R x + t``."""
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = s * np.asarray(R), t
+    return T
+
+
+def _fresh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    return trimesh.Trimesh(np.array(mesh.vertices, np.float64), np.array(mesh.faces, np.int64), process=False)
+
+
+def _subdivide(mesh: trimesh.Trimesh, max_edge: float) -> trimesh.Trimesh:
+    """Split faces until edges are at most ``max_edge`` metres (0 = unchanged); surface unchanged."""
+    if max_edge <= 0:
+        return mesh
+    v, f = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=max_edge, max_iter=12)
+    return trimesh.Trimesh(v, f, process=False)
+
+
+@dataclasses.dataclass
+class Probe:
+    """Base probe: identity degradation under a random similarity. Subclasses override ``degrade``."""
+
+    seed: int = 0
+    scale_min: float = 0.5
+    scale_max: float = 2.0
+    max_translation: float = 0.5  # metres
+    name: str = ""
+    units: str = dataclasses.field(default="m", init=False)
+    kind = "identity"
+
+    def __post_init__(self) -> None:
+        self.name = self.name or self.kind
+
+    def rng(self, scene: Scene, obj: ObjectRecord) -> np.random.Generator:
+        """Generator seeded from (seed, name, dataset, scene id, object id)."""
+        key = f"{self.name}\x1f{scene.dataset}\x1f{scene.scene_id}\x1f{obj.object_id}".encode()
+        return np.random.default_rng([int(self.seed), zlib.crc32(key)])
+
+    def degrade(self, gt: trimesh.Trimesh, rng: np.random.Generator) -> trimesh.Trimesh:
+        """The degraded mesh in the ground truth's frame, metres."""
+        return gt
+
+    def reconstruct(self, scene: Scene, obj: ObjectRecord, gt: trimesh.Trimesh) -> trimesh.Trimesh:
+        rng = self.rng(scene, obj)
+        out = _fresh(self.degrade(_fresh(gt), rng))
+        s, R, t = random_similarity(rng, self.scale_min, self.scale_max, self.max_translation)
+        out.vertices = s * out.vertices @ R.T + t
+        out.metadata["probe_similarity"] = {"scale": s, "R": R, "t": t, "matrix": similarity_matrix(s, R, t)}
+        out.metadata["probe"] = self.name
+        return out
+
+
+def undo_similarity(mesh: trimesh.Trimesh) -> np.ndarray:
+    """Vertices [n, 3] of a probe output mapped back into the ground-truth frame, metres."""
+    sim = mesh.metadata["probe_similarity"]
+    return (np.asarray(mesh.vertices) - sim["t"]) @ sim["R"] / sim["scale"]
+
+
+@dataclasses.dataclass
+class Oracle(Probe):
+    """The exact ground-truth surface, re-tessellated (one midpoint subdivision, vertices and faces shuffled)."""
+
+    kind = "oracle"
+
+    def degrade(self, gt, rng):
+        v, f = trimesh.remesh.subdivide(gt.vertices, gt.faces)
+        perm = rng.permutation(len(v))
+        inv = np.empty_like(perm)
+        inv[perm] = np.arange(len(v))
+        return trimesh.Trimesh(v[perm], inv[f][rng.permutation(len(f))], process=False)
+
+
+@dataclasses.dataclass
+class Noisy(Probe):
+    """Vertices displaced along their normals by N(0, ``sigma``) metres (after optionally subdividing to ``max_edge`` metres, 0 = as is)."""
+
+    sigma: float = 0.001
+    max_edge: float = 0.0
+    kind = "noisy"
+
+    def degrade(self, gt, rng):
+        mesh = _subdivide(gt, self.max_edge)
+        n = mesh.vertex_normals
+        return trimesh.Trimesh(mesh.vertices + n * rng.normal(0.0, self.sigma, (len(n), 1)), mesh.faces, process=False)
+
+
+@dataclasses.dataclass
+class Smoothed(Probe):
+    """Taubin-smoothed (``iterations`` passes, ``lamb``/``nu``; optional subdivision to ``max_edge`` metres first): rounds edges, thins details."""
+
+    iterations: int = 30
+    lamb: float = 0.5
+    nu: float = 0.53
+    max_edge: float = 0.0
+    kind = "smoothed"
+
+    def degrade(self, gt, rng):
+        mesh = _subdivide(gt, self.max_edge)
+        trimesh.smoothing.filter_taubin(mesh, lamb=self.lamb, nu=self.nu, iterations=int(self.iterations))
+        return mesh
+
+
+def offset_directions(mesh: trimesh.Trimesh, miter_limit: float = 2.0, rcond: float = 0.02) -> np.ndarray:
+    """Per-vertex displacement [n, 3] for a unit mitred offset: the least-squares ``d`` with
+    ``d . n_f = 1`` for every incident face normal ``n_f`` (angle-weighted), so each face plane moves by
+    exactly one unit; directions with eigenvalue below ``rcond`` x the largest (dihedral angles under
+    ~16 degrees, i.e. smooth or noisy regions) are dropped, and ``|d|`` is capped at ``miter_limit``."""
+    n, w, faces = mesh.face_normals, mesh.face_angles, mesh.faces
+    M = np.zeros((len(mesh.vertices), 3, 3))
+    b = np.zeros((len(mesh.vertices), 3))
+    nn = n[:, :, None] * n[:, None, :]
+    for k in range(3):
+        np.add.at(M, faces[:, k], w[:, k, None, None] * nn)
+        np.add.at(b, faces[:, k], w[:, k, None] * n)
+    lam, Q = np.linalg.eigh(M)
+    keep = lam > rcond * lam[:, -1:]
+    inv = np.divide(1.0, lam, out=np.zeros_like(lam), where=keep)
+    d = np.einsum("vij,vj,vkj,vk->vi", Q, inv, Q, b)
+    norm = np.linalg.norm(d, axis=1, keepdims=True)
+    return d * np.minimum(1.0, miter_limit / np.maximum(norm, 1e-12))
+
+
+@dataclasses.dataclass
+class Inflated(Probe):
+    """Offset surface: every face plane pushed ``offset`` metres outward (mitred vertex offset, see
+    ``offset_directions``), after optionally subdividing to ``max_edge`` metres (0 = as is). Vertices
+    keep their order. In concavities narrower than the offset the offset sheets cross each other (not
+    trimmed), so a few per cent of such a surface can lie inside the ground truth."""
+
+    offset: float = 0.006
+    miter_limit: float = 2.0
+    max_edge: float = 0.0
+    kind = "inflated"
+
+    def degrade(self, gt, rng):
+        mesh = _subdivide(gt, self.max_edge)
+        d = offset_directions(mesh, self.miter_limit)
+        return trimesh.Trimesh(mesh.vertices + self.offset * d, mesh.faces, process=False)
+
+
+@dataclasses.dataclass
+class ConvexHull(Probe):
+    """The convex hull of the ground truth (fills cavities such as mug and bowl interiors)."""
+
+    kind = "convex_hull"
+
+    def degrade(self, gt, rng):
+        return gt.convex_hull
+
+
+@dataclasses.dataclass
+class FlatBaseRemoved(Probe):
+    """Open mesh: faces within ``height`` metres of the lowest z (object frame) whose normal points
+    down (normal z < -``min_down``) are removed, as a single view from above would miss the base."""
+
+    height: float = 0.005
+    min_down: float = 0.5
+    kind = "flat_base_removed"
+
+    def degrade(self, gt, rng):
+        tri = gt.vertices[gt.faces]
+        z = tri[:, :, 2].mean(axis=1)
+        drop = (z <= gt.vertices[:, 2].min() + self.height) & (gt.face_normals[:, 2] < -self.min_down)
+        mesh = trimesh.Trimesh(gt.vertices, gt.faces[~drop], process=False)
+        mesh.remove_unreferenced_vertices()
+        return mesh
+
+
+PROBES: dict[str, type[Probe]] = {
+    cls.kind: cls for cls in (Oracle, Noisy, Smoothed, Inflated, ConvexHull, FlatBaseRemoved)
+}
+
+
+def make_probe(name: str, seed: int = 0, **params) -> Probe:
+    """Probe ``name`` (a key of ``PROBES``) with plain numeric ``params`` (e.g. ``sigma=0.002``, metres)."""
+    if name not in PROBES:
+        raise ValueError(f"unknown probe {name!r}; expected one of {sorted(PROBES)}")
+    cls = PROBES[name]
+    allowed = {f.name for f in dataclasses.fields(cls) if f.init and f.name != "seed"}
+    unknown = sorted(set(params) - allowed)
+    if unknown:
+        raise ValueError(f"probe {name!r} got unknown parameter(s) {unknown}; allowed: {sorted(allowed)}")
+    return cls(seed=int(seed), **params)

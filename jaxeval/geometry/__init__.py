@@ -1,0 +1,1 @@
+"""Pure, jittable geometry kernels over padded arrays (no I/O, no configs)."""

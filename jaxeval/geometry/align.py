@@ -1,0 +1,252 @@
+"""Object-level alignment (PROTOCOL.md section 3): PCA scale, super-Fibonacci starts, ICP from every
+start at once, winner by lowest RMSE.
+
+The similarity maps reconstruction coordinates x to ground-truth coordinates: ``y = s R x + t``.
+
+ICP per start (the procedure the exhaustive reference reproduces exactly):
+    T <- T0; nn, rmse <- correspond(T)
+    repeat up to ``max_iters`` times:
+        T' <- kabsch(source, target[nn]);  nn', rmse' <- correspond(T')
+        if rmse' > rmse: stop (keep T)            # numerical increase
+        T, nn, rmse <- T', nn', rmse'
+        if (rmse_old - rmse) <= rel_tol * rmse_old: stop
+RMSE = sqrt(mean |T(p) - nn(T(p))|^2) over all (valid) source points.
+
+Coarse-to-fine schedule: stage 1 runs every start on small farthest-point subsets of both clouds;
+the best ``keep`` distinct candidates (greedy suppression of near-duplicate rotations) continue from
+their stage-1 transforms on larger subsets, and so on; the last stage uses the full clouds. The
+winner is the lowest full-resolution RMSE. Tests check the winner against the exhaustive float64
+procedure (every start, full clouds, exact nearest neighbours).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+
+from .nn import DEFAULT_TILE, nn_index, safe_sqrt
+from .rotations import quat_to_matrix, rotation_angle, super_fibonacci
+from .sampling import farthest_point_sampling
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """One ICP stage: source/target subset sizes (0 = all points), iteration budget, and how many
+    candidates survive into the next stage."""
+
+    n_source: int
+    n_target: int
+    max_iters: int
+    keep: int
+
+
+@dataclasses.dataclass(frozen=True)
+class AlignConfig:
+    """Static alignment settings (hashable, so usable as a jit static argument)."""
+
+    n_starts: int = 512
+    stages: tuple[Stage, ...] = (
+        Stage(n_source=64, n_target=512, max_iters=20, keep=16),
+        Stage(n_source=256, n_target=2048, max_iters=15, keep=2),
+        Stage(n_source=1024, n_target=0, max_iters=10, keep=2),
+    )
+    rel_tol: float = 1e-5
+    dedupe_deg: float = 10.0  # candidates closer than this in rotation count as one basin
+    scale_from: str = "vertices"  # "vertices" (the paper) or "samples"
+    estimate_scale: bool = True
+    tile: int = DEFAULT_TILE
+
+    @staticmethod
+    def exhaustive(n_starts: int = 512, max_iters: int = 50, rel_tol: float = 1e-5, **kw) -> "AlignConfig":
+        """Every start at full resolution until convergence (slow; the reference procedure)."""
+        return AlignConfig(n_starts=n_starts, stages=(Stage(0, 0, max_iters, 1),), rel_tol=rel_tol,
+                           dedupe_deg=0.0, **kw)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Alignment:
+    """scale: [...]; rotation: [..., 3, 3]; translation: [..., 3] metres (y = s R x + t);
+    rmse: [...] metres at full resolution; start: [...] int32 index of the winning start;
+    iters: [...] int32 ICP iterations of the winner's last stage."""
+
+    scale: jax.Array
+    rotation: jax.Array
+    translation: jax.Array
+    rmse: jax.Array
+    start: jax.Array
+    iters: jax.Array
+
+    def apply(self, points):
+        """points [..., N, 3] in the reconstruction frame -> ground-truth frame."""
+        return self.scale[..., None, None] * jnp.einsum("...ij,...nj->...ni", self.rotation, points) \
+            + self.translation[..., None, :]
+
+
+def _masked_mean_point(x, mask):
+    w = mask.astype(x.dtype)
+    return jnp.sum(x * w[:, None], 0) / jnp.maximum(jnp.sum(w), 1.0)
+
+
+def pca_sigmas(x, mask):
+    """x: [N, 3], mask: [N] -> standard deviations [3] along the principal axes, descending."""
+    w = mask.astype(x.dtype)
+    n = jnp.maximum(jnp.sum(w), 1.0)
+    c = x - _masked_mean_point(x, mask)
+    cov = jnp.einsum("ni,nj->ij", c * w[:, None], c) / n
+    ev = jnp.linalg.eigvalsh(cov)[::-1]
+    return jnp.sqrt(jnp.maximum(ev, 0.0))
+
+
+def pca_scale(gt, gt_mask, rec, rec_mask):
+    """s = median_k(sigma_k^gt / sigma_k^rec) over the three principal axes (PROTOCOL.md 3.1)."""
+    return scale_from_sigmas(pca_sigmas(gt, gt_mask), pca_sigmas(rec, rec_mask))
+
+
+def scale_from_sigmas(sg, sr):
+    """Median ratio of principal standard deviations sg / sr ([3] each, descending)."""
+    ratio = jnp.where(sr > 0, sg / jnp.where(sr > 0, sr, 1.0), 0.0)
+    return jnp.sort(ratio)[1]
+
+
+def kabsch(src, tgt, w):
+    """Weighted rigid fit without scale or reflection: argmin sum w |R src + t - tgt|^2.
+    src, tgt: [N, 3]; w: [N] -> (R [3, 3], t [3])."""
+    wsum = jnp.maximum(jnp.sum(w), 1e-12)
+    cs = jnp.sum(src * w[:, None], 0) / wsum
+    ct = jnp.sum(tgt * w[:, None], 0) / wsum
+    h = jnp.einsum("ni,nj->ij", (src - cs) * w[:, None], tgt - ct)
+    u, _, vt = jnp.linalg.svd(h)
+    d = jnp.sign(jnp.linalg.det(vt.T @ u.T))
+    d = jnp.where(d == 0, 1.0, d)
+    r = vt.T @ jnp.diag(jnp.array([1.0, 1.0, 1.0], src.dtype).at[2].set(d)) @ u.T
+    return r, ct - r @ cs
+
+
+def _correspond(src, src_mask, tgt, tgt_mask, r, t, tile):
+    """Nearest neighbours and RMSE of S transforms at once (queries of all starts flattened into one
+    tiled search). r: [S, 3, 3], t: [S, 3] -> (idx [S, N], rmse [S])."""
+    moved = jnp.einsum("sij,nj->sni", r, src) + t[:, None, :]
+    s, n = moved.shape[:2]
+    idx = nn_index(moved.reshape(s * n, 3), tgt, tgt_mask, tile).reshape(s, n)
+    d2 = jnp.sum((moved - tgt[idx]) ** 2, -1)
+    w = src_mask.astype(src.dtype)
+    rmse = safe_sqrt(jnp.sum(d2 * w, -1) / jnp.maximum(jnp.sum(w), 1.0))
+    return idx, rmse
+
+
+def icp(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, tile: int = DEFAULT_TILE):
+    """Point-to-point ICP from S starts at once (see module docstring for the exact procedure).
+
+    src: [N, 3]; tgt: [M, 3]; masks [N], [M]; r0: [S, 3, 3]; t0: [S, 3] ->
+    (R [S, 3, 3], t [S, 3], rmse [S], iters [S] int32)."""
+    corr = lambda r, t: _correspond(src, src_mask, tgt, tgt_mask, r, t, tile)  # noqa: E731
+    w = src_mask.astype(src.dtype)
+    fit = jax.vmap(lambda idx: kabsch(src, tgt[idx], w))
+    idx0, rmse0 = corr(r0, t0)
+    s = r0.shape[0]
+
+    def cond(state):
+        k, done = state[0], state[5]
+        return (k < max_iters) & ~jnp.all(done)
+
+    def body(state):
+        k, r, t, idx, rmse, done, iters = state
+        r_new, t_new = fit(idx)
+        idx_new, rmse_new = corr(r_new, t_new)
+        accept = ~done & (rmse_new <= rmse)
+        converged = (rmse - rmse_new) <= rel_tol * rmse
+        r = jnp.where(accept[:, None, None], r_new, r)
+        t = jnp.where(accept[:, None], t_new, t)
+        idx = jnp.where(accept[:, None], idx_new, idx)
+        iters = iters + accept.astype(jnp.int32)
+        done = done | ~accept | converged
+        rmse = jnp.where(accept, rmse_new, rmse)
+        return k + 1, r, t, idx, rmse, done, iters
+
+    state = (jnp.int32(0), r0, t0, idx0, rmse0, jnp.zeros(s, bool), jnp.zeros(s, jnp.int32))
+    _, r, t, _, rmse, _, iters = jax.lax.while_loop(cond, body, state)
+    return r, t, rmse, iters
+
+
+def select_candidates(rmse, r, k: int, dedupe_rad: float):
+    """Indices [k] of the k lowest-RMSE candidates, skipping any within ``dedupe_rad`` of a better one
+    (fast suppression); if fewer than k survive, the best suppressed ones fill the rest."""
+    s = rmse.shape[0]
+    k = min(k, s)
+    order = jnp.argsort(rmse)
+    if dedupe_rad > 0 and k < s:
+        rs = r[order]
+        ang = rotation_angle(rs[:, None], rs[None, :])  # [S, S]
+        better = jnp.arange(s)[None, :] < jnp.arange(s)[:, None]  # j ranks before i
+        suppressed = jnp.any(better & (ang < dedupe_rad), axis=1)
+        rank_key = jnp.where(suppressed, s, 0) + jnp.arange(s)
+        return order[jnp.argsort(rank_key)[:k]]
+    return order[:k]
+
+
+def _subset(points, mask, n: int):
+    """FPS subset of n points (all points when n == 0 or n >= N)."""
+    if n == 0 or n >= points.shape[0]:
+        return points, mask
+    start = jnp.argmax(mask).astype(jnp.int32)
+    idx = farthest_point_sampling(points, mask, n, start)
+    return points[idx], mask[idx]
+
+
+def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=None,
+                 gt_vertices=None, gt_vertex_mask=None, config: AlignConfig = AlignConfig(),
+                 scale=None) -> Alignment:
+    """Align one reconstruction sample set to one ground-truth sample set.
+
+    rec: [N, 3], gt: [M, 3] surface samples (metres) with masks; optional mesh vertices ([V, 3] +
+    masks) for the paper's vertex-PCA scale, or a precomputed ``scale`` (scalar). Returns an
+    unbatched Alignment."""
+    dtype = rec.dtype
+    if scale is not None:
+        s = jnp.asarray(scale, dtype)
+    elif config.estimate_scale:
+        if config.scale_from == "vertices" and rec_vertices is not None and gt_vertices is not None:
+            s = pca_scale(gt_vertices, gt_vertex_mask, rec_vertices, rec_vertex_mask)
+        else:
+            s = pca_scale(gt, gt_mask, rec, rec_mask)
+    else:
+        s = jnp.asarray(1.0, dtype)
+    c_rec = _masked_mean_point(rec, rec_mask)
+    c_gt = _masked_mean_point(gt, gt_mask)
+    src = s * (rec - c_rec)
+    tgt = gt - c_gt
+
+    q = jnp.asarray(super_fibonacci(config.n_starts), dtype)
+    r = quat_to_matrix(q)
+    t = jnp.zeros((config.n_starts, 3), dtype)
+    start_ids = jnp.arange(config.n_starts, dtype=jnp.int32)
+    iters = jnp.zeros((config.n_starts,), jnp.int32)
+    rmse = None
+    dedupe = math.radians(config.dedupe_deg)
+    for stage in config.stages:
+        ps, pm = _subset(src, rec_mask, stage.n_source)
+        pt, tm = _subset(tgt, gt_mask, stage.n_target)
+        r, t, rmse, iters = icp(ps, pm, pt, tm, r, t, stage.max_iters, config.rel_tol, config.tile)
+        sel = select_candidates(rmse, r, stage.keep, dedupe)
+        r, t, rmse, iters, start_ids = r[sel], t[sel], rmse[sel], iters[sel], start_ids[sel]
+    last = config.stages[-1]
+    if last.n_source != 0 or last.n_target != 0:  # re-score survivors at full resolution
+        _, rmse = _correspond(src, rec_mask, tgt, gt_mask, r, t, config.tile)
+    best = jnp.argmin(rmse)
+    rb, tb = r[best], t[best]
+    # y = R (s (x - c_rec)) + t_c + c_gt  =>  y = s R x + (t_c + c_gt - s R c_rec)
+    trans = tb + c_gt - s * (rb @ c_rec)
+    return Alignment(scale=s, rotation=rb, translation=trans, rmse=rmse[best], start=start_ids[best],
+                     iters=iters[best])
+
+
+def align(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=None, gt_vertices=None,
+          gt_vertex_mask=None, config: AlignConfig = AlignConfig()) -> Alignment:
+    """Batched alignment: rec [B, N, 3], gt [B, M, 3] with masks; optional vertices [B, V, 3] + masks.
+    Returns an Alignment of [B] leaves. Jittable with ``config`` static."""
+    fn = lambda *a: align_single(*a, config=config)  # noqa: E731
+    return jax.vmap(fn)(rec, rec_mask, gt, gt_mask, rec_vertices, rec_vertex_mask, gt_vertices, gt_vertex_mask)

@@ -1,0 +1,1 @@
+"""Metric evaluators, one module per desideratum (D1 accuracy, ...)."""

@@ -1,0 +1,109 @@
+"""D1 accuracy: sample both surfaces, estimate scale, align from every start, score the Chamfer family.
+
+``d1_kernel`` is the jitted device part (padded MeshBatch in, dict of [B] columns out);
+``D1Config`` carries the protocol constants; ``columns`` turns kernel output into result-row fields.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..geometry.align import AlignConfig, align_single, pca_sigmas, scale_from_sigmas
+from ..geometry.chamfer import chamfer_single
+from ..geometry.sampling import farthest_point_sampling, sample_surface_single
+from ..types import MeshBatch
+
+
+@dataclasses.dataclass(frozen=True)
+class D1Config:
+    """Static D1 settings (hashable: a jit static argument)."""
+
+    n_points: int = 10_000
+    sampling: str = "area"  # "area" | "fps"
+    fps_oversample: int = 4
+    taus: tuple[float, ...] = (0.005, 0.01)  # metres
+    normal_consistency: bool = True
+    threshold: float = 0.005  # metres; D1 met if cd <= threshold
+    align: AlignConfig = AlignConfig()
+
+
+def sample_points(key, mesh_v, mesh_f, mesh_fm, cfg: D1Config):
+    """One mesh -> (points [n, 3], normals [n, 3], valid) by the configured sampling method."""
+    if cfg.sampling == "area":
+        return sample_surface_single(key, mesh_v, mesh_f, mesh_fm, cfg.n_points)
+    if cfg.sampling == "fps":
+        dense, normals, valid = sample_surface_single(key, mesh_v, mesh_f, mesh_fm, cfg.n_points * cfg.fps_oversample)
+        idx = farthest_point_sampling(dense, jnp.ones(dense.shape[0], bool), cfg.n_points)
+        return dense[idx], normals[idx], valid
+    raise ValueError(f"unknown sampling method {cfg.sampling!r} (area | fps)")
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def sample_kernel(keys, mesh: MeshBatch, cfg: D1Config):
+    """Per mesh (one compile per padding bucket): keys [B]; mesh with a [B] axis ->
+    (points [B, n, 3], normals [B, n, 3], valid [B], sigmas [B, 3] principal standard deviations of
+    the vertices (or of the samples, per ``cfg.align.scale_from``), metres)."""
+
+    def one(k, v, vm, f, fm):
+        pts, nrm, ok = sample_points(k, v, f, fm, cfg)
+        if cfg.align.scale_from == "vertices":
+            sig = pca_sigmas(v, vm)
+        else:
+            sig = pca_sigmas(pts, jnp.ones(pts.shape[0], bool))
+        return pts, nrm, ok, sig
+
+    return jax.vmap(one)(keys, mesh.vertices, mesh.vertex_mask, mesh.faces, mesh.face_mask)
+
+
+def _score_single(rec, rec_n, rec_ok, rec_sig, gt, gt_n, gt_ok, gt_sig, cfg: D1Config):
+    pm = jnp.broadcast_to(rec_ok, rec.shape[:1])
+    gm = jnp.broadcast_to(gt_ok, gt.shape[:1])
+    scale = scale_from_sigmas(gt_sig, rec_sig) if cfg.align.estimate_scale else jnp.asarray(1.0, rec.dtype)
+    al = align_single(rec, pm, gt, gm, config=cfg.align, scale=scale)
+    moved = al.apply(rec)
+    nc = cfg.normal_consistency
+    ch = chamfer_single(moved, pm, gt, gm, cfg.taus, rec_n @ al.rotation.T if nc else None,
+                        gt_n if nc else None, cfg.align.tile)
+    out = dict(ch)
+    out.update(align_scale=al.scale, align_R=al.rotation.reshape(9), align_t=al.translation,
+               align_rmse=al.rmse, align_start=al.start, align_iters=al.iters, sample_ok=gt_ok & rec_ok)
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def score_kernel(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_sigmas, cfg: D1Config):
+    """Scale, align and score (one compile for a given n_points): rec, gt: [B, n, 3] samples with
+    normals [B, n, 3], valid [B], sigmas [B, 3] from ``sample_kernel`` -> dict of [B, ...] columns
+    (Chamfer family, alignment, ``sample_ok``)."""
+    fn = lambda *a: _score_single(*a, cfg=cfg)  # noqa: E731
+    return jax.vmap(fn)(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_sigmas)
+
+
+def d1_kernel(gt_keys, rec_keys, gt: MeshBatch, rec: MeshBatch, cfg: D1Config):
+    """The whole D1 pipeline on one batch of mesh pairs (sampling, scale, ICP, Chamfer)."""
+    g = sample_kernel(gt_keys, gt, cfg)
+    r = sample_kernel(rec_keys, rec, cfg)
+    return score_kernel(*r, *g, cfg=cfg)
+
+
+FLOAT_COLUMNS = ("align_scale", "align_rmse")
+
+
+def columns(out: dict[str, np.ndarray], i: int, cfg: D1Config) -> dict:
+    """Row fields of batch item i (host numpy)."""
+    row = {}
+    for k, v in out.items():
+        if k == "sample_ok":
+            continue
+        x = v[i]
+        if np.ndim(x) == 0:
+            row[k] = int(x) if k in ("align_start", "align_iters") else float(x)
+        else:
+            row[k] = [float(e) for e in np.ravel(x)]
+    row["d1_pass"] = bool(row["cd"] <= cfg.threshold) if math.isfinite(row["cd"]) else False
+    return row

@@ -1,0 +1,285 @@
+"""The evaluation loop: dataset -> work chunks -> host prep -> bucketed device batches -> store.
+
+Host-side only: loading, validation, bucketing, padding, checkpoints and progress. Every sample is a
+(model, dataset, scene_id, object_id) row; bad input becomes a row with a ``status`` and a
+``reason``, never an exception that stops the sweep.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import time
+import zlib
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import jax
+import numpy as np
+import pandas as pd
+import trimesh
+from tqdm.auto import tqdm
+
+from .datasets.base import Dataset, ObjectRecord, ReconMissing, ReconSource, ReconUnreadable, Scene
+from .geometry.align import AlignConfig, Stage
+from .metrics import accuracy
+from .store import ResultStore
+from .types import DEFAULT_BUCKETS, bucket_size, mesh_batch
+
+log = logging.getLogger("jaxeval")
+
+# Failure kinds of the ``status`` column (``ok`` otherwise).
+STATUSES = ("ok", "missing_recon", "unreadable", "empty_mesh", "nan_vertices", "zero_area",
+            "bad_gt", "recon_error", "numerical_error")
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot work; raised before any work starts."""
+
+
+@dataclasses.dataclass
+class WorkItem:
+    source: ReconSource
+    scene: Scene
+    obj: ObjectRecord
+
+    @property
+    def key(self) -> dict:
+        return {"model": self.source.name, "dataset": self.scene.dataset,
+                "scene_id": self.scene.scene_id, "object_id": self.obj.object_id}
+
+
+# ----------------------------------------------------------------------------- validation
+
+def mesh_problem(mesh: trimesh.Trimesh) -> tuple[str, str] | None:
+    """(status, reason) if the mesh cannot be scored, else None."""
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    if len(v) == 0 or len(f) == 0:
+        return "empty_mesh", f"mesh has {len(v)} vertices and {len(f)} faces"
+    if not np.all(np.isfinite(v)):
+        return "nan_vertices", f"{int((~np.isfinite(v).all(1)).sum())} of {len(v)} vertices are NaN or infinite"
+    if f.min() < 0 or f.max() >= len(v):
+        return "unreadable", "face indices out of range"
+    area = float(np.asarray(mesh.area_faces).sum())
+    if not area > 0:
+        return "zero_area", "total surface area is zero (degenerate faces only)"
+    return None
+
+
+def mesh_flags(mesh: trimesh.Trimesh, role: str) -> list[str]:
+    """Non-fatal observations recorded with the row (e.g. ``rec_not_watertight``)."""
+    flags = []
+    if not mesh.is_watertight:
+        flags.append(f"{role}_not_watertight")
+    n_comp = int(mesh.body_count)
+    if n_comp != 1:
+        flags.append(f"{role}_components_{n_comp}")
+    return flags
+
+
+# ----------------------------------------------------------------------------- keys and hashes
+
+def item_seed(seed: int, *parts: Any) -> int:
+    """A 32-bit seed from the base seed and ids (stable across processes and batchings)."""
+    return zlib.crc32("|".join([str(seed), *map(str, parts)]).encode())
+
+
+def config_hash(cfg: dict) -> str:
+    """Short hash of the semantic config (sorted JSON)."""
+    return hashlib.sha256(json.dumps(cfg, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def d1_config(cfg: dict) -> accuracy.D1Config:
+    """Validated static D1 config from the plain config dict; ConfigError on anything unworkable."""
+    a = cfg["align"]
+    try:
+        stages = tuple(Stage(int(s["n_source"]), int(s["n_target"]), int(s["max_iters"]), int(s["keep"]))
+                       for s in a["stages"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(f"align.stages must be a list of {{n_source, n_target, max_iters, keep}}: {exc}") from exc
+    n_points = int(cfg["n_points"])
+    problems = []
+    if n_points < 16:
+        problems.append(f"n_points={n_points} must be >= 16")
+    if cfg["sampling"] not in ("area", "fps"):
+        problems.append(f"sampling={cfg['sampling']!r} must be 'area' or 'fps'")
+    if int(a["n_starts"]) < 1:
+        problems.append("align.n_starts must be >= 1")
+    if not stages:
+        problems.append("align.stages is empty")
+    for i, s in enumerate(stages):
+        if s.keep < 1 or s.max_iters < 0 or s.n_source < 0 or s.n_target < 0:
+            problems.append(f"align.stages[{i}] = {s} has a negative size or keep < 1")
+        if s.n_source > n_points or s.n_target > n_points:
+            problems.append(f"align.stages[{i}] subset sizes exceed n_points={n_points}")
+    if a["scale_from"] not in ("vertices", "samples"):
+        problems.append("align.scale_from must be 'vertices' or 'samples'")
+    m = cfg["metric"]
+    if float(m["d1_threshold_mm"]) <= 0:
+        problems.append("metric.d1_threshold_mm must be > 0")
+    if int(cfg["batch_size"]) < 1 or int(cfg["chunk_size"]) < 1:
+        problems.append("batch_size and chunk_size must be >= 1")
+    if problems:
+        raise ConfigError("invalid config: " + "; ".join(problems))
+    align_cfg = AlignConfig(n_starts=int(a["n_starts"]), stages=stages, rel_tol=float(a["rel_tol"]),
+                            dedupe_deg=float(a["dedupe_deg"]), scale_from=str(a["scale_from"]),
+                            estimate_scale=bool(a["estimate_scale"]), tile=int(a["tile"]))
+    return accuracy.D1Config(n_points=n_points, sampling=str(cfg["sampling"]), fps_oversample=int(cfg["fps_oversample"]),
+                             taus=tuple(float(t) / 1000.0 for t in m["fscore_taus_mm"]),
+                             normal_consistency=bool(m["normal_consistency"]),
+                             threshold=float(m["d1_threshold_mm"]) / 1000.0, align=align_cfg)
+
+
+# ----------------------------------------------------------------------------- the loop
+
+@dataclasses.dataclass
+class Prepared:
+    index: int
+    gt: trimesh.Trimesh
+    rec: trimesh.Trimesh
+    flags: list[str]
+
+
+class Evaluator:
+    """Runs the D1 evaluation of ``sources`` on ``dataset`` into ``store``."""
+
+    def __init__(self, dataset: Dataset, sources: Sequence[ReconSource], d1: accuracy.D1Config, *,
+                 seed: int = 0, batch_size: int = 4, chunk_size: int = 16,
+                 buckets: Sequence[int] = DEFAULT_BUCKETS, progress: bool = True, cfg_hash: str = ""):
+        self.dataset, self.sources, self.d1 = dataset, list(sources), d1
+        self.seed, self.batch_size, self.chunk_size = seed, batch_size, chunk_size
+        self.buckets, self.progress, self.cfg_hash = tuple(buckets), progress, cfg_hash
+        self._gt_cache: dict[str, trimesh.Trimesh | Exception] = {}
+        self._gt_samples: dict[tuple, tuple] = {}
+
+    def work(self) -> list[WorkItem]:
+        """Every (model, scene, object) in a fixed order: models outermost."""
+        scenes = list(self.dataset.scenes())
+        return [WorkItem(src, sc, ob) for src in self.sources for sc in scenes for ob in sc.objects]
+
+    def _gt(self, object_id: str) -> trimesh.Trimesh:
+        if object_id not in self._gt_cache:
+            try:
+                self._gt_cache[object_id] = self.dataset.gt_mesh(object_id)
+            except Exception as exc:  # recorded per row
+                self._gt_cache[object_id] = exc
+        got = self._gt_cache[object_id]
+        if isinstance(got, Exception):
+            raise got
+        return got
+
+    def _row(self, item: WorkItem, status: str, reason: str = "", flags: Iterable[str] = ()) -> dict:
+        row = dict(item.key)
+        row.update(status=status, reason=reason, flags=",".join(flags), config_hash=self.cfg_hash)
+        return row
+
+    def prepare(self, index: int, item: WorkItem) -> Prepared | dict:
+        """Load and validate one sample; a failure returns its finished row instead."""
+        try:
+            gt = self._gt(item.obj.object_id)
+        except Exception as exc:
+            return self._row(item, "bad_gt", f"ground truth unavailable: {type(exc).__name__}: {exc}")
+        bad = mesh_problem(gt)
+        if bad:
+            return self._row(item, "bad_gt", f"ground truth: {bad[1]}")
+        try:
+            rec = item.source.reconstruct(item.scene, item.obj, gt)
+        except ReconMissing as exc:
+            return self._row(item, "missing_recon", str(exc))
+        except ReconUnreadable as exc:
+            return self._row(item, "unreadable", str(exc))
+        except Exception as exc:
+            return self._row(item, "recon_error", f"{type(exc).__name__}: {exc}")
+        bad = mesh_problem(rec)
+        if bad:
+            return self._row(item, *bad)
+        return Prepared(index, gt, rec, mesh_flags(rec, "rec") + mesh_flags(gt, "gt"))
+
+    def _sample(self, meshes: list[trimesh.Trimesh], seeds: list[int]) -> list[tuple]:
+        """Surface samples of each mesh: per padding bucket, fixed-size batches through
+        ``sample_kernel``. Returns per mesh (points, normals, valid, sigmas) as numpy."""
+        out: list[tuple | None] = [None] * len(meshes)
+        groups: dict[tuple[int, int], list[int]] = {}
+        for i, m in enumerate(meshes):
+            key = (bucket_size(len(m.vertices), self.buckets), bucket_size(len(m.faces), self.buckets))
+            groups.setdefault(key, []).append(i)
+        for (nv, nf), idx in sorted(groups.items()):
+            for b0 in range(0, len(idx), self.batch_size):
+                part = idx[b0:b0 + self.batch_size]
+                padded = part + [part[0]] * (self.batch_size - len(part))  # fixed launch shape
+                keys = jax.vmap(jax.random.key)(np.asarray([seeds[i] for i in padded], np.uint32))
+                res = jax.device_get(accuracy.sample_kernel(keys, mesh_batch([meshes[i] for i in padded], nv, nf),
+                                                            self.d1))
+                for j, i in enumerate(part):
+                    out[i] = tuple(np.asarray(a[j]) for a in res)
+        return out  # type: ignore[return-value]
+
+    def _gt_seed(self, it: WorkItem) -> int:
+        return item_seed(self.seed, "gt", it.scene.dataset, it.scene.scene_id, it.obj.object_id)
+
+    def _rec_seed(self, it: WorkItem) -> int:
+        return item_seed(self.seed, "rec", it.source.name, it.scene.dataset, it.scene.scene_id, it.obj.object_id)
+
+    def run_chunk(self, items: list[WorkItem]) -> list[dict]:
+        """Rows for one chunk, in item order."""
+        rows: list[dict | None] = [None] * len(items)
+        prepared: list[Prepared] = []
+        for i, it in enumerate(items):
+            got = self.prepare(i, it)
+            if isinstance(got, dict):
+                rows[i] = got
+            else:
+                prepared.append(got)
+        # ground-truth samples depend only on the object instance: sampled once, reused by every model
+        need = {}
+        for p in prepared:
+            gkey = (items[p.index].scene.dataset, items[p.index].scene.scene_id, items[p.index].obj.object_id)
+            if gkey not in self._gt_samples and gkey not in need:
+                need[gkey] = p
+        for gkey, smp in zip(need, self._sample([p.gt for p in need.values()],
+                                                [self._gt_seed(items[p.index]) for p in need.values()])):
+            self._gt_samples[gkey] = smp
+        rec_samples = self._sample([p.rec for p in prepared], [self._rec_seed(items[p.index]) for p in prepared])
+        for b0 in range(0, len(prepared), self.batch_size):
+            part = list(range(b0, min(b0 + self.batch_size, len(prepared))))
+            padded = part + [part[0]] * (self.batch_size - len(part))
+            gts = [self._gt_samples[(items[prepared[k].index].scene.dataset, items[prepared[k].index].scene.scene_id,
+                                     items[prepared[k].index].obj.object_id)] for k in padded]
+            recs = [rec_samples[k] for k in padded]
+            stack = lambda smp: [np.stack([s[f] for s in smp]) for f in range(4)]  # noqa: E731
+            out = jax.device_get(accuracy.score_kernel(*stack(recs), *stack(gts), cfg=self.d1))
+            for j, k in enumerate(part):
+                p = prepared[k]
+                item = items[p.index]
+                if not bool(out["sample_ok"][j]):
+                    rows[p.index] = self._row(item, "zero_area", "surface sampling found no area", p.flags)
+                    continue
+                metrics = accuracy.columns(out, j, self.d1)
+                finite = all(np.isfinite(v).all() for v in metrics.values() if not isinstance(v, bool))
+                row = self._row(item, "ok" if finite else "numerical_error",
+                                "" if finite else "non-finite metric values", p.flags)
+                row.update(metrics)
+                row.update(n_gt_vertices=len(p.gt.vertices), n_gt_faces=len(p.gt.faces),
+                           n_rec_vertices=len(p.rec.vertices), n_rec_faces=len(p.rec.faces))
+                rows[p.index] = row
+        return rows  # type: ignore[return-value]
+
+    def run(self, store: ResultStore, on_chunk: Callable[[int], None] | None = None) -> pd.DataFrame:
+        """Evaluate every chunk not yet in the store, then merge. Returns the full results table."""
+        work = self.work()
+        chunks = [work[i:i + self.chunk_size] for i in range(0, len(work), self.chunk_size)]
+        todo = [c for c in range(len(chunks)) if not store.done(c)]
+        log.info("%d samples in %d chunks, %d chunks to do", len(work), len(chunks), len(todo))
+        bar = tqdm(total=sum(len(chunks[c]) for c in todo), unit="sample", disable=not self.progress,
+                   desc="D1", dynamic_ncols=True)
+        for c in todo:
+            t0 = time.perf_counter()
+            rows = self.run_chunk(chunks[c])
+            store.write(c, rows)
+            bar.update(len(chunks[c]))
+            log.debug("chunk %d: %d samples in %.2f s", c, len(rows), time.perf_counter() - t0)
+            if on_chunk is not None:
+                on_chunk(c)
+        bar.close()
+        return store.merge(len(chunks))

@@ -1,0 +1,78 @@
+"""Checkpointed results: one atomic parquet shard per finished chunk of samples, merged at the end.
+
+A shard is written to a temporary name and renamed into place (atomic on POSIX), so a run killed at
+any point leaves only whole shards; a restart with the same config skips every chunk whose shard
+exists and recomputes nothing else. The run directory records the config hash it belongs to; a
+different config in the same directory fails fast instead of mixing results.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pandas as pd
+
+KEY_COLUMNS = ("model", "dataset", "scene_id", "object_id")
+
+
+class StoreError(RuntimeError):
+    pass
+
+
+class ResultStore:
+    """Results of one run directory. ``shard(i)`` is the parquet file of work chunk i."""
+
+    def __init__(self, run_dir: str | Path, config_hash: str, resume: bool = True):
+        self.dir = Path(run_dir)
+        self.shard_dir = self.dir / "shards"
+        self.config_hash = config_hash
+        self.shard_dir.mkdir(parents=True, exist_ok=True)
+        stamp = self.dir / "store.json"
+        if stamp.exists():
+            old = json.loads(stamp.read_text()).get("config_hash")
+            if not resume:
+                for p in self.shard_dir.glob("*.parquet"):
+                    p.unlink()
+            elif old != config_hash:
+                raise StoreError(
+                    f"{self.dir} holds results of another config (hash {old}, this run {config_hash}); "
+                    "use another run directory or resume=false to discard them")
+        _atomic_write_text(stamp, json.dumps({"config_hash": config_hash}))
+
+    def shard(self, chunk: int) -> Path:
+        return self.shard_dir / f"chunk-{chunk:06d}.parquet"
+
+    def done(self, chunk: int) -> bool:
+        return self.shard(chunk).exists()
+
+    def write(self, chunk: int, rows: list[dict]) -> None:
+        df = pd.DataFrame(rows)
+        path = self.shard(chunk)
+        tmp = path.with_suffix(".parquet.tmp")
+        df.to_parquet(tmp, index=False)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+
+    def read(self, chunk: int) -> pd.DataFrame:
+        return pd.read_parquet(self.shard(chunk))
+
+    def merge(self, n_chunks: int) -> pd.DataFrame:
+        """All shards 0..n_chunks-1 in order -> results.parquet (atomically). Checks no key repeats."""
+        frames = [self.read(i) for i in range(n_chunks) if self.done(i)]
+        df = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=list(KEY_COLUMNS))
+        dup = df.duplicated(subset=list(KEY_COLUMNS), keep=False)
+        if dup.any():
+            raise StoreError(f"duplicate result rows for {df.loc[dup, list(KEY_COLUMNS)].head().to_dict('records')}")
+        out = self.dir / "results.parquet"
+        tmp = out.with_suffix(".parquet.tmp")
+        df.to_parquet(tmp, index=False)
+        os.replace(tmp, out)
+        return df
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
