@@ -7,6 +7,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Sequence
 
@@ -39,25 +40,29 @@ def sample_surface(mesh: MeshBatch, key, n: int = _sampling.DEFAULT_N_POINTS, me
     return PointBatch(pts, jnp.broadcast_to(ok[:, None], pts.shape[:2])), nrm
 
 
-@functools.partial(jax.jit, static_argnames=("taus", "tile"))
+@functools.partial(jax.jit, static_argnames=("taus", "tile", "nn_method"))
 def chamfer(pred: PointBatch, gt: PointBatch, taus: Sequence[float] = _chamfer.DEFAULT_TAUS,
-            pred_normals=None, gt_normals=None, tile: int = 1024) -> dict[str, jax.Array]:
+            pred_normals=None, gt_normals=None, tile: int = 1024, nn_method: str = "auto") -> dict[str, jax.Array]:
     """Every Chamfer variant of PROTOCOL.md 2 for a batch: pred [B, N, 3], gt [B, M, 3] (metres, masked)
     -> dict of [B] arrays: acc, comp, cd, cd_sq, cd_max, precision/recall/fscore_<t>mm, and
-    normal_consistency when both normal sets are given. Finite gradients w.r.t. both point sets."""
-    return _chamfer.chamfer(pred.points, pred.mask, gt.points, gt.mask, tuple(taus), pred_normals, gt_normals, tile)
+    normal_consistency when both normal sets are given. Finite gradients w.r.t. both point sets.
+    ``nn_method``: auto | brute | kdtree (see ``jaxeval.geometry.nn``)."""
+    return _chamfer.chamfer(pred.points, pred.mask, gt.points, gt.mask, tuple(taus), pred_normals, gt_normals,
+                            tile, nn_method)
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
 def align(rec: PointBatch, gt: PointBatch, rec_vertices: PointBatch | None = None,
           gt_vertices: PointBatch | None = None,
           config: _align.AlignConfig = _align.AlignConfig()) -> _align.Alignment:
     """Similarity alignment y = s R x + t of reconstruction samples to ground-truth samples, batched [B]:
     PCA scale (from vertices when given, else from the samples), super-Fibonacci starts, ICP from all
     starts (coarse-to-fine per ``config``), winner by lowest RMSE. Returns Alignment(scale [B],
-    rotation [B, 3, 3], translation [B, 3], rmse [B], start [B], iters [B])."""
+    rotation [B, 3, 3], translation [B, 3], rmse [B], start [B], iters [B]).
+
+    Traceable inside the caller's jit/vmap/grad (nearest neighbours then by brute force, the GPU
+    path); called eagerly on a CPU it uses the exact k-d tree backend with a host-side ICP loop."""
     if rec_vertices is None or gt_vertices is None:
-        config = _align.AlignConfig(**{**config.__dict__, "scale_from": "samples"})
+        config = dataclasses.replace(config, scale_from="samples")
         rv = rvm = gv = gvm = None
     else:
         rv, rvm, gv, gvm = rec_vertices.points, rec_vertices.mask, gt_vertices.points, gt_vertices.mask

@@ -94,8 +94,8 @@ def d1_config(cfg: dict) -> accuracy.D1Config:
     """Validated static D1 config from the plain config dict; ConfigError on anything unworkable."""
     a = cfg["align"]
     try:
-        stages = tuple(Stage(int(s["n_source"]), int(s["n_target"]), int(s["max_iters"]), int(s["keep"]))
-                       for s in a["stages"])
+        stages = tuple(Stage(int(s["n_source"]), int(s["n_target"]), int(s["max_iters"]), int(s["keep"]),
+                             bool(s.get("restart", True))) for s in a["stages"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(f"align.stages must be a list of {{n_source, n_target, max_iters, keep}}: {exc}") from exc
     n_points = int(cfg["n_points"])
@@ -113,6 +113,8 @@ def d1_config(cfg: dict) -> accuracy.D1Config:
             problems.append(f"align.stages[{i}] = {s} has a negative size or keep < 1")
         if s.n_source > n_points or s.n_target > n_points:
             problems.append(f"align.stages[{i}] subset sizes exceed n_points={n_points}")
+    if a.get("nn_method", "auto") not in ("auto", "brute", "kdtree"):
+        problems.append("align.nn_method must be auto, brute or kdtree")
     if a["scale_from"] not in ("vertices", "samples"):
         problems.append("align.scale_from must be 'vertices' or 'samples'")
     m = cfg["metric"]
@@ -124,7 +126,8 @@ def d1_config(cfg: dict) -> accuracy.D1Config:
         raise ConfigError("invalid config: " + "; ".join(problems))
     align_cfg = AlignConfig(n_starts=int(a["n_starts"]), stages=stages, rel_tol=float(a["rel_tol"]),
                             dedupe_deg=float(a["dedupe_deg"]), scale_from=str(a["scale_from"]),
-                            estimate_scale=bool(a["estimate_scale"]), tile=int(a["tile"]))
+                            estimate_scale=bool(a["estimate_scale"]), tile=int(a["tile"]),
+                            nn_method=str(a.get("nn_method", "auto")))
     return accuracy.D1Config(n_points=n_points, sampling=str(cfg["sampling"]), fps_oversample=int(cfg["fps_oversample"]),
                              taus=tuple(float(t) / 1000.0 for t in m["fscore_taus_mm"]),
                              normal_consistency=bool(m["normal_consistency"]),
@@ -248,7 +251,7 @@ class Evaluator:
                                      items[prepared[k].index].obj.object_id)] for k in padded]
             recs = [rec_samples[k] for k in padded]
             stack = lambda smp: [np.stack([s[f] for s in smp]) for f in range(4)]  # noqa: E731
-            out = jax.device_get(accuracy.score_kernel(*stack(recs), *stack(gts), cfg=self.d1))
+            out = accuracy.score(*stack(recs), *stack(gts), cfg=self.d1)
             for j, k in enumerate(part):
                 p = prepared[k]
                 item = items[p.index]

@@ -1,12 +1,14 @@
-# Alignment (PROTOCOL.md 3). Stages: all starts on small farthest-point subsets first, the best
-# `keep` distinct candidates continue on larger subsets; survivors are re-scored at full resolution.
+# Alignment (PROTOCOL.md 3). Coarse-to-fine pruning: every start runs on small farthest-point subsets;
+# the `keep` best distinct starts rerun (from their own start, restart: true) on larger subsets, and
+# the last stage is full resolution, so its results equal the exhaustive procedure for the kept starts.
 n_starts: 512
 rel_tol: 1.0e-5
 dedupe_deg: 10.0
 scale_from: vertices       # vertices (the paper) | samples
 estimate_scale: true
-tile: 1024
+tile: 1024                 # brute-force tile rows (memory O(tile x N))
+nn_method: auto            # auto (kdtree on CPU, brute on GPU) | brute | kdtree
 stages:
-  - {n_source: 64, n_target: 512, max_iters: 20, keep: 16}
-  - {n_source: 256, n_target: 2048, max_iters: 15, keep: 2}
-  - {n_source: 1024, n_target: 0, max_iters: 10, keep: 2}
+  - {n_source: 64, n_target: 512, max_iters: 30, keep: 32, restart: true}
+  - {n_source: 512, n_target: 2048, max_iters: 50, keep: 8, restart: true}
+  - {n_source: 0, n_target: 0, max_iters: 100, keep: 1, restart: true}

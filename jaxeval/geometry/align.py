@@ -12,11 +12,13 @@ ICP per start (the procedure the exhaustive reference reproduces exactly):
         if (rmse_old - rmse) <= rel_tol * rmse_old: stop
 RMSE = sqrt(mean |T(p) - nn(T(p))|^2) over all (valid) source points.
 
-Coarse-to-fine schedule: stage 1 runs every start on small farthest-point subsets of both clouds;
-the best ``keep`` distinct candidates (greedy suppression of near-duplicate rotations) continue from
-their stage-1 transforms on larger subsets, and so on; the last stage uses the full clouds. The
-winner is the lowest full-resolution RMSE. Tests check the winner against the exhaustive float64
-procedure (every start, full clouds, exact nearest neighbours).
+Coarse-to-fine schedule (pruning of hopeless starts): stage 1 runs every start on small
+farthest-point subsets of both clouds; the ``keep`` lowest-RMSE starts (greedy suppression of
+near-duplicate end rotations) survive into the next, larger stage, where by default they rerun from
+their own start rotation (``Stage.restart``), so the last, full-resolution stage computes exactly the
+exhaustive procedure's result for every start it keeps. The winner is the lowest full-resolution
+RMSE; it equals the exhaustive winner whenever that start survives the pruning, which the tests
+check against the exhaustive float64 procedure (every start, full clouds, exact neighbours).
 """
 from __future__ import annotations
 
@@ -27,7 +29,7 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 
-from .nn import DEFAULT_TILE, nn_index, safe_sqrt
+from .nn import DEFAULT_TILE, nn_index, resolve_method, safe_sqrt
 from .rotations import quat_to_matrix, rotation_angle, super_fibonacci
 from .sampling import farthest_point_sampling
 
@@ -41,6 +43,7 @@ class Stage:
     n_target: int
     max_iters: int
     keep: int
+    restart: bool = True  # survivors restart from their original start (True) or continue (False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,15 +52,26 @@ class AlignConfig:
 
     n_starts: int = 512
     stages: tuple[Stage, ...] = (
-        Stage(n_source=64, n_target=512, max_iters=20, keep=16),
-        Stage(n_source=256, n_target=2048, max_iters=15, keep=2),
-        Stage(n_source=1024, n_target=0, max_iters=10, keep=2),
+        Stage(n_source=64, n_target=512, max_iters=30, keep=32),
+        Stage(n_source=512, n_target=2048, max_iters=50, keep=8),
+        Stage(n_source=0, n_target=0, max_iters=100, keep=1),
     )
     rel_tol: float = 1e-5
     dedupe_deg: float = 10.0  # candidates closer than this in rotation count as one basin
     scale_from: str = "vertices"  # "vertices" (the paper) or "samples"
     estimate_scale: bool = True
     tile: int = DEFAULT_TILE
+    nn_method: str = "auto"  # exact nearest neighbours: auto | brute | kdtree (see geometry.nn)
+    loop: str = "auto"  # ICP loop: device (jittable) | host (needed by kdtree) | auto (follows nn_method)
+
+    def resolved(self, traced: bool = False) -> "AlignConfig":
+        """nn_method and loop made concrete for the default backend; under tracing (jit/vmap of the
+        caller) "auto" means brute force in a device loop."""
+        nn = "brute" if (traced and self.nn_method == "auto") else resolve_method(self.nn_method)
+        loop = self.loop if self.loop != "auto" else ("host" if nn == "kdtree" else "device")
+        if nn == "kdtree" and loop == "device":
+            raise ValueError("nn_method='kdtree' needs loop='host' (see icp)")
+        return dataclasses.replace(self, nn_method=nn, loop=loop)
 
     @staticmethod
     def exhaustive(n_starts: int = 512, max_iters: int = 50, rel_tol: float = 1e-5, **kw) -> "AlignConfig":
@@ -126,49 +140,90 @@ def kabsch(src, tgt, w):
     return r, ct - r @ cs
 
 
-def _correspond(src, src_mask, tgt, tgt_mask, r, t, tile):
-    """Nearest neighbours and RMSE of S transforms at once (queries of all starts flattened into one
-    tiled search). r: [S, 3, 3], t: [S, 3] -> (idx [S, N], rmse [S])."""
-    moved = jnp.einsum("sij,nj->sni", r, src) + t[:, None, :]
-    s, n = moved.shape[:2]
-    idx = nn_index(moved.reshape(s * n, 3), tgt, tgt_mask, tile).reshape(s, n)
+def _correspond(src, src_mask, tgt, tgt_mask, r, t, tile, nn_method: str = "auto"):
+    """Exact nearest neighbours and RMSE of S transforms at once (the queries of all starts go
+    into one search). r: [S, 3, 3], t: [S, 3] -> (idx [S, N], rmse [S])."""
+    moved = _move(src, r, t)
+    idx = _nn_all(moved, tgt, tgt_mask, tile, nn_method)
+    return idx, _rmse(moved, tgt, idx, src_mask)
+
+
+def _move(src, r, t):
+    """[S, N, 3] source points under each start's transform."""
+    return jnp.einsum("sij,nj->sni", r, src) + t[:, None, :]
+
+
+def _rmse(moved, tgt, idx, src_mask):
     d2 = jnp.sum((moved - tgt[idx]) ** 2, -1)
+    w = src_mask.astype(moved.dtype)
+    return safe_sqrt(jnp.sum(d2 * w, -1) / jnp.maximum(jnp.sum(w), 1.0))
+
+
+def _fit(src, src_mask, tgt, idx):
+    """Kabsch update of every start from its correspondences idx [S, N]."""
     w = src_mask.astype(src.dtype)
-    rmse = safe_sqrt(jnp.sum(d2 * w, -1) / jnp.maximum(jnp.sum(w), 1.0))
-    return idx, rmse
+    r, t = jax.vmap(lambda i: kabsch(src, tgt[i], w))(idx)
+    return r, t, _move(src, r, t)
 
 
-def icp(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, tile: int = DEFAULT_TILE):
+def _accept(state, r_new, t_new, idx_new, rmse_new, rel_tol):
+    """Keep each running start's update unless it got worse; mark converged starts done."""
+    k, r, t, idx, rmse, done, iters = state
+    accept = ~done & (rmse_new <= rmse)
+    converged = (rmse - rmse_new) <= rel_tol * rmse
+    r = jnp.where(accept[:, None, None], r_new, r)
+    t = jnp.where(accept[:, None], t_new, t)
+    idx = jnp.where(accept[:, None], idx_new, idx)
+    iters = iters + accept.astype(jnp.int32)
+    done = done | ~accept | converged
+    rmse = jnp.where(accept, rmse_new, rmse)
+    return k + 1, r, t, idx, rmse, done, iters
+
+
+def _nn_all(moved, tgt, tgt_mask, tile, nn_method):
+    s, n = moved.shape[:2]
+    return nn_index(moved.reshape(s * n, 3), tgt, tgt_mask, tile, nn_method).reshape(s, n)
+
+
+_move_jit = jax.jit(_move)
+_rmse_jit = jax.jit(_rmse)
+_fit_jit = jax.jit(_fit)
+_accept_jit = jax.jit(_accept, static_argnames=("rel_tol",))
+
+
+def icp(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, tile: int = DEFAULT_TILE,
+        nn_method: str = "auto", loop: str = "device"):
     """Point-to-point ICP from S starts at once (see module docstring for the exact procedure).
 
     src: [N, 3]; tgt: [M, 3]; masks [N], [M]; r0: [S, 3, 3]; t0: [S, 3] ->
-    (R [S, 3, 3], t [S, 3], rmse [S], iters [S] int32)."""
-    corr = lambda r, t: _correspond(src, src_mask, tgt, tgt_mask, r, t, tile)  # noqa: E731
-    w = src_mask.astype(src.dtype)
-    fit = jax.vmap(lambda idx: kabsch(src, tgt[idx], w))
-    idx0, rmse0 = corr(r0, t0)
-    s = r0.shape[0]
+    (R [S, 3, 3], t [S, 3], rmse [S], iters [S] int32).
 
-    def cond(state):
-        k, done = state[0], state[5]
-        return (k < max_iters) & ~jnp.all(done)
+    ``loop="device"``: one ``lax.while_loop`` (jittable, vmappable). ``loop="host"``: an eager Python
+    loop, for the k-d tree backend (a host callback inside an XLA CPU while loop crashed the process
+    with a stack overflow after a few hundred iterations; eagerly the tree is called directly)."""
+    s_ = r0.shape[0]
+    if loop == "host":  # jitted arithmetic, the tree queried directly between launches
+        moved = _move_jit(src, r0, t0)
+        idx = _nn_all(moved, tgt, tgt_mask, tile, nn_method)
+        state = (0, r0, t0, idx, _rmse_jit(moved, tgt, idx, src_mask), jnp.zeros(s_, bool), jnp.zeros(s_, jnp.int32))
+        for _ in range(max_iters):
+            if bool(jnp.all(state[5])):
+                break
+            r_new, t_new, moved = _fit_jit(src, src_mask, tgt, state[3])
+            idx_new = _nn_all(moved, tgt, tgt_mask, tile, nn_method)
+            state = _accept_jit(state, r_new, t_new, idx_new, _rmse_jit(moved, tgt, idx_new, src_mask), rel_tol=rel_tol)
+    else:
+        def body(st):
+            r_new, t_new, moved = _fit(src, src_mask, tgt, st[3])
+            idx_new = _nn_all(moved, tgt, tgt_mask, tile, nn_method)
+            return _accept(st, r_new, t_new, idx_new, _rmse(moved, tgt, idx_new, src_mask), rel_tol)
 
-    def body(state):
-        k, r, t, idx, rmse, done, iters = state
-        r_new, t_new = fit(idx)
-        idx_new, rmse_new = corr(r_new, t_new)
-        accept = ~done & (rmse_new <= rmse)
-        converged = (rmse - rmse_new) <= rel_tol * rmse
-        r = jnp.where(accept[:, None, None], r_new, r)
-        t = jnp.where(accept[:, None], t_new, t)
-        idx = jnp.where(accept[:, None], idx_new, idx)
-        iters = iters + accept.astype(jnp.int32)
-        done = done | ~accept | converged
-        rmse = jnp.where(accept, rmse_new, rmse)
-        return k + 1, r, t, idx, rmse, done, iters
-
-    state = (jnp.int32(0), r0, t0, idx0, rmse0, jnp.zeros(s, bool), jnp.zeros(s, jnp.int32))
-    _, r, t, _, rmse, _, iters = jax.lax.while_loop(cond, body, state)
+        moved = _move(src, r0, t0)
+        idx = _nn_all(moved, tgt, tgt_mask, tile, nn_method)
+        state = (jnp.int32(0), r0, t0, idx, _rmse(moved, tgt, idx, src_mask), jnp.zeros(s_, bool),
+                 jnp.zeros(s_, jnp.int32))
+        state = jax.lax.while_loop(lambda st: (st[0] < max_iters) & ~jnp.all(st[5]), body, state)
+    _, r, t, _, rmse, _, iters = state
     return r, t, rmse, iters
 
 
@@ -204,7 +259,9 @@ def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=
 
     rec: [N, 3], gt: [M, 3] surface samples (metres) with masks; optional mesh vertices ([V, 3] +
     masks) for the paper's vertex-PCA scale, or a precomputed ``scale`` (scalar). Returns an
-    unbatched Alignment."""
+    unbatched Alignment. With ``config.loop == "host"`` (the CPU k-d tree default) it runs eagerly
+    and cannot be traced by jit/vmap; use ``loop="device"`` for that."""
+    config = config.resolved(traced=isinstance(rec, jax.core.Tracer))
     dtype = rec.dtype
     if scale is not None:
         s = jnp.asarray(scale, dtype)
@@ -221,21 +278,25 @@ def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=
     tgt = gt - c_gt
 
     q = jnp.asarray(super_fibonacci(config.n_starts), dtype)
-    r = quat_to_matrix(q)
+    r_starts = quat_to_matrix(q)
+    r = r_starts
     t = jnp.zeros((config.n_starts, 3), dtype)
     start_ids = jnp.arange(config.n_starts, dtype=jnp.int32)
     iters = jnp.zeros((config.n_starts,), jnp.int32)
     rmse = None
     dedupe = math.radians(config.dedupe_deg)
     for stage in config.stages:
+        if stage.restart:  # rank starts, do not move them: survivors rerun from their own start
+            r, t = r_starts[start_ids], jnp.zeros_like(t)
         ps, pm = _subset(src, rec_mask, stage.n_source)
         pt, tm = _subset(tgt, gt_mask, stage.n_target)
-        r, t, rmse, iters = icp(ps, pm, pt, tm, r, t, stage.max_iters, config.rel_tol, config.tile)
+        r, t, rmse, iters = icp(ps, pm, pt, tm, r, t, stage.max_iters, config.rel_tol, config.tile,
+                                config.nn_method, config.loop)
         sel = select_candidates(rmse, r, stage.keep, dedupe)
         r, t, rmse, iters, start_ids = r[sel], t[sel], rmse[sel], iters[sel], start_ids[sel]
     last = config.stages[-1]
     if last.n_source != 0 or last.n_target != 0:  # re-score survivors at full resolution
-        _, rmse = _correspond(src, rec_mask, tgt, gt_mask, r, t, config.tile)
+        _, rmse = _correspond(src, rec_mask, tgt, gt_mask, r, t, config.tile, config.nn_method)
     best = jnp.argmin(rmse)
     rb, tb = r[best], t[best]
     # y = R (s (x - c_rec)) + t_c + c_gt  =>  y = s R x + (t_c + c_gt - s R c_rec)
@@ -247,6 +308,11 @@ def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=
 def align(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=None, gt_vertices=None,
           gt_vertex_mask=None, config: AlignConfig = AlignConfig()) -> Alignment:
     """Batched alignment: rec [B, N, 3], gt [B, M, 3] with masks; optional vertices [B, V, 3] + masks.
-    Returns an Alignment of [B] leaves. Jittable with ``config`` static."""
-    fn = lambda *a: align_single(*a, config=config)  # noqa: E731
-    return jax.vmap(fn)(rec, rec_mask, gt, gt_mask, rec_vertices, rec_vertex_mask, gt_vertices, gt_vertex_mask)
+    Returns an Alignment of [B] leaves. Jittable with ``config`` static (then "auto" uses brute
+    force); called eagerly on a CPU, "auto" uses the k-d tree with a host loop over the batch."""
+    args = (rec, rec_mask, gt, gt_mask, rec_vertices, rec_vertex_mask, gt_vertices, gt_vertex_mask)
+    cfg = config.resolved(traced=isinstance(rec, jax.core.Tracer))
+    if cfg.loop == "device":
+        return jax.vmap(lambda *a: align_single(*a, config=cfg))(*args)
+    items = [align_single(*[None if a is None else a[b] for a in args], config=cfg) for b in range(rec.shape[0])]
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *items)

@@ -30,12 +30,13 @@ def _masked_mean(x, mask):
 
 
 def chamfer_single(pred, pred_mask, gt, gt_mask, taus: Sequence[float] = DEFAULT_TAUS,
-                   pred_normals=None, gt_normals=None, tile: int = DEFAULT_TILE) -> dict[str, jax.Array]:
+                   pred_normals=None, gt_normals=None, tile: int = DEFAULT_TILE,
+                   nn_method: str = "auto") -> dict[str, jax.Array]:
     """pred: [N, 3], pred_mask: [N]; gt: [M, 3], gt_mask: [M] (metres) -> dict of scalars.
 
     Gradients are finite everywhere (safe sqrt at coincident points)."""
-    d2_pg, i_pg = nearest(pred, gt, gt_mask, tile)  # [N]
-    d2_gp, i_gp = nearest(gt, pred, pred_mask, tile)  # [M]
+    d2_pg, i_pg = nearest(pred, gt, gt_mask, tile, nn_method)  # [N]
+    d2_gp, i_gp = nearest(gt, pred, pred_mask, tile, nn_method)  # [M]
     d_pg, d_gp = safe_sqrt(d2_pg), safe_sqrt(d2_gp)
     acc = _masked_mean(d_pg, pred_mask)
     comp = _masked_mean(d_gp, gt_mask)
@@ -61,8 +62,10 @@ def chamfer_single(pred, pred_mask, gt, gt_mask, taus: Sequence[float] = DEFAULT
 
 
 def chamfer(pred, pred_mask, gt, gt_mask, taus: Sequence[float] = DEFAULT_TAUS,
-            pred_normals=None, gt_normals=None, tile: int = DEFAULT_TILE) -> dict[str, jax.Array]:
+            pred_normals=None, gt_normals=None, tile: int = DEFAULT_TILE,
+            nn_method: str = "auto") -> dict[str, jax.Array]:
     """Batched Chamfer family. pred: [B, N, 3], pred_mask: [B, N]; gt: [B, M, 3], gt_mask: [B, M]
-    (metres) -> dict of [B] arrays. Jittable (``taus`` and ``tile`` static); see module docstring."""
-    fn = lambda p, pm, g, gm, pn, gn: chamfer_single(p, pm, g, gm, taus, pn, gn, tile)  # noqa: E731
+    (metres) -> dict of [B] arrays. Jittable (``taus``, ``tile``, ``nn_method`` static); see module
+    docstring."""
+    fn = lambda p, pm, g, gm, pn, gn: chamfer_single(p, pm, g, gm, taus, pn, gn, tile, nn_method)  # noqa: E731
     return jax.vmap(fn)(pred, pred_mask, gt, gt_mask, pred_normals, gt_normals)

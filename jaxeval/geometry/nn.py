@@ -1,6 +1,11 @@
-"""Exact nearest neighbours by tiled brute force, never materialising more than [tile, M] distances.
+"""Exact nearest neighbours: tiled brute force (any backend) or a k-d tree on the host (CPU).
 
-The argmin is found with the |q|^2 - 2 q.r + |r|^2 expansion (a matrix product, fast on every
+``method="brute"`` never materialises more than [tile, M] distances; it is the fast choice on GPUs.
+``method="kdtree"`` uses a k-d tree (pykdtree, else scipy's cKDTree; exact, O(N log M)): directly when called eagerly, through
+``jax.pure_callback`` under tracing; on a CPU it is 20-50x faster than brute force at 10k x 10k. ``method="auto"`` picks kdtree when the
+default backend is the CPU, brute otherwise. Both return the same neighbours (ties aside).
+
+In the brute-force path the argmin is found with the |q|^2 - 2 q.r + |r|^2 expansion (a matrix product, fast on every
 backend) after centring both sets on the reference centroid; the returned squared distances are then
 recomputed by direct differences, so they are exact for the neighbour found and differentiable in
 both point sets (the index itself carries no gradient).
@@ -9,16 +14,50 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 DEFAULT_TILE = 1024
 
 
-def nn_index(query, ref, ref_mask, tile: int = DEFAULT_TILE):
+def resolve_method(method: str) -> str:
+    if method == "auto":
+        return "kdtree" if jax.default_backend() == "cpu" else "brute"
+    if method not in ("brute", "kdtree"):
+        raise ValueError(f"unknown nearest-neighbour method {method!r} (auto | brute | kdtree)")
+    return method
+
+
+def _kdtree_host(query, ref, ref_mask):
+    """Host side of the k-d tree path (numpy in, int32 indices out): pykdtree (OpenMP, the faster)
+    when installed, else scipy's cKDTree; float64 coordinates either way."""
+    query, ref, ref_mask = np.asarray(query), np.asarray(ref), np.asarray(ref_mask, bool)
+    valid = np.flatnonzero(ref_mask)
+    if len(valid) == 0:
+        return np.zeros(query.shape[0], np.int32)
+    pts, q = np.ascontiguousarray(ref[valid], np.float64), np.ascontiguousarray(query, np.float64)
+    try:
+        from pykdtree.kdtree import KDTree
+
+        _, i = KDTree(pts).query(q)
+    except ImportError:
+        from scipy.spatial import cKDTree
+
+        _, i = cKDTree(pts).query(q)
+    return valid[np.asarray(i, np.int64)].astype(np.int32)
+
+
+def nn_index(query, ref, ref_mask, tile: int = DEFAULT_TILE, method: str = "auto"):
     """query: [N, 3]; ref: [M, 3]; ref_mask: [M] bool -> idx: [N] int32 of the nearest valid ref point.
 
-    Memory O(tile x M). With no valid reference point, returns index 0 (callers mask such rows)."""
+    Brute force: memory O(tile x M). With no valid reference point, returns index 0 (callers mask
+    such rows). No gradient flows through the index."""
     query = jax.lax.stop_gradient(query)
     ref = jax.lax.stop_gradient(ref)
+    if resolve_method(method) == "kdtree":
+        if not any(isinstance(a, jax.core.Tracer) for a in (query, ref, ref_mask)):
+            return jnp.asarray(_kdtree_host(query, ref, ref_mask))  # eager: no XLA callback at all
+        out = jax.ShapeDtypeStruct(query.shape[:-1], jnp.int32)
+        return jax.pure_callback(_kdtree_host, out, query, ref, ref_mask, vmap_method="sequential")
     w = ref_mask.astype(query.dtype)
     centre = jnp.sum(ref * w[:, None], 0) / jnp.maximum(jnp.sum(w), 1.0)
     q = query - centre
@@ -43,9 +82,9 @@ def sq_dist_to(query, ref, idx):
     return jnp.sum(diff * diff, axis=-1)
 
 
-def nearest(query, ref, ref_mask, tile: int = DEFAULT_TILE):
+def nearest(query, ref, ref_mask, tile: int = DEFAULT_TILE, method: str = "auto"):
     """(sq_dist [N], idx [N]) of each query point's nearest valid reference point."""
-    idx = nn_index(query, ref, ref_mask, tile)
+    idx = nn_index(query, ref, ref_mask, tile, method)
     return sq_dist_to(query, ref, idx), idx
 
 

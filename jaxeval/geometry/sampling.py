@@ -39,11 +39,9 @@ def sample_surface_single(key, vertices, faces, face_mask, n: int = DEFAULT_N_PO
     return pts, normals[fidx], total > 0
 
 
-def sample_surface(key, vertices, faces, face_mask, n: int = DEFAULT_N_POINTS):
-    """Batched: key [B] (or one key, split), vertices [B, V, 3], faces [B, F, 3], face_mask [B, F] ->
+def sample_surface(keys, vertices, faces, face_mask, n: int = DEFAULT_N_POINTS):
+    """Batched: keys [B] PRNG keys, vertices [B, V, 3], faces [B, F, 3], face_mask [B, F] ->
     (points [B, n, 3], normals [B, n, 3], valid [B]). Seeded and reproducible; ``n`` static."""
-    b = vertices.shape[0]
-    keys = jax.random.split(key, b) if jnp.ndim(key) == 0 or key.shape == (2,) else key
     return jax.vmap(lambda k, v, f, m: sample_surface_single(k, v, f, m, n))(keys, vertices, faces, face_mask)
 
 

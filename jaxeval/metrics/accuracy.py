@@ -68,7 +68,7 @@ def _score_single(rec, rec_n, rec_ok, rec_sig, gt, gt_n, gt_ok, gt_sig, cfg: D1C
     moved = al.apply(rec)
     nc = cfg.normal_consistency
     ch = chamfer_single(moved, pm, gt, gm, cfg.taus, rec_n @ al.rotation.T if nc else None,
-                        gt_n if nc else None, cfg.align.tile)
+                        gt_n if nc else None, cfg.align.tile, cfg.align.nn_method)
     out = dict(ch)
     out.update(align_scale=al.scale, align_R=al.rotation.reshape(9), align_t=al.translation,
                align_rmse=al.rmse, align_start=al.start, align_iters=al.iters, sample_ok=gt_ok & rec_ok)
@@ -84,11 +84,24 @@ def score_kernel(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_val
     return jax.vmap(fn)(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_sigmas)
 
 
-def d1_kernel(gt_keys, rec_keys, gt: MeshBatch, rec: MeshBatch, cfg: D1Config):
+
+
+def score(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_sigmas, cfg: D1Config):
+    """``score_kernel`` where the alignment runs on the device (GPU: one jitted launch per batch);
+    with the CPU k-d tree backend (host ICP loop) item by item. Returns host numpy columns [B, ...]."""
+    cfg = dataclasses.replace(cfg, align=cfg.align.resolved())
+    args = (rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_sigmas)
+    if cfg.align.loop == "device":
+        return jax.device_get(score_kernel(*args, cfg=cfg))
+    items = [jax.device_get(_score_single(*[a[b] for a in args], cfg=cfg)) for b in range(rec.shape[0])]
+    return {k: np.stack([it[k] for it in items]) for k in items[0]}
+
+
+def d1(gt_keys, rec_keys, gt: MeshBatch, rec: MeshBatch, cfg: D1Config):
     """The whole D1 pipeline on one batch of mesh pairs (sampling, scale, ICP, Chamfer)."""
     g = sample_kernel(gt_keys, gt, cfg)
     r = sample_kernel(rec_keys, rec, cfg)
-    return score_kernel(*r, *g, cfg=cfg)
+    return score(*r, *g, cfg=cfg)
 
 
 FLOAT_COLUMNS = ("align_scale", "align_rmse")
