@@ -1,0 +1,37 @@
+"""Shared fixtures: the real meshes in ../shared/data (tests skip when it is absent)."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data"
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # tests/reference.py
+
+
+def ycb_mesh_path(name: str) -> Path:
+    return SHARED / "ycb_models" / name / "nontextured.ply"
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    if not SHARED.is_dir():
+        pytest.skip("../shared/data not present")
+    return SHARED
+
+
+@pytest.fixture(scope="session")
+def ycb(shared_data):
+    """Loader of real YCB google_16k meshes by name (cached)."""
+    import trimesh
+
+    cache = {}
+
+    def load(name: str):
+        if name not in cache:
+            cache[name] = trimesh.load(ycb_mesh_path(name), process=False)
+        return cache[name]
+
+    return load

@@ -1,0 +1,221 @@
+"""D1 kernels against independent float64 references (scipy cKDTree, numpy) on real YCB meshes."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+from scipy import stats
+from scipy.spatial.transform import Rotation
+
+import jaxeval
+from jaxeval.geometry import align as A
+from jaxeval.geometry import chamfer as C
+from jaxeval.geometry import nn as NN
+from jaxeval.geometry import rotations as ROT
+from jaxeval.geometry import sampling as S
+from reference import (align_exhaustive_ref, chamfer_ref, pca_scale_ref, quat_wxyz_to_matrix,
+                       super_fibonacci_ref)
+
+OBJECTS = ["003_cracker_box", "006_mustard_bottle", "025_mug", "011_banana", "024_bowl"]
+
+
+def samples(mesh, n, seed):
+    pts, nrm = jaxeval.sample_surface(jaxeval.mesh_batch([mesh]), jax.random.key(seed), n=n)
+    return np.asarray(pts.points[0]), np.asarray(nrm[0])
+
+
+@pytest.mark.parametrize("method", ["brute", "kdtree"])
+@pytest.mark.parametrize("name", ["025_mug", "035_power_drill"])
+def test_chamfer_matches_ckdtree_float64(ycb, name, method):
+    gt = ycb(name)
+    g, _ = samples(gt, 10_000, 0)
+    rng = np.random.default_rng(1)
+    p, _ = samples(gt, 8_000, 1)
+    p = (p + rng.normal(scale=0.002, size=p.shape) + [0.003, 0, 0]).astype(np.float32)  # a few mm off
+    ours = jaxeval.chamfer(jaxeval.point_batch([p], 8192), jaxeval.point_batch([g], 10240), nn_method=method)
+    ref = chamfer_ref(p, g)
+    for k in ("acc", "comp", "cd", "cd_sq", "cd_max"):
+        np.testing.assert_allclose(float(ours[k][0]), ref[k], rtol=1e-5, err_msg=k)
+    for k in ("precision_5mm", "recall_5mm", "fscore_5mm", "precision_10mm", "recall_10mm", "fscore_10mm"):
+        # a share of points within tau: float32 may flip a point lying within 1e-7 m of tau
+        np.testing.assert_allclose(float(ours[k][0]), ref[k], atol=2e-4, err_msg=k)
+
+
+def test_chamfer_masks_ignore_padding(ycb):
+    g, _ = samples(ycb("025_mug"), 3000, 0)
+    p, _ = samples(ycb("025_mug"), 2000, 1)
+    clean = jaxeval.chamfer(jaxeval.point_batch([p]), jaxeval.point_batch([g]))
+    garbage = lambda x, n: np.concatenate([x, np.full((n, 3), 5.0, np.float32)])  # noqa: E731
+    padded = jaxeval.chamfer(jaxeval.PointBatch(jnp.asarray(garbage(p, 48))[None], jnp.arange(2048)[None] < 2000),
+                             jaxeval.PointBatch(jnp.asarray(garbage(g, 72))[None], jnp.arange(3072)[None] < 3000))
+    for k in clean:
+        np.testing.assert_allclose(float(padded[k][0]), float(clean[k][0]), rtol=1e-6, err_msg=k)
+
+
+@pytest.mark.parametrize("method", ["brute", "kdtree"])
+def test_chamfer_gradients_finite_at_coincident_points(ycb, method):
+    g, _ = samples(ycb("006_mustard_bottle"), 2000, 0)
+    pb = jaxeval.point_batch([g])
+
+    def loss(x):
+        out = jaxeval.chamfer(jaxeval.PointBatch(x, pb.mask), pb, nn_method=method)
+        return out["cd"].sum() + out["cd_sq"].sum() + out["cd_max"].sum()
+
+    grad = jax.grad(loss)(pb.points)  # every point coincides with its neighbour: sqrt at 0
+    assert np.all(np.isfinite(np.asarray(grad)))
+    shifted = pb.points + 1e-3
+    grad2 = np.asarray(jax.grad(loss)(shifted))
+    assert np.all(np.isfinite(grad2)) and np.abs(grad2).sum() > 0
+
+
+def test_nn_methods_agree(ycb):
+    g, _ = samples(ycb("037_scissors"), 5000, 0)
+    q, _ = samples(ycb("037_scissors"), 3000, 1)
+    q = q + np.random.default_rng(0).normal(scale=0.003, size=q.shape).astype(np.float32)
+    mask = jnp.ones(len(g), bool)
+    ib = np.asarray(NN.nn_index(jnp.asarray(q), jnp.asarray(g), mask, method="brute"))
+    ik = np.asarray(NN.nn_index(jnp.asarray(q), jnp.asarray(g), mask, method="kdtree"))
+    d = lambda i: np.linalg.norm(q - g[i], axis=1)  # noqa: E731
+    np.testing.assert_allclose(d(ib), d(ik), atol=1e-7)  # same neighbours up to exact ties
+    traced = jax.jit(lambda a, b, m: NN.nn_index(a, b, m, method="kdtree"))(q, g, mask)  # pure_callback path
+    np.testing.assert_array_equal(np.asarray(traced), ik)
+
+
+def test_sampling_is_area_uniform(ycb):
+    mesh = ycb("035_power_drill")
+    pts, _ = samples(mesh, 20_000, 3)
+    _, _, tri = trimesh.proximity.closest_point(mesh, pts)
+    # group faces into 16 bins of (about) equal total area and compare counts: chi-square
+    areas = mesh.area_faces
+    order = np.argsort(mesh.triangles_center[:, 2])  # bins follow height, so bias by region shows
+    bin_of = np.empty(len(areas), int)
+    bin_of[order] = np.minimum((np.cumsum(areas[order]) / areas.sum() * 16).astype(int), 15)
+    observed = np.bincount(bin_of[tri], minlength=16)
+    expected = np.array([areas[bin_of == b].sum() for b in range(16)]) / areas.sum() * len(pts)
+    assert stats.chisquare(observed, expected).pvalue > 1e-3
+    # within a triangle: for the unit right triangle, s = u + v has CDF s^2
+    tri_mesh = jaxeval.mesh_batch([trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], process=False)])
+    p, _ = jaxeval.sample_surface(tri_mesh, jax.random.key(0), n=20_000)
+    s_ = np.asarray(p.points[0, :, 0] + p.points[0, :, 1])
+    assert np.all(s_ <= 1 + 1e-6)
+    assert stats.kstest(s_, lambda x: np.clip(x, 0, 1) ** 2).pvalue > 1e-3
+
+
+def test_sampling_seeded_and_zero_area_flagged(ycb):
+    mesh = ycb("061_foam_brick")
+    a, _ = samples(mesh, 1000, 5)
+    b, _ = samples(mesh, 1000, 5)
+    c, _ = samples(mesh, 1000, 6)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    flat = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [2, 0, 0]], [[0, 1, 2]], process=False)
+    p, _ = jaxeval.sample_surface(jaxeval.mesh_batch([flat]), jax.random.key(0), n=100)
+    assert not bool(p.mask.any())
+
+
+def test_farthest_point_sampling_matches_numpy(ycb):
+    pts, _ = samples(ycb("025_mug"), 4000, 0)
+    idx = np.asarray(S.farthest_point_sampling(jnp.asarray(pts), jnp.ones(len(pts), bool), 256))
+    ref = [0]
+    d = np.full(len(pts), np.inf)
+    for _ in range(255):
+        d = np.minimum(d, ((pts - pts[ref[-1]]) ** 2).sum(1))
+        ref.append(int(np.argmax(d)))
+    np.testing.assert_array_equal(idx, ref)
+
+
+def test_super_fibonacci_matches_formula():
+    q = ROT.super_fibonacci(512)
+    np.testing.assert_allclose(q, super_fibonacci_ref(512), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12)
+    r = quat_wxyz_to_matrix(q)
+    np.testing.assert_allclose(np.asarray(ROT.quat_to_matrix(jnp.asarray(q))), r, atol=1e-6)
+    rel = np.einsum("aji,bjk->abik", r, r)
+    ang = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=2, axis2=3) - 1) / 2, -1, 1)))
+    np.fill_diagonal(ang, np.inf)
+    nn = ang.min(1)
+    assert 15 < nn.min() and nn.max() < 32  # PROTOCOL.md: about 21-30 degrees for N = 512
+
+
+@pytest.mark.parametrize("name", ["025_mug", "011_banana", "003_cracker_box"])
+def test_pca_scale_matches_numpy(ycb, name):
+    gt = ycb(name)
+    s_true = 1.7
+    rot = Rotation.random(random_state=3).as_matrix()
+    rec_v = (gt.vertices @ rot.T) * s_true + [0.2, -0.1, 0.4]
+    ours = float(A.pca_scale(jnp.asarray(gt.vertices, jnp.float32), jnp.ones(len(gt.vertices), bool),
+                             jnp.asarray(rec_v, jnp.float32), jnp.ones(len(rec_v), bool)))
+    ref = pca_scale_ref(gt.vertices, rec_v)
+    np.testing.assert_allclose(ours, ref, rtol=1e-5)
+    np.testing.assert_allclose(ours, 1 / s_true, rtol=1e-5)
+
+
+def test_kabsch_no_reflection():
+    rng = np.random.default_rng(0)
+    src = rng.normal(size=(100, 3))
+    tgt = src * [1, 1, -1]  # a reflection: the best proper rotation must be returned
+    r, _ = A.kabsch(jnp.asarray(src), jnp.asarray(tgt), jnp.ones(100))
+    assert np.linalg.det(np.asarray(r)) > 0.999
+
+
+def _case(ycb, name, probe, n_points):
+    from jaxeval.datasets.base import ObjectRecord, Scene
+    from jaxeval.datasets.probes import make_probe
+
+    gt = ycb(name)
+    rec = make_probe(probe, seed=0).reconstruct(Scene("ycb", None, []), ObjectRecord(name), gt)
+    pts, _ = jaxeval.sample_surface(jaxeval.mesh_batch([gt, rec]), jax.random.key(3), n=n_points)
+    g, r = np.asarray(pts.points[0]), np.asarray(pts.points[1])
+    return gt, rec, g, r, pca_scale_ref(gt.vertices, rec.vertices)
+
+
+def _winner_vs_exhaustive(ycb, name, probe, n_points, n_starts):
+    gt, rec, g, r, s = _case(ycb, name, probe, n_points)
+    cfg = jaxeval.AlignConfig(n_starts=n_starts)
+    ones = jnp.ones(n_points, bool)
+    ours = A.align_single(jnp.asarray(r), ones, jnp.asarray(g), ones, config=cfg, scale=s)
+    ref_rmse, _, _, ref_start, all_rmse = align_exhaustive_ref(r, g, s, n_starts, max_iters=200, rel_tol=1e-6)
+    rel = (float(ours.rmse) - ref_rmse) / ref_rmse
+    # the RMSE the exhaustive procedure reaches from our winning start equals ours too
+    assert abs(rel) < 1e-3, (name, probe, float(ours.rmse), ref_rmse, int(ours.start), ref_start)
+    assert abs(all_rmse[int(ours.start)] - ref_rmse) / ref_rmse < 1e-3
+
+
+@pytest.mark.parametrize("name", OBJECTS)
+def test_align_winner_matches_exhaustive_reference(ycb, name):
+    """CI size: 64 starts, 3,000 points; every start of the reference runs to convergence in float64."""
+    _winner_vs_exhaustive(ycb, name, "noisy" if name in ("025_mug", "011_banana") else "oracle", 3000, 64)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", OBJECTS + ["035_power_drill", "051_large_clamp", "019_pitcher_base"])
+def test_align_winner_matches_exhaustive_reference_protocol_size(ycb, name):
+    """Protocol size: 512 starts, 10,000 points (minutes per object on a CPU)."""
+    _winner_vs_exhaustive(ycb, name, "oracle", 10_000, 512)
+
+
+def test_align_recovers_known_similarity(ycb):
+    gt, rec, g, r, s = _case(ycb, "035_power_drill", "oracle", 3000)
+    sim = rec.metadata["probe_similarity"]
+    al = jaxeval.align(jaxeval.point_batch([r]), jaxeval.point_batch([g]),
+                       jaxeval.point_batch([np.asarray(rec.vertices, np.float32)]),
+                       jaxeval.point_batch([np.asarray(gt.vertices, np.float32)]),
+                       config=jaxeval.AlignConfig(n_starts=64))
+    np.testing.assert_allclose(float(al.scale[0]), 1 / sim["scale"], rtol=0.01)
+    # rec = s R gt + t  =>  the alignment's rotation is R^T
+    rel = np.asarray(al.rotation[0]) @ np.asarray(sim["R"])
+    ang = np.degrees(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1, 1)))
+    assert ang < 2.0
+    moved = np.asarray(al.apply(jnp.asarray(r)[None])[0])
+    assert chamfer_ref(moved, g)["cd"] < 0.0025
+
+
+def test_align_traceable_under_jit(ycb):
+    _, _, g, r, s = _case(ycb, "061_foam_brick", "oracle", 1000)
+    cfg = jaxeval.AlignConfig(n_starts=16, stages=(jaxeval.Stage(64, 256, 10, 4), jaxeval.Stage(0, 0, 30, 1)))
+    eager = jaxeval.align(jaxeval.point_batch([r]), jaxeval.point_batch([g]), config=cfg)  # k-d tree, host loop
+    jitted = jax.jit(lambda a, b: jaxeval.align(a, b, config=cfg))(jaxeval.point_batch([r]), jaxeval.point_batch([g]))
+    np.testing.assert_allclose(float(jitted.rmse[0]), float(eager.rmse[0]), rtol=1e-4)
+    assert int(jitted.start[0]) == int(eager.start[0])
