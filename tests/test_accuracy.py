@@ -1,0 +1,75 @@
+"""D1 end to end on real meshes: known answers of the probe models and a real InstantMesh output."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+import jaxeval
+from jaxeval.datasets.base import ObjectRecord, Scene, load_mesh
+from jaxeval.datasets.probes import make_probe
+from jaxeval.geometry.align import AlignConfig
+from jaxeval.metrics import accuracy
+from jaxeval.runner import mesh_flags, mesh_problem
+from reference import chamfer_ref
+
+SCENE = Scene("ycb", None, [])
+
+
+def d1_of(gt, rec, cfg: accuracy.D1Config, seed: int = 0) -> dict:
+    keys = lambda s: jax.vmap(jax.random.key)(np.asarray([s], np.uint32))  # noqa: E731
+    out = accuracy.d1(keys(seed), keys(seed + 1), jaxeval.mesh_batch([gt]), jaxeval.mesh_batch([rec]), cfg)
+    return accuracy.columns(out, 0, cfg)
+
+
+CFG = accuracy.D1Config(n_points=10_000, align=AlignConfig(n_starts=64))
+
+
+@pytest.mark.parametrize("name", ["006_mustard_bottle", "025_mug"])
+def test_oracle_passes_at_sampling_floor_and_inflated_fails_at_metric_scale(ycb, name):
+    gt = ycb(name)
+    # the sampling floor: two independent 10k samplings of the same surface
+    a, _ = jaxeval.sample_surface(jaxeval.mesh_batch([gt]), jax.random.key(10), n=10_000)
+    b, _ = jaxeval.sample_surface(jaxeval.mesh_batch([gt]), jax.random.key(11), n=10_000)
+    floor = chamfer_ref(np.asarray(a.points[0]), np.asarray(b.points[0]))["cd"]
+    oracle = d1_of(gt, make_probe("oracle", seed=0).reconstruct(SCENE, ObjectRecord(name), gt), CFG)
+    assert oracle["d1_pass"] and oracle["cd"] < 1.15 * floor, (oracle["cd"], floor)
+    # metric-scale protocol (scale known, as for RGB-D models): a 6 mm offset surface fails D1
+    metric = dataclasses.replace(CFG, align=dataclasses.replace(CFG.align, estimate_scale=False))
+    probe = make_probe("inflated", seed=0, offset=0.006, scale_min=1.0, scale_max=1.0)
+    inflated = d1_of(gt, probe.reconstruct(SCENE, ObjectRecord(name), gt), metric)
+    assert not inflated["d1_pass"] and 0.005 < inflated["cd"] < 0.0075, inflated["cd"]
+
+
+def test_scale_estimation_absorbs_part_of_an_inflation(ycb):
+    """Documented behaviour of the paper's protocol: PCA scale shrinks an inflated mesh back towards
+    the ground truth, so a uniform offset costs less Chamfer than its size."""
+    gt = ycb("005_tomato_soup_can")
+    rec = make_probe("inflated", seed=0, offset=0.006).reconstruct(SCENE, ObjectRecord("005"), gt)
+    row = d1_of(gt, rec, CFG)
+    assert row["align_scale"] < 1.0 / rec.metadata["probe_similarity"]["scale"]
+    assert row["cd"] < 0.006
+
+
+def test_instantmesh_mustard_scores_plausibly(ycb, shared_data):
+    gt = ycb("006_mustard_bottle")
+    rec = load_mesh(shared_data / "recon_samples" / "instantmesh_mustard" / "mustard.obj")
+    assert mesh_problem(rec) is None
+    assert any(f.startswith("rec_components_") for f in mesh_flags(rec, "rec"))  # 22 floating bits
+    row = d1_of(gt, rec, accuracy.D1Config(align=AlignConfig(n_starts=128)))
+    # a real single-view reconstruction of a mustard bottle: a few millimetres, not centimetres
+    assert 0.001 < row["cd"] < 0.012, row["cd"]
+    assert 0.5 < row["align_scale"] * np.ptp(rec.vertices, 0).max() / np.ptp(gt.vertices, 0).max() < 2.0
+    assert row["fscore_10mm"] > 0.5
+
+
+def test_fps_sampling_agrees_with_area_sampling(ycb):
+    """The paper's appendix: area-weighted and farthest-point sampling give similar Chamfer."""
+    gt = ycb("025_mug")
+    rec = make_probe("noisy", seed=0, sigma=0.002).reconstruct(SCENE, ObjectRecord("025"), gt)
+    small = accuracy.D1Config(n_points=3000, align=AlignConfig(n_starts=64))
+    area = d1_of(gt, rec, small)["cd"]
+    fps = d1_of(gt, rec, dataclasses.replace(small, sampling="fps"))["cd"]
+    assert abs(area - fps) / area < 0.25
