@@ -1,0 +1,1 @@
+"""Benchmarks: ``python -m jaxeval.bench {chamfer,align,d1} [options]`` (table on stdout + JSON)."""
