@@ -83,8 +83,9 @@ def evaluate(cfg: DictConfig, run_dir: Path) -> dict:
         "models": [s.name for s in sources], "versions": versions(), "git_revision": git_revision(),
         "devices": [str(d) for d in jax.devices()], "argv": sys.argv[1:],
     }
+    # the store first: a clash with the directory's earlier results must leave its protocol card alone
+    store = ResultStore(run_dir, chash, resume=bool(cfg.resume), chunk_size=int(cfg.chunk_size))
     (run_dir / "protocol.json").write_text(json.dumps(card, indent=2, default=str))
-    store = ResultStore(run_dir, chash, resume=bool(cfg.resume))
     buckets = tuple(cfg.buckets) if cfg.buckets else DEFAULT_BUCKETS
     ev = Evaluator(dataset, sources, d1, seed=int(cfg.seed), batch_size=int(cfg.batch_size),
                    chunk_size=int(cfg.chunk_size), buckets=buckets, progress=bool(cfg.progress), cfg_hash=chash)

@@ -92,7 +92,24 @@ def config_hash(cfg: dict) -> str:
 
 def d1_config(cfg: dict) -> accuracy.D1Config:
     """Validated static D1 config from the plain config dict; ConfigError on anything unworkable."""
-    a = cfg["align"]
+    a, m = cfg["align"], cfg["metric"]
+    numeric = {"n_points": (cfg, int), "fps_oversample": (cfg, int), "batch_size": (cfg, int),
+               "chunk_size": (cfg, int), "seed": (cfg, int), "align.n_starts": (a, int),
+               "align.rel_tol": (a, float), "align.dedupe_deg": (a, float), "align.tile": (a, int),
+               "metric.d1_threshold_mm": (m, float)}
+    not_numbers = []
+    for name, (section, kind) in numeric.items():
+        value = section.get(name.rsplit(".", 1)[-1])
+        try:
+            kind(value)
+        except (TypeError, ValueError):
+            not_numbers.append(f"{name}={value!r} is not {'an integer' if kind is int else 'a number'}")
+    try:
+        [float(t) for t in m["fscore_taus_mm"]]
+    except (TypeError, ValueError):
+        not_numbers.append(f"metric.fscore_taus_mm={m['fscore_taus_mm']!r} is not a list of numbers")
+    if not_numbers:
+        raise ConfigError("invalid config: " + "; ".join(not_numbers))
     try:
         stages = tuple(Stage(int(s["n_source"]), int(s["n_target"]), int(s["max_iters"]), int(s["keep"]),
                              bool(s.get("restart", True))) for s in a["stages"])
@@ -104,6 +121,8 @@ def d1_config(cfg: dict) -> accuracy.D1Config:
         problems.append(f"n_points={n_points} must be >= 16")
     if cfg["sampling"] not in ("area", "fps"):
         problems.append(f"sampling={cfg['sampling']!r} must be 'area' or 'fps'")
+    if int(cfg["fps_oversample"]) < 1:
+        problems.append("fps_oversample must be >= 1")
     if int(a["n_starts"]) < 1:
         problems.append("align.n_starts must be >= 1")
     if not stages:
@@ -117,7 +136,6 @@ def d1_config(cfg: dict) -> accuracy.D1Config:
         problems.append("align.nn_method must be auto, brute or kdtree")
     if a["scale_from"] not in ("vertices", "samples"):
         problems.append("align.scale_from must be 'vertices' or 'samples'")
-    m = cfg["metric"]
     if float(m["d1_threshold_mm"]) <= 0:
         problems.append("metric.d1_threshold_mm must be > 0")
     if int(cfg["batch_size"]) < 1 or int(cfg["chunk_size"]) < 1:

@@ -23,14 +23,15 @@ class StoreError(RuntimeError):
 class ResultStore:
     """Results of one run directory. ``shard(i)`` is the parquet file of work chunk i."""
 
-    def __init__(self, run_dir: str | Path, config_hash: str, resume: bool = True):
+    def __init__(self, run_dir: str | Path, config_hash: str, resume: bool = True, chunk_size: int | None = None):
         self.dir = Path(run_dir)
         self.shard_dir = self.dir / "shards"
         self.config_hash = config_hash
         self.shard_dir.mkdir(parents=True, exist_ok=True)
         stamp = self.dir / "store.json"
         if stamp.exists():
-            old = json.loads(stamp.read_text()).get("config_hash")
+            prev = json.loads(stamp.read_text())
+            old, old_chunk = prev.get("config_hash"), prev.get("chunk_size")
             if not resume:
                 for p in self.shard_dir.glob("*.parquet"):
                     p.unlink()
@@ -38,7 +39,13 @@ class ResultStore:
                 raise StoreError(
                     f"{self.dir} holds results of another config (hash {old}, this run {config_hash}); "
                     "use another run directory or resume=false to discard them")
-        _atomic_write_text(stamp, json.dumps({"config_hash": config_hash}))
+            elif (chunk_size is not None and old_chunk is not None and old_chunk != chunk_size
+                  and any(self.shard_dir.glob("*.parquet"))):
+                # shards are numbered by chunk: another chunking would skip or repeat samples
+                raise StoreError(
+                    f"{self.dir} holds shards of chunk_size={old_chunk} (this run chunk_size={chunk_size}); "
+                    f"resume with chunk_size={old_chunk}, or use resume=false to discard them")
+        _atomic_write_text(stamp, json.dumps({"config_hash": config_hash, "chunk_size": chunk_size}))
 
     def shard(self, chunk: int) -> Path:
         return self.shard_dir / f"chunk-{chunk:06d}.parquet"
@@ -62,6 +69,9 @@ class ResultStore:
         """All shards 0..n_chunks-1 in order -> results.parquet (atomically). Checks no key repeats."""
         frames = [self.read(i) for i in range(n_chunks) if self.done(i)]
         df = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=list(KEY_COLUMNS))
+        # a canonical column order, whatever mix of failed and scored rows each shard holds
+        first = [c for c in (*KEY_COLUMNS, "status", "reason", "flags") if c in df.columns]
+        df = df[first + sorted(c for c in df.columns if c not in first)]
         dup = df.duplicated(subset=list(KEY_COLUMNS), keep=False)
         if dup.any():
             raise StoreError(f"duplicate result rows for {df.loc[dup, list(KEY_COLUMNS)].head().to_dict('records')}")
