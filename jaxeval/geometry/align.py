@@ -28,8 +28,9 @@ from typing import Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from .nn import DEFAULT_TILE, nn_index, resolve_method, safe_sqrt
+from .nn import DEFAULT_TILE, HostKDTree, nn_index, resolve_method, safe_sqrt
 from .rotations import quat_to_matrix, rotation_angle, super_fibonacci
 from .sampling import farthest_point_sampling
 
@@ -202,15 +203,26 @@ def icp(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, ti
     loop, for the k-d tree backend (a host callback inside an XLA CPU while loop crashed the process
     with a stack overflow after a few hundred iterations; eagerly the tree is called directly)."""
     s_ = r0.shape[0]
-    if loop == "host":  # jitted arithmetic, the tree queried directly between launches
+    if loop == "host":  # jitted arithmetic; one tree per stage, queried only for running starts
+        tree = HostKDTree(tgt, tgt_mask)
+        n = src.shape[0]
+
+        def nn_host(moved, idx, active):
+            idx = np.array(idx)
+            act = np.flatnonzero(active)
+            if len(act):
+                idx[act] = tree.query(np.asarray(moved)[act].reshape(-1, 3)).reshape(len(act), n)
+            return jnp.asarray(idx)
+
         moved = _move_jit(src, r0, t0)
-        idx = _nn_all(moved, tgt, tgt_mask, tile, nn_method)
+        idx = nn_host(moved, np.zeros((s_, n), np.int32), np.ones(s_, bool))
         state = (0, r0, t0, idx, _rmse_jit(moved, tgt, idx, src_mask), jnp.zeros(s_, bool), jnp.zeros(s_, jnp.int32))
         for _ in range(max_iters):
-            if bool(jnp.all(state[5])):
+            running = ~np.asarray(state[5])
+            if not running.any():
                 break
             r_new, t_new, moved = _fit_jit(src, src_mask, tgt, state[3])
-            idx_new = _nn_all(moved, tgt, tgt_mask, tile, nn_method)
+            idx_new = nn_host(moved, state[3], running)
             state = _accept_jit(state, r_new, t_new, idx_new, _rmse_jit(moved, tgt, idx_new, src_mask), rel_tol=rel_tol)
     else:
         def body(st):

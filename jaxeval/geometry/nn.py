@@ -27,23 +27,46 @@ def resolve_method(method: str) -> str:
     return method
 
 
+class HostKDTree:
+    """A k-d tree over the valid points of ``ref`` [M, 3] on the host (pykdtree, OpenMP, when
+    installed; else scipy's cKDTree), built once and queried many times. ``query`` returns int32
+    indices into the padded ``ref``."""
+
+    def __init__(self, ref, ref_mask):
+        ref, ref_mask = np.asarray(ref), np.asarray(ref_mask, bool)
+        self.valid = np.flatnonzero(ref_mask)
+        pts = np.ascontiguousarray(ref[self.valid])
+        if len(self.valid) == 0:
+            self._tree = None
+            return
+        try:
+            from pykdtree.kdtree import KDTree
+
+            self._tree = KDTree(pts)
+        except ImportError:
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(pts)
+
+    def query(self, query) -> np.ndarray:
+        query = np.ascontiguousarray(np.asarray(query), dtype=np.float32 if self.valid.size else None)
+        if self._tree is None:
+            return np.zeros(query.shape[0], np.int32)
+        if query.dtype != self._tree_dtype():
+            query = query.astype(self._tree_dtype())
+        _, i = self._tree.query(query)
+        return self.valid[np.asarray(i, np.int64)].astype(np.int32)
+
+    def _tree_dtype(self):
+        data = getattr(self._tree, "data_pts", None)  # pykdtree
+        if data is None:
+            data = self._tree.data  # cKDTree (float64)
+        return data.dtype
+
+
 def _kdtree_host(query, ref, ref_mask):
-    """Host side of the k-d tree path (numpy in, int32 indices out): pykdtree (OpenMP, the faster)
-    when installed, else scipy's cKDTree; float64 coordinates either way."""
-    query, ref, ref_mask = np.asarray(query), np.asarray(ref), np.asarray(ref_mask, bool)
-    valid = np.flatnonzero(ref_mask)
-    if len(valid) == 0:
-        return np.zeros(query.shape[0], np.int32)
-    pts, q = np.ascontiguousarray(ref[valid], np.float64), np.ascontiguousarray(query, np.float64)
-    try:
-        from pykdtree.kdtree import KDTree
-
-        _, i = KDTree(pts).query(q)
-    except ImportError:
-        from scipy.spatial import cKDTree
-
-        _, i = cKDTree(pts).query(q)
-    return valid[np.asarray(i, np.int64)].astype(np.int32)
+    """Host side of the k-d tree path (numpy in, int32 indices out)."""
+    return HostKDTree(ref, ref_mask).query(query)
 
 
 def nn_index(query, ref, ref_mask, tile: int = DEFAULT_TILE, method: str = "auto"):
