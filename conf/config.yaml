@@ -19,10 +19,10 @@ summary_print: true
 
 hydra:
   run:
-    dir: outputs/${dataset.name}/${hydra:job.override_dirname}
+    dir: outputs/${dataset.name}/${jaxeval_dirname:${hydra:job.override_dirname}}
   sweep:
     dir: multirun/${dataset.name}
-    subdir: ${hydra:job.override_dirname}
+    subdir: ${jaxeval_dirname:${hydra:job.override_dirname}}
   job:
     chdir: false
     config:

@@ -5,6 +5,7 @@ per-model summary. Outputs per run directory: results.parquet, summary.csv, summ
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import platform
@@ -26,6 +27,19 @@ from .store import ResultStore, StoreError
 from .types import DEFAULT_BUCKETS
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
+
+
+def short_dirname(name: str, limit: int = 100) -> str:
+    """Run-directory name from Hydra's override string: kept as is when short, else a readable
+    prefix plus a hash (file systems cap a name at 255 bytes; stage lists get long)."""
+    name = name or "default"
+    if len(name) <= limit and "/" not in name:
+        return name
+    digest = hashlib.sha1(name.encode()).hexdigest()[:10]
+    return f"{name[:limit - 12].replace('/', '_')}-{digest}"
+
+
+OmegaConf.register_new_resolver("jaxeval_dirname", short_dirname, replace=True)
 log = logging.getLogger("jaxeval")
 
 # Keys that do not change results (excluded from the config hash).

@@ -526,3 +526,13 @@ def test_summarise_counts_failed_rows_as_not_meeting_d1():
     # threshold inclusive: cd == threshold meets D1
     assert summarise(df, 4 * mm).set_index("model").loc["a", "d1_share"] == pytest.approx(2 / 6)
     assert summarise(df, 3.9 * mm).set_index("model").loc["a", "d1_share"] == pytest.approx(1 / 6)
+
+
+def test_run_directory_names_stay_short():
+    from jaxeval.app import short_dirname
+
+    assert short_dirname("") == "default"
+    assert short_dirname("model=oracle,seed=1") == "model=oracle,seed=1"
+    long = "align.stages=[" + ",".join("{n_source:64,n_target:256,max_iters:10,keep:4}" for _ in range(8)) + "]"
+    a, b = short_dirname(long), short_dirname(long + "x")
+    assert len(a) <= 100 and a != b and "/" not in short_dirname("dataset.root=/a/b")
