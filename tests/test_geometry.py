@@ -219,3 +219,21 @@ def test_align_traceable_under_jit(ycb):
     jitted = jax.jit(lambda a, b: jaxeval.align(a, b, config=cfg))(jaxeval.point_batch([r]), jaxeval.point_batch([g]))
     np.testing.assert_allclose(float(jitted.rmse[0]), float(eager.rmse[0]), rtol=1e-4)
     assert int(jitted.start[0]) == int(eager.start[0])
+
+
+def test_matmuls_request_full_float32_precision():
+    """GPUs default float32 matmuls to TF32 (10-bit mantissa), which picks wrong nearest neighbours:
+    on an H100 the default run's oracle median cd rose from 0.99 to 1.10 mm. Every dot in the
+    neighbour search and the alignment must ask for HIGHEST precision."""
+    q = jnp.zeros((64, 3))
+    m = jnp.ones(64, bool)
+    jaxprs = [
+        jax.make_jaxpr(lambda a, b: NN.nn_index(a, b, m, method="brute"))(q, q),
+        jax.make_jaxpr(lambda a, b: A.kabsch(a, b, jnp.ones(64)))(q, q),
+        jax.make_jaxpr(lambda a: A.pca_sigmas(a, m))(q),
+        jax.make_jaxpr(lambda a, r: A._move(a, r, jnp.zeros((2, 3))))(q, jnp.zeros((2, 3, 3))),
+    ]
+    for jp in jaxprs:
+        text = str(jp)
+        n_dots = text.count("dot_general")
+        assert n_dots > 0 and text.count("Precision.HIGHEST") >= n_dots, text

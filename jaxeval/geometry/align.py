@@ -34,6 +34,9 @@ from .nn import DEFAULT_TILE, HostKDTree, nn_index, resolve_method, safe_sqrt
 from .rotations import quat_to_matrix, rotation_angle, super_fibonacci
 from .sampling import farthest_point_sampling
 
+# float32 matmuls at full precision: GPUs default to TF32, which picks wrong nearest neighbours
+HI = jax.lax.Precision.HIGHEST
+
 
 @dataclasses.dataclass(frozen=True)
 class Stage:
@@ -97,7 +100,7 @@ class Alignment:
 
     def apply(self, points):
         """points [..., N, 3] in the reconstruction frame -> ground-truth frame."""
-        return self.scale[..., None, None] * jnp.einsum("...ij,...nj->...ni", self.rotation, points) \
+        return self.scale[..., None, None] * jnp.einsum("...ij,...nj->...ni", self.rotation, points, precision=HI) \
             + self.translation[..., None, :]
 
 
@@ -111,7 +114,7 @@ def pca_sigmas(x, mask):
     w = mask.astype(x.dtype)
     n = jnp.maximum(jnp.sum(w), 1.0)
     c = x - _masked_mean_point(x, mask)
-    cov = jnp.einsum("ni,nj->ij", c * w[:, None], c) / n
+    cov = jnp.einsum("ni,nj->ij", c * w[:, None], c, precision=HI) / n
     ev = jnp.linalg.eigvalsh(cov)[::-1]
     return jnp.sqrt(jnp.maximum(ev, 0.0))
 
@@ -133,12 +136,12 @@ def kabsch(src, tgt, w):
     wsum = jnp.maximum(jnp.sum(w), 1e-12)
     cs = jnp.sum(src * w[:, None], 0) / wsum
     ct = jnp.sum(tgt * w[:, None], 0) / wsum
-    h = jnp.einsum("ni,nj->ij", (src - cs) * w[:, None], tgt - ct)
+    h = jnp.einsum("ni,nj->ij", (src - cs) * w[:, None], tgt - ct, precision=HI)
     u, _, vt = jnp.linalg.svd(h)
-    d = jnp.sign(jnp.linalg.det(vt.T @ u.T))
+    d = jnp.sign(jnp.linalg.det(jnp.matmul(vt.T, u.T, precision=HI)))
     d = jnp.where(d == 0, 1.0, d)
-    r = vt.T @ jnp.diag(jnp.array([1.0, 1.0, 1.0], src.dtype).at[2].set(d)) @ u.T
-    return r, ct - r @ cs
+    r = jnp.matmul(vt.T * jnp.array([1.0, 1.0, 1.0], src.dtype).at[2].set(d)[None, :], u.T, precision=HI)
+    return r, ct - jnp.matmul(r, cs, precision=HI)
 
 
 def _correspond(src, src_mask, tgt, tgt_mask, r, t, tile, nn_method: str = "auto"):
@@ -151,7 +154,7 @@ def _correspond(src, src_mask, tgt, tgt_mask, r, t, tile, nn_method: str = "auto
 
 def _move(src, r, t):
     """[S, N, 3] source points under each start's transform."""
-    return jnp.einsum("sij,nj->sni", r, src) + t[:, None, :]
+    return jnp.einsum("sij,nj->sni", r, src, precision=HI) + t[:, None, :]
 
 
 def _rmse(moved, tgt, idx, src_mask):
@@ -312,7 +315,7 @@ def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=
     best = jnp.argmin(rmse)
     rb, tb = r[best], t[best]
     # y = R (s (x - c_rec)) + t_c + c_gt  =>  y = s R x + (t_c + c_gt - s R c_rec)
-    trans = tb + c_gt - s * (rb @ c_rec)
+    trans = tb + c_gt - s * jnp.matmul(rb, c_rec, precision=HI)
     return Alignment(scale=s, rotation=rb, translation=trans, rmse=rmse[best], start=start_ids[best],
                      iters=iters[best])
 

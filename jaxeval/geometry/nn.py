@@ -18,6 +18,9 @@ import numpy as np
 
 DEFAULT_TILE = 1024
 
+# float32 matmuls at full precision: GPUs default to TF32, which picks wrong nearest neighbours
+HI = jax.lax.Precision.HIGHEST
+
 
 def resolve_method(method: str) -> str:
     if method == "auto":
@@ -92,7 +95,7 @@ def nn_index(query, ref, ref_mask, tile: int = DEFAULT_TILE, method: str = "auto
     qt = jnp.pad(q, ((0, pad), (0, 0))).reshape(-1, tile, 3)
 
     def one_tile(qq):
-        d = r2[None, :] - 2.0 * (qq @ r.T)  # |q|^2 is constant per row: irrelevant for argmin
+        d = r2[None, :] - 2.0 * jnp.matmul(qq, r.T, precision=HI)  # |q|^2 is constant per row: irrelevant for argmin
         return jnp.argmin(d, axis=1).astype(jnp.int32)
 
     idx = jax.lax.map(one_tile, qt).reshape(-1)[:n]

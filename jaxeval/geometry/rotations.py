@@ -36,5 +36,5 @@ def quat_to_matrix(q):
 
 def rotation_angle(ra, rb):
     """Geodesic angle in radians between rotation matrices ra, rb: [..., 3, 3] (broadcasting)."""
-    tr = jnp.einsum("...ij,...ij->...", ra, rb)  # trace(ra^T rb)
+    tr = jnp.sum(ra * rb, axis=(-2, -1))  # trace(ra^T rb)
     return jnp.arccos(jnp.clip((tr - 1.0) / 2.0, -1.0, 1.0))

@@ -67,7 +67,7 @@ def _score_single(rec, rec_n, rec_ok, rec_sig, gt, gt_n, gt_ok, gt_sig, cfg: D1C
     al = align_single(rec, pm, gt, gm, config=cfg.align, scale=scale)
     moved = al.apply(rec)
     nc = cfg.normal_consistency
-    ch = chamfer_single(moved, pm, gt, gm, cfg.taus, rec_n @ al.rotation.T if nc else None,
+    ch = chamfer_single(moved, pm, gt, gm, cfg.taus, jnp.matmul(rec_n, al.rotation.T, precision=jax.lax.Precision.HIGHEST) if nc else None,
                         gt_n if nc else None, cfg.align.tile, cfg.align.nn_method)
     out = dict(ch)
     out.update(align_scale=al.scale, align_R=al.rotation.reshape(9), align_t=al.translation,
