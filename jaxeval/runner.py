@@ -112,7 +112,8 @@ def d1_config(cfg: dict) -> accuracy.D1Config:
         raise ConfigError("invalid config: " + "; ".join(not_numbers))
     try:
         stages = tuple(Stage(int(s["n_source"]), int(s["n_target"]), int(s["max_iters"]), int(s["keep"]),
-                             bool(s.get("restart", True))) for s in a["stages"])
+                             bool(s.get("restart", True)),
+                             None if s.get("rel_tol") is None else float(s["rel_tol"])) for s in a["stages"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(f"align.stages must be a list of {{n_source, n_target, max_iters, keep}}: {exc}") from exc
     n_points = int(cfg["n_points"])

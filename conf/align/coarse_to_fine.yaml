@@ -11,4 +11,4 @@ nn_method: auto            # auto (kdtree on CPU, brute on GPU) | brute | kdtree
 stages:
   - {n_source: 64, n_target: 512, max_iters: 30, keep: 32, restart: true}
   - {n_source: 512, n_target: 2048, max_iters: 50, keep: 8, restart: true}
-  - {n_source: 0, n_target: 0, max_iters: 100, keep: 1, restart: true}
+  - {n_source: 0, n_target: 0, max_iters: 100, keep: 1, restart: true}   # optional per-stage rel_tol

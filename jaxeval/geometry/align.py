@@ -48,6 +48,7 @@ class Stage:
     max_iters: int
     keep: int
     restart: bool = True  # survivors restart from their original start (True) or continue (False)
+    rel_tol: float | None = None  # convergence tolerance of this stage (None: AlignConfig.rel_tol)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -305,7 +306,8 @@ def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=
             r, t = r_starts[start_ids], jnp.zeros_like(t)
         ps, pm = _subset(src, rec_mask, stage.n_source)
         pt, tm = _subset(tgt, gt_mask, stage.n_target)
-        r, t, rmse, iters = icp(ps, pm, pt, tm, r, t, stage.max_iters, config.rel_tol, config.tile,
+        tol = config.rel_tol if stage.rel_tol is None else stage.rel_tol
+        r, t, rmse, iters = icp(ps, pm, pt, tm, r, t, stage.max_iters, tol, config.tile,
                                 config.nn_method, config.loop)
         sel = select_candidates(rmse, r, stage.keep, dedupe)
         r, t, rmse, iters, start_ids = r[sel], t[sel], rmse[sel], iters[sel], start_ids[sel]

@@ -1,0 +1,1 @@
+"""Dataset loaders (YCB-Video, BOP, folder, synthetic) and reconstruction sources (probes, folders)."""
