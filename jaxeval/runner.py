@@ -237,8 +237,13 @@ class Evaluator:
                     out[i] = tuple(np.asarray(a[j]) for a in res)
         return out  # type: ignore[return-value]
 
+    @staticmethod
+    def _gt_key(it: WorkItem) -> tuple:
+        """The ground-truth instance of a work item: its samples are shared by every model."""
+        return it.scene.dataset, it.scene.scene_id, it.obj.object_id
+
     def _gt_seed(self, it: WorkItem) -> int:
-        return item_seed(self.seed, "gt", it.scene.dataset, it.scene.scene_id, it.obj.object_id)
+        return item_seed(self.seed, "gt", *self._gt_key(it))
 
     def _rec_seed(self, it: WorkItem) -> int:
         return item_seed(self.seed, "rec", it.source.name, it.scene.dataset, it.scene.scene_id, it.obj.object_id)
@@ -256,7 +261,7 @@ class Evaluator:
         # ground-truth samples depend only on the object instance: sampled once, reused by every model
         need = {}
         for p in prepared:
-            gkey = (items[p.index].scene.dataset, items[p.index].scene.scene_id, items[p.index].obj.object_id)
+            gkey = self._gt_key(items[p.index])
             if gkey not in self._gt_samples and gkey not in need:
                 need[gkey] = p
         for gkey, smp in zip(need, self._sample([p.gt for p in need.values()],
@@ -266,8 +271,7 @@ class Evaluator:
         for b0 in range(0, len(prepared), self.batch_size):
             part = list(range(b0, min(b0 + self.batch_size, len(prepared))))
             padded = part + [part[0]] * (self.batch_size - len(part))
-            gts = [self._gt_samples[(items[prepared[k].index].scene.dataset, items[prepared[k].index].scene.scene_id,
-                                     items[prepared[k].index].obj.object_id)] for k in padded]
+            gts = [self._gt_samples[self._gt_key(items[prepared[k].index])] for k in padded]
             recs = [rec_samples[k] for k in padded]
             stack = lambda smp: [np.stack([s[f] for s in smp]) for f in range(4)]  # noqa: E731
             out = accuracy.score(*stack(recs), *stack(gts), cfg=self.d1)

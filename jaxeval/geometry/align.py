@@ -185,6 +185,12 @@ def _accept(state, r_new, t_new, idx_new, rmse_new, rel_tol):
     return k + 1, r, t, idx, rmse, done, iters
 
 
+def _start_state(r0, t0, idx, rmse):
+    """ICP loop state (iteration, R, t, idx, rmse, done, iters) before the first update."""
+    s = r0.shape[0]
+    return jnp.int32(0), r0, t0, idx, rmse, jnp.zeros(s, bool), jnp.zeros(s, jnp.int32)
+
+
 def _nn_all(moved, tgt, tgt_mask, tile, nn_method):
     s, n = moved.shape[:2]
     return nn_index(moved.reshape(s * n, 3), tgt, tgt_mask, tile, nn_method).reshape(s, n)
@@ -220,7 +226,7 @@ def icp(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, ti
 
         moved = _move_jit(src, r0, t0)
         idx = nn_host(moved, np.zeros((s_, n), np.int32), np.ones(s_, bool))
-        state = (0, r0, t0, idx, _rmse_jit(moved, tgt, idx, src_mask), jnp.zeros(s_, bool), jnp.zeros(s_, jnp.int32))
+        state = _start_state(r0, t0, idx, _rmse_jit(moved, tgt, idx, src_mask))
         for _ in range(max_iters):
             running = ~np.asarray(state[5])
             if not running.any():
@@ -236,8 +242,7 @@ def icp(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, ti
 
         moved = _move(src, r0, t0)
         idx = _nn_all(moved, tgt, tgt_mask, tile, nn_method)
-        state = (jnp.int32(0), r0, t0, idx, _rmse(moved, tgt, idx, src_mask), jnp.zeros(s_, bool),
-                 jnp.zeros(s_, jnp.int32))
+        state = _start_state(r0, t0, idx, _rmse(moved, tgt, idx, src_mask))
         state = jax.lax.while_loop(lambda st: (st[0] < max_iters) & ~jnp.all(st[5]), body, state)
     _, r, t, _, rmse, _, iters = state
     return r, t, rmse, iters

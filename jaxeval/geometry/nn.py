@@ -39,8 +39,9 @@ class HostKDTree:
         ref, ref_mask = np.asarray(ref), np.asarray(ref_mask, bool)
         self.valid = np.flatnonzero(ref_mask)
         pts = np.ascontiguousarray(ref[self.valid])
+        self._dtype = pts.dtype  # pykdtree needs queries of the tree's dtype
+        self._tree = None
         if len(self.valid) == 0:
-            self._tree = None
             return
         try:
             from pykdtree.kdtree import KDTree
@@ -52,19 +53,11 @@ class HostKDTree:
             self._tree = cKDTree(pts)
 
     def query(self, query) -> np.ndarray:
-        query = np.ascontiguousarray(np.asarray(query), dtype=np.float32 if self.valid.size else None)
+        query = np.ascontiguousarray(query, dtype=self._dtype)
         if self._tree is None:
             return np.zeros(query.shape[0], np.int32)
-        if query.dtype != self._tree_dtype():
-            query = query.astype(self._tree_dtype())
         _, i = self._tree.query(query)
         return self.valid[np.asarray(i, np.int64)].astype(np.int32)
-
-    def _tree_dtype(self):
-        data = getattr(self._tree, "data_pts", None)  # pykdtree
-        if data is None:
-            data = self._tree.data  # cKDTree (float64)
-        return data.dtype
 
 
 def _kdtree_host(query, ref, ref_mask):

@@ -104,9 +104,6 @@ def d1(gt_keys, rec_keys, gt: MeshBatch, rec: MeshBatch, cfg: D1Config):
     return score(*r, *g, cfg=cfg)
 
 
-FLOAT_COLUMNS = ("align_scale", "align_rmse")
-
-
 def columns(out: dict[str, np.ndarray], i: int, cfg: D1Config) -> dict:
     """Row fields of batch item i (host numpy)."""
     row = {}
