@@ -1,0 +1,214 @@
+"""A z-buffer rasteriser over padded mesh batches: depth, instance-id and face-id images.
+
+Pinhole camera, OpenCV convention (x right, y down, z forward), pixel (u, v) has its centre at integer
+coordinates ``(u, v)`` so ``u = fx x / z + cx``; depth is the camera z in metres (0 = nothing hit).
+
+How it works (no per-pixel loop over triangles): every triangle is projected, and the pixels of a
+fixed ``window x window`` block at the top-left of its bounding box are tested against its edge
+functions; a hit's depth (perspective-correct, from screen-space barycentrics of 1/z) and instance
+id are packed into one int32 key ``quantised_depth << ID_BITS | id`` and scatter-min'ed into the
+image, so the nearest surface wins in one pass. A second pass scatters the face index of the hits
+that equal the winner. Triangles whose bounding box exceeds the window are counted in ``overflow``;
+the host wrapper ``render_scenes`` re-renders with a larger window when that count is not zero, so
+the result never depends on the window. An optional infinite plane (the table) is intersected
+analytically per pixel and gets instance id 0 (background) with a valid depth.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+HI = jax.lax.Precision.HIGHEST
+ID_BITS = 10  # up to 1023 objects per scene
+MAX_OBJECTS = (1 << ID_BITS) - 1
+DEPTH_RESOLUTION = 2.0 ** -17  # metres per depth step (7.6 um); max depth 2**(31-ID_BITS) steps = 16 m
+EMPTY = np.int32(np.iinfo(np.int32).max)
+NEAR = 1e-3  # metres: triangles with a vertex closer than this to the camera plane are culled
+WINDOWS = (16, 32, 64)  # beyond the largest, big triangles are split on the host instead
+
+
+def _project(points, K):
+    """points: [..., 3] camera frame -> (u [...], v [...], z [...]) pixels / metres."""
+    z = points[..., 2]
+    zs = jnp.where(jnp.abs(z) > 1e-12, z, 1e-12)
+    u = (K[0, 0] * points[..., 0] + K[0, 1] * points[..., 1]) / zs + K[0, 2]
+    v = K[1, 1] * points[..., 1] / zs + K[1, 2]
+    return u, v, z
+
+
+def _to_camera(vertices, pose):
+    """vertices [V, 3] object frame, pose [4, 4] object-to-camera -> [V, 3] camera frame."""
+    return jnp.einsum("ij,vj->vi", pose[:3, :3], vertices, precision=HI) + pose[:3, 3]
+
+
+def _fragments(vertices, faces, face_mask, pose, object_id, K, width, height, window):
+    """Candidate fragments of one object: (pixel index [F*w*w], key [F*w*w], face [F*w*w],
+    overflow [] number of visible triangles larger than the window)."""
+    cam = _to_camera(vertices, pose)
+    tri = cam[faces]  # [F, 3, 3]
+    u, v, z = _project(tri, K)  # [F, 3]
+    front = jnp.all(z > NEAR, axis=1) & face_mask
+    u0 = jnp.ceil(jnp.min(u, axis=1)).astype(jnp.int32)
+    v0 = jnp.ceil(jnp.min(v, axis=1)).astype(jnp.int32)
+    u1 = jnp.floor(jnp.max(u, axis=1)).astype(jnp.int32)
+    v1 = jnp.floor(jnp.max(v, axis=1)).astype(jnp.int32)
+    on_image = (u1 >= 0) & (v1 >= 0) & (u0 < width) & (v0 < height)
+    # clip the box to the image so that a triangle straddling the border is covered from inside
+    u0c, v0c = jnp.maximum(u0, 0), jnp.maximum(v0, 0)
+    u1c, v1c = jnp.minimum(u1, width - 1), jnp.minimum(v1, height - 1)
+    overflow = jnp.sum(front & on_image & ((u1c - u0c >= window) | (v1c - v0c >= window)))
+    off = jnp.arange(window, dtype=jnp.int32)
+    pu = u0c[:, None, None] + off[None, None, :]  # [F, w(v), w(u)]
+    pv = v0c[:, None, None] + off[None, :, None]
+    fu, fv = pu.astype(u.dtype), pv.astype(v.dtype)
+    # edge functions e_i = cross(b - a, p - a) for the edge opposite vertex i
+    ax, ay = u[:, 0, None, None], v[:, 0, None, None]
+    bx, by = u[:, 1, None, None], v[:, 1, None, None]
+    cx, cy = u[:, 2, None, None], v[:, 2, None, None]
+    area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)  # [F, 1, 1] twice the signed area
+    w0 = (cx - bx) * (fv - by) - (cy - by) * (fu - bx)
+    w1 = (ax - cx) * (fv - cy) - (ay - cy) * (fu - cx)
+    w2 = (bx - ax) * (fv - ay) - (by - ay) * (fu - ax)
+    safe_area = jnp.where(jnp.abs(area) > 1e-12, area, 1.0)
+    l0, l1, l2 = w0 / safe_area, w1 / safe_area, w2 / safe_area
+    eps = -1e-6
+    inside = (l0 >= eps) & (l1 >= eps) & (l2 >= eps) & (jnp.abs(area) > 1e-12)
+    inv_z = l0 / z[:, 0, None, None] + l1 / z[:, 1, None, None] + l2 / z[:, 2, None, None]
+    depth = 1.0 / jnp.where(inv_z > 0, inv_z, 1.0)
+    ok = (inside & (inv_z > 0) & (pu <= u1c[:, None, None]) & (pv <= v1c[:, None, None])
+          & (front & on_image)[:, None, None])
+    q = jnp.clip(jnp.round(depth / DEPTH_RESOLUTION), 1, (1 << (31 - ID_BITS)) - 1).astype(jnp.int32)
+    key = (q << ID_BITS) | object_id
+    pix = jnp.where(ok, pv * width + pu, height * width)  # the dump slot collects misses
+    face = jnp.broadcast_to(jnp.arange(faces.shape[0], dtype=jnp.int32)[:, None, None], pix.shape)
+    return pix.reshape(-1), jnp.where(ok, key, EMPTY).reshape(-1), face.reshape(-1), overflow
+
+
+def _plane_depth(plane, K, width, height):
+    """plane [4] (n, d) with n . x + d = 0 in the camera frame -> depth [H, W] (0 where missed)."""
+    vv, uu = jnp.meshgrid(jnp.arange(height, dtype=jnp.float32), jnp.arange(width, dtype=jnp.float32), indexing="ij")
+    ry = (vv - K[1, 2]) / K[1, 1]
+    rx = (uu - K[0, 2] - K[0, 1] * ry) / K[0, 0]
+    denom = plane[0] * rx + plane[1] * ry + plane[2]
+    z = -plane[3] / jnp.where(jnp.abs(denom) > 1e-12, denom, 1e-12)
+    return jnp.where((z > NEAR) & (jnp.linalg.norm(plane[:3]) > 0), z, 0.0)
+
+
+def render_single(vertices, faces, face_mask, pose_cam, object_mask, K, plane, *, width: int, height: int,
+                  window: int = 16):
+    """One scene.
+
+    vertices [O, V, 3] object frames, metres; faces [O, F, 3] int32; face_mask [O, F];
+    pose_cam [O, 4, 4] object-to-camera; object_mask [O] (False = padding / not rendered);
+    K [3, 3]; plane [4] table plane in the camera frame (zeros = none).
+    Returns depth [H, W] metres (0 = empty), labels [H, W] int32 (0 = background/table, i + 1 =
+    object i), face_ids [H, W] int32 (face index within its object, -1 = none), overflow [] int32."""
+    n_obj = vertices.shape[0]
+    ids = jnp.arange(1, n_obj + 1, dtype=jnp.int32)
+    fm = face_mask & object_mask[:, None]
+    frag = jax.vmap(_fragments, in_axes=(0, 0, 0, 0, 0, None, None, None, None))
+    pix, key, face, overflow = frag(vertices, faces, fm, pose_cam, ids, K, width, height, window)
+    pix, key, face = pix.reshape(-1), key.reshape(-1), face.reshape(-1)
+    n_pix = width * height
+    pz = _plane_depth(plane, K, width, height).reshape(-1)
+    pkey = jnp.where(pz > 0, jnp.clip(jnp.round(pz / DEPTH_RESOLUTION), 1, (1 << (31 - ID_BITS)) - 1)
+                     .astype(jnp.int32) << ID_BITS, EMPTY)
+    zbuf = jnp.concatenate([pkey, jnp.array([EMPTY], jnp.int32)]).at[pix].min(key)
+    win = (key == zbuf[pix]) & (key != EMPTY)
+    fbuf = jnp.full(n_pix + 1, -1, jnp.int32).at[jnp.where(win, pix, n_pix)].max(jnp.where(win, face, -1))
+    zbuf, fbuf = zbuf[:n_pix], fbuf[:n_pix]
+    hit = zbuf != EMPTY
+    depth = jnp.where(hit, (zbuf >> ID_BITS).astype(jnp.float32) * DEPTH_RESOLUTION, 0.0)
+    labels = jnp.where(hit, zbuf & MAX_OBJECTS, 0)
+    shape = (height, width)
+    return depth.reshape(shape), labels.reshape(shape), fbuf.reshape(shape), jnp.sum(overflow).astype(jnp.int32)
+
+
+@functools.partial(jax.jit, static_argnames=("width", "height", "window"))
+def render(vertices, faces, face_mask, pose_cam, object_mask, K, plane, *, width: int, height: int, window: int = 16):
+    """Batched over scenes: every argument of ``render_single`` with a leading [S] axis ->
+    depth [S, H, W], labels [S, H, W], face_ids [S, H, W], overflow [S]."""
+    fn = functools.partial(render_single, width=width, height=height, window=window)
+    return jax.vmap(fn)(vertices, faces, face_mask, pose_cam, object_mask, K, plane)
+
+
+@jax.jit
+def backproject(depth, K):
+    """depth [..., H, W] metres, K [..., 3, 3] -> points [..., H*W, 3] camera frame, mask [..., H*W]."""
+
+    def one(d, k):
+        h, w = d.shape
+        vv, uu = jnp.meshgrid(jnp.arange(h, dtype=d.dtype), jnp.arange(w, dtype=d.dtype), indexing="ij")
+        y = (vv - k[1, 2]) / k[1, 1] * d
+        x = (uu - k[0, 2] - k[0, 1] * (vv - k[1, 2]) / k[1, 1]) / k[0, 0] * d
+        pts = jnp.stack([x, y, d], axis=-1).reshape(-1, 3)
+        return pts, (d > 0).reshape(-1)
+
+    batch = depth.shape[:-2]
+    flat = jax.vmap(one)(depth.reshape((-1,) + depth.shape[-2:]), jnp.broadcast_to(K, batch + (3, 3)).reshape(-1, 3, 3))
+    return flat[0].reshape(batch + flat[0].shape[1:]), flat[1].reshape(batch + flat[1].shape[1:])
+
+
+def render_scenes(meshes, poses_cam, K, image_size, plane=None, object_mask=None):
+    """Host wrapper: lists per scene of trimesh meshes and [4, 4] poses -> numpy (depth, labels, face_ids).
+
+    meshes: [S][O_s] trimesh meshes in their object frames; poses_cam: [S][O_s] object-to-camera;
+    K: [3, 3] or [S, 3, 3]; image_size (width, height); plane: None, [4] or [S, 4] camera-frame table
+    planes; object_mask: optional [S][O_s] bools (False = not rendered, e.g. to render one object alone).
+    Returns depth [S, H, W] metres, labels [S, H, W] int32, face_ids [S, H, W] int32 (indices into
+    each object's own faces). Tries windows of 16, 32 and 64 pixels; triangles still larger are split
+    on the host (face ids mapped back), so the image never depends on triangle size."""
+    import trimesh
+
+    verts = [[np.asarray(m.vertices, np.float64) for m in ms] for ms in meshes]
+    faces = [[np.asarray(m.faces, np.int64) for m in ms] for ms in meshes]
+    origin = [[np.arange(len(f)) for f in fs] for fs in faces]
+    for attempt in range(8):
+        for window in WINDOWS:
+            depth, labels, face_img, overflow = _render_padded(verts, faces, poses_cam, K, image_size, plane,
+                                                               object_mask, window)
+            if int(np.max(overflow)) == 0:
+                mapped = np.full(face_img.shape, -1, np.int32)
+                for s in range(len(meshes)):
+                    for o in range(len(meshes[s])):
+                        sel = labels[s] == o + 1
+                        mapped[s][sel] = origin[s][o][face_img[s][sel]]
+                return depth, labels, mapped
+        for s in range(len(meshes)):  # split every face longer than half the longest edge
+            for o in range(len(meshes[s])):
+                v, f = verts[s][o], faces[s][o]
+                edges = np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=-1).max()
+                v2, f2, idx = trimesh.remesh.subdivide_to_size(v, f, max_edge=edges / 2, max_iter=4, return_index=True)
+                verts[s][o], faces[s][o], origin[s][o] = v2, f2, origin[s][o][idx]
+    raise RuntimeError("render_scenes: triangles still overflow the largest window after splitting")
+
+
+def _render_padded(verts, faces, poses_cam, K, image_size, plane, object_mask, window):
+    from ..types import bucket_size, pad_mesh
+
+    width, height = int(image_size[0]), int(image_size[1])
+    n_scenes = len(verts)
+    n_obj = max(1, max(len(m) for m in verts))
+    if n_obj > MAX_OBJECTS:
+        raise ValueError(f"at most {MAX_OBJECTS} objects per scene, got {n_obj}")
+    v_size = bucket_size(max((len(v) for vs in verts for v in vs), default=3))
+    f_size = bucket_size(max((len(f) for fs in faces for f in fs), default=1))
+    V = np.zeros((n_scenes, n_obj, v_size, 3), np.float32)
+    F = np.zeros((n_scenes, n_obj, f_size, 3), np.int32)
+    FM = np.zeros((n_scenes, n_obj, f_size), bool)
+    P = np.tile(np.eye(4, dtype=np.float32), (n_scenes, n_obj, 1, 1))
+    OM = np.zeros((n_scenes, n_obj), bool)
+    for s in range(n_scenes):
+        for o in range(len(verts[s])):
+            pm = pad_mesh(verts[s][o], faces[s][o], v_size, f_size)
+            V[s, o], F[s, o], FM[s, o] = pm["vertices"], pm["faces"], pm["face_mask"]
+            P[s, o] = poses_cam[s][o]
+            OM[s, o] = True if object_mask is None else bool(object_mask[s][o])
+    Ks = np.broadcast_to(np.asarray(K, np.float32), (n_scenes, 3, 3))
+    planes = (np.zeros((n_scenes, 4), np.float32) if plane is None
+              else np.broadcast_to(np.asarray(plane, np.float32), (n_scenes, 4)))
+    out = jax.device_get(render(V, F, FM, P, OM, Ks, planes, width=width, height=height, window=window))
+    return tuple(np.asarray(a) for a in out)
