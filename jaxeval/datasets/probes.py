@@ -78,9 +78,14 @@ class Probe:
         """The degraded mesh in the ground truth's frame, metres."""
         return gt
 
+    def degrade_in_scene(self, gt: trimesh.Trimesh, rng: np.random.Generator, scene: Scene,
+                         obj: ObjectRecord) -> trimesh.Trimesh:
+        """Scene-aware degradation (camera, masks); by default the scene-free ``degrade``."""
+        return self.degrade(gt, rng)
+
     def reconstruct(self, scene: Scene, obj: ObjectRecord, gt: trimesh.Trimesh) -> trimesh.Trimesh:
         rng = self.rng(scene, obj)
-        out = _fresh(self.degrade(_fresh(gt), rng))
+        out = _fresh(self.degrade_in_scene(_fresh(gt), rng, scene, obj))
         s, R, t = random_similarity(rng, self.scale_min, self.scale_max, self.max_translation)
         out.vertices = s * out.vertices @ R.T + t
         out.metadata["probe_similarity"] = {"scale": s, "R": R, "t": t, "matrix": similarity_matrix(s, R, t)}
@@ -204,8 +209,76 @@ class FlatBaseRemoved(Probe):
         return mesh
 
 
+def visible_faces(gt: trimesh.Trimesh, scene: Scene, obj: ObjectRecord, supersample: int = 2) -> np.ndarray:
+    """Face indices [k] of ``gt`` seen by the scene's camera: the object is rendered alone at
+    ``supersample`` x the image resolution (self-occlusion), and a face counts where it wins a pixel
+    that lies in the object's visible mask (occlusion by the other objects)."""
+    from ..geometry.render import render_scenes
+
+    if scene.K is None or scene.labels is None or obj.pose_cam is None:
+        raise ValueError("needs a scene with a camera (K), instance labels and the object's pose")
+    index = next(i for i, o in enumerate(scene.objects) if o is obj)
+    k = int(supersample)
+    K = np.array(scene.K, np.float64)
+    K[:2, :2] *= k
+    K[:2, 2] = K[:2, 2] * k + (k - 1) / 2  # pixel centres of the finer grid
+    w, h = scene.image_size
+    _, labels, faces = render_scenes([[gt]], [[obj.pose_cam]], K, (w * k, h * k))
+    mask = np.repeat(np.repeat(scene.labels == index + 1, k, axis=0), k, axis=1)
+    return np.unique(faces[0][(labels[0] == 1) & mask])
+
+
+@dataclasses.dataclass
+class VisibleOnly(Probe):
+    """Only the surface the camera sees (self-occlusion and occlusion by other objects removed), the
+    partial output of a single-view model that does not complete hidden parts. An open mesh; an object
+    with no visible face yields an empty mesh (a flagged row)."""
+
+    supersample: int = 2
+    kind = "visible_only"
+
+    def degrade_in_scene(self, gt, rng, scene, obj):
+        keep = visible_faces(gt, scene, obj, self.supersample)
+        mesh = trimesh.Trimesh(gt.vertices, gt.faces[keep], process=False)
+        mesh.remove_unreferenced_vertices()
+        return mesh
+
+
+def random_rotation_small(rng: np.random.Generator, max_deg: float) -> np.ndarray:
+    """A rotation [3, 3] about a uniform random axis by an angle uniform in [0, max_deg] degrees."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    return trimesh.transformations.rotation_matrix(np.radians(rng.uniform(0, max_deg)), axis)[:3, :3]
+
+
+@dataclasses.dataclass
+class PoseJitter(Probe):
+    """A scene-level model: the exact shape (like ``oracle``) but its own object-to-camera pose, the
+    ground-truth pose perturbed by up to ``rotation_deg`` degrees about the object centre and
+    ``translation`` metres. The pose maps the reconstruction's own frame to the camera and is in
+    ``mesh.metadata["pose_cam"]`` (placements that use model poses read it)."""
+
+    rotation_deg: float = 5.0
+    translation: float = 0.01  # metres
+    kind = "pose_jitter"
+
+    def reconstruct(self, scene, obj, gt):
+        out = super().reconstruct(scene, obj, gt)
+        if obj.pose_cam is not None:
+            rng = np.random.default_rng([int(self.seed), 1, zlib.crc32(f"{scene.scene_id}|{obj.object_id}".encode())])
+            dR = random_rotation_small(rng, self.rotation_deg)
+            d = rng.normal(size=3)
+            dt = d / np.linalg.norm(d) * rng.uniform(0, self.translation)
+            c = np.asarray(gt.vertices).mean(axis=0)
+            jitter = np.eye(4)  # about the object centre, in the object frame
+            jitter[:3, :3], jitter[:3, 3] = dR, c - dR @ c + obj.pose_cam[:3, :3].T @ dt
+            sim = out.metadata["probe_similarity"]["matrix"]
+            out.metadata["pose_cam"] = np.asarray(obj.pose_cam) @ jitter @ np.linalg.inv(sim)
+        return out
+
+
 PROBES: dict[str, type[Probe]] = {
-    cls.kind: cls for cls in (Oracle, Noisy, Smoothed, Inflated, ConvexHull, FlatBaseRemoved)
+    cls.kind: cls for cls in (Oracle, Noisy, Smoothed, Inflated, ConvexHull, FlatBaseRemoved, VisibleOnly, PoseJitter)
 }
 
 

@@ -26,6 +26,7 @@ ID_BITS = 10  # up to 1023 objects per scene
 MAX_OBJECTS = (1 << ID_BITS) - 1
 DEPTH_RESOLUTION = 2.0 ** -17  # metres per depth step (7.6 um); max depth 2**(31-ID_BITS) steps = 16 m
 EMPTY = np.int32(np.iinfo(np.int32).max)
+MAX_DEPTH = 10.0  # metres: the table plane beyond this is "no reading", like a depth sensor's range
 NEAR = 1e-3  # metres: triangles with a vertex closer than this to the camera plane are culled
 WINDOWS = (16, 32, 64)  # beyond the largest, big triangles are split on the host instead
 
@@ -94,7 +95,7 @@ def _plane_depth(plane, K, width, height):
     rx = (uu - K[0, 2] - K[0, 1] * ry) / K[0, 0]
     denom = plane[0] * rx + plane[1] * ry + plane[2]
     z = -plane[3] / jnp.where(jnp.abs(denom) > 1e-12, denom, 1e-12)
-    return jnp.where((z > NEAR) & (jnp.linalg.norm(plane[:3]) > 0), z, 0.0)
+    return jnp.where((z > NEAR) & (z < MAX_DEPTH) & (jnp.linalg.norm(plane[:3]) > 0), z, 0.0)
 
 
 def render_single(vertices, faces, face_mask, pose_cam, object_mask, K, plane, *, width: int, height: int,
@@ -152,14 +153,14 @@ def backproject(depth, K):
     return flat[0].reshape(batch + flat[0].shape[1:]), flat[1].reshape(batch + flat[1].shape[1:])
 
 
-def render_scenes(meshes, poses_cam, K, image_size, plane=None, object_mask=None):
+def render_scenes(meshes, poses_cam, K, image_size, plane=None, object_mask=None, group: int = 4):
     """Host wrapper: lists per scene of trimesh meshes and [4, 4] poses -> numpy (depth, labels, face_ids).
 
     meshes: [S][O_s] trimesh meshes in their object frames; poses_cam: [S][O_s] object-to-camera;
     K: [3, 3] or [S, 3, 3]; image_size (width, height); plane: None, [4] or [S, 4] camera-frame table
     planes; object_mask: optional [S][O_s] bools (False = not rendered, e.g. to render one object alone).
     Returns depth [S, H, W] metres, labels [S, H, W] int32, face_ids [S, H, W] int32 (indices into
-    each object's own faces). Tries windows of 16, 32 and 64 pixels; triangles still larger are split
+    each object's own faces). Scenes go through the kernel ``group`` at a time (fixed shapes). Tries windows of 16, 32 and 64 pixels; triangles still larger are split
     on the host (face ids mapped back), so the image never depends on triangle size."""
     import trimesh
 
@@ -169,7 +170,7 @@ def render_scenes(meshes, poses_cam, K, image_size, plane=None, object_mask=None
     for attempt in range(8):
         for window in WINDOWS:
             depth, labels, face_img, overflow = _render_padded(verts, faces, poses_cam, K, image_size, plane,
-                                                               object_mask, window)
+                                                               object_mask, window, group)
             if int(np.max(overflow)) == 0:
                 mapped = np.full(face_img.shape, -1, np.int32)
                 for s in range(len(meshes)):
@@ -186,7 +187,7 @@ def render_scenes(meshes, poses_cam, K, image_size, plane=None, object_mask=None
     raise RuntimeError("render_scenes: triangles still overflow the largest window after splitting")
 
 
-def _render_padded(verts, faces, poses_cam, K, image_size, plane, object_mask, window):
+def _render_padded(verts, faces, poses_cam, K, image_size, plane, object_mask, window, group):
     from ..types import bucket_size, pad_mesh
 
     width, height = int(image_size[0]), int(image_size[1])
@@ -210,5 +211,15 @@ def _render_padded(verts, faces, poses_cam, K, image_size, plane, object_mask, w
     Ks = np.broadcast_to(np.asarray(K, np.float32), (n_scenes, 3, 3))
     planes = (np.zeros((n_scenes, 4), np.float32) if plane is None
               else np.broadcast_to(np.asarray(plane, np.float32), (n_scenes, 4)))
-    out = jax.device_get(render(V, F, FM, P, OM, Ks, planes, width=width, height=height, window=window))
-    return tuple(np.asarray(a) for a in out)
+    Ks = np.ascontiguousarray(Ks)
+    planes = np.ascontiguousarray(planes)
+    # fixed groups of scenes (the last one padded with empty scenes): one compile per mesh bucket
+    g = min(group, n_scenes)
+    pad = -n_scenes % g
+    if pad:
+        V, F, FM, P, Ks, planes = (np.concatenate([a, np.repeat(a[:1], pad, axis=0)]) for a in (V, F, FM, P, Ks, planes))
+        OM = np.concatenate([OM, np.zeros((pad, n_obj), bool)])
+    outs = [jax.device_get(render(V[i:i + g], F[i:i + g], FM[i:i + g], P[i:i + g], OM[i:i + g], Ks[i:i + g],
+                                  planes[i:i + g], width=width, height=height, window=window))
+            for i in range(0, len(V), g)]
+    return tuple(np.concatenate([np.asarray(o[k]) for o in outs])[:n_scenes] for k in range(4))
