@@ -1,0 +1,2 @@
+# D2 collisions switched off.
+enabled: false

@@ -1,0 +1,687 @@
+"""D2 collisions (PROTOCOL.md 4): reconstructed neighbours at their scene poses, FCL-exact surface
+intersection, containment and penetration depth by winding numbers, ground-truth control.
+
+Host layer (this module): trimesh / python-fcl / manifold3d and the batching; device layer: the
+winding-number and surface-distance kernels of ``jaxeval.geometry.winding``.
+
+Per scene (all meshes already placed in one common frame, camera or world):
+
+1. **Pairs** are chosen on the ground truth: objects whose GT meshes are closer than
+   ``pair_distance_m`` (axis-aligned box prefilter, then the FCL mesh-mesh distance; GT BVHs built once
+   per mesh and cached).
+2. **Verdict** per pair, for the reconstructions and (control) for the ground truth:
+   ``intersects``: python-fcl BVH collide of the two triangle meshes (zero tolerance, as in the
+   paper); ``contains_ab``: a contains b, i.e. the surfaces do not intersect and a point of b lies
+   inside a (|winding number| > threshold; one vertex per connected component of b plus b's surface
+   samples are tested; with disjoint surfaces a component is either wholly inside or wholly outside);
+   ``collision = intersects or contains_ab or contains_ba``.
+   Containment is only decided when the container is closed (watertight and consistently wound, after
+   merging duplicate seam vertices); otherwise the column is None and ``flags`` says
+   ``containment_undefined_a_open`` / ``..._b_open``: the verdict is then the FCL one alone.
+3. **Depth**: ``depth_a_in_b_m`` is the largest exact distance to b's surface among a's surface
+   samples (and component vertices) inside b; ``penetration_depth_m`` the larger of both directions
+   (NaN where no direction is defined). For a flat face pushed a distance d into a flat face of a larger
+   object the depth is d. A sample estimate (a lower bound): with ``n_samples`` uniform surface
+   samples a thin sliver of overlap can be missed (flag ``depth_unresolved`` when a pair collides with
+   zero depth). Only samples inside the other mesh's bounding box are sent to the kernel.
+4. **Volume** (``volume: true``): manifold3d volume of the intersection for colliding closed pairs
+   (0 for non-colliding ones, NaN with a flag otherwise).
+
+Every reconstruction pair row carries the ground-truth control beside it (``gt_*`` columns).
+Entry point: ``evaluate_scenes(scenes, cfg, cache)`` over many scenes (and models) at once, so the
+kernels are batched over all pairs of the call and FCL runs over a thread pool; ``summarise`` gives
+per-model shares of colliding scenes with 95% Wilson intervals.
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+import zlib
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Iterable, Sequence
+
+import jax
+import numpy as np
+import trimesh
+
+from ..geometry import winding as W
+from ..types import bucket_size
+
+# ----------------------------------------------------------------------------- config
+
+
+@dataclasses.dataclass(frozen=True)
+class D2Config:
+    """Static D2 settings (metres). Hashable."""
+
+    enabled: bool = True
+    pair_distance_m: float = 0.01  # GT pairs closer than this are tested
+    n_samples: int = 2048  # uniform surface samples per mesh for containment and depth
+    max_components: int = 64  # component vertices tested for containment (largest components first)
+    winding_threshold: float = 0.5  # inside if |generalised winding number| > this
+    volume: bool = True  # intersection volume (manifold3d) of colliding closed pairs
+    threads: int = 2  # thread pool for FCL and manifold3d across pairs (0/1: serial)
+    tile: int = W.DEFAULT_TILE  # faces per kernel tile (memory O(points x tile))
+    max_points_per_launch: int = 32768  # batch x padded points per kernel launch
+    aabb_margin_m: float = 1e-3  # samples within the other mesh's box grown by this go to the kernel
+    seed: int = 0
+
+
+def config_from_dict(d: dict | None) -> D2Config:
+    """D2Config from the ``collision`` config group (lengths in millimetres there); ConfigError
+    (``jaxeval.runner.ConfigError``) on invalid values."""
+    from ..runner import ConfigError  # lazy: the runner imports this module
+
+    d = dict(d or {})
+    known = {"enabled", "pair_distance_mm", "n_samples", "max_components", "winding_threshold", "volume",
+             "threads", "tile", "max_points_per_launch", "aabb_margin_mm", "seed", "name"}
+    unknown = sorted(set(d) - known)
+    problems = [f"unknown collision keys {unknown}"] if unknown else []
+    base = D2Config()
+
+    def num(key, kind, default):
+        v = d.get(key, default)
+        try:
+            if isinstance(v, bool) or v is None:
+                raise TypeError
+            return kind(v)
+        except (TypeError, ValueError):
+            problems.append(f"collision.{key}={v!r} is not {'an integer' if kind is int else 'a number'}")
+            return default
+
+    def flag(key, default):
+        v = d.get(key, default)
+        if not isinstance(v, bool):
+            problems.append(f"collision.{key}={v!r} must be true or false")
+            return default
+        return v
+
+    cfg = D2Config(
+        enabled=flag("enabled", base.enabled),
+        pair_distance_m=num("pair_distance_mm", float, base.pair_distance_m * 1000) / 1000,
+        n_samples=num("n_samples", int, base.n_samples),
+        max_components=num("max_components", int, base.max_components),
+        winding_threshold=num("winding_threshold", float, base.winding_threshold),
+        volume=flag("volume", base.volume),
+        threads=num("threads", int, base.threads),
+        tile=num("tile", int, base.tile),
+        max_points_per_launch=num("max_points_per_launch", int, base.max_points_per_launch),
+        aabb_margin_m=num("aabb_margin_mm", float, base.aabb_margin_m * 1000) / 1000,
+        seed=num("seed", int, base.seed),
+    )
+    if not problems:
+        if not (cfg.pair_distance_m >= 0 and math.isfinite(cfg.pair_distance_m)):
+            problems.append("collision.pair_distance_mm must be a finite number >= 0")
+        if cfg.n_samples < 0:
+            problems.append("collision.n_samples must be >= 0")
+        if cfg.max_components < 1:
+            problems.append("collision.max_components must be >= 1")
+        if not 0.0 < cfg.winding_threshold < 1.0:
+            problems.append("collision.winding_threshold must lie in (0, 1)")
+        if cfg.threads < 0 or cfg.tile < 1 or cfg.max_points_per_launch < 64:
+            problems.append("collision.threads must be >= 0, tile >= 1, max_points_per_launch >= 64")
+        if not cfg.aabb_margin_m >= 0:
+            problems.append("collision.aabb_margin_mm must be >= 0")
+    if problems:
+        raise ConfigError("invalid collision config: " + "; ".join(problems))
+    return cfg
+
+
+# ----------------------------------------------------------------------------- inputs
+
+
+@dataclasses.dataclass
+class SceneMeshes:
+    """One scene for one model, in the scene's common frame (camera or world), metres.
+
+    ``gt[i]``: ground truth of ``object_ids[i]`` at its scene pose, or, when ``gt_poses`` is given,
+    in its object frame with ``gt_poses[i] [4, 4]`` (rigid, object-to-scene) placing it: then the BVH
+    and samples of each ground-truth mesh object are built once for every scene it appears in (pass
+    the same trimesh object, as ``Dataset.gt_mesh`` caches it). ``rec[i]``: the reconstruction placed
+    in the scene frame (``place``), None = missing or failed; ``rec_status[i]`` may say why.
+    ``gt_key``: identifies the ground truth for the cache (default: ``scene_key`` without ``model``),
+    so every model of a scene shares one pair selection and one control verdict."""
+
+    scene_key: dict
+    gt: list
+    rec: list
+    object_ids: list[str]
+    gt_poses: list | None = None
+    gt_key: tuple | None = None
+    rec_status: list[str | None] | None = None
+
+    def resolved_gt_key(self) -> tuple:
+        if self.gt_key is not None:
+            return tuple(self.gt_key)
+        return tuple(sorted((k, str(v)) for k, v in self.scene_key.items() if k != "model"))
+
+
+def place(mesh: trimesh.Trimesh, pose: np.ndarray, scale: float = 1.0, rotation: np.ndarray | None = None,
+          translation: np.ndarray | None = None) -> trimesh.Trimesh:
+    """A copy of ``mesh`` carried by ``pose [4, 4] @ [s R | t]``: the D1 similarity (``x_gt = s R x + t``)
+    followed by the ground truth's object-to-scene pose. Faces unchanged."""
+    v = np.asarray(mesh.vertices, np.float64)
+    if rotation is not None:
+        v = v @ np.asarray(rotation, np.float64).reshape(3, 3).T
+    v = v * float(scale)
+    if translation is not None:
+        v = v + np.asarray(translation, np.float64).reshape(3)
+    pose = np.asarray(pose, np.float64)
+    v = v @ pose[:3, :3].T + pose[:3, 3]
+    return trimesh.Trimesh(vertices=v, faces=np.asarray(mesh.faces), process=False)
+
+
+# ----------------------------------------------------------------------------- per-mesh preparation
+
+
+def _mesh_problem(mesh) -> str | None:
+    try:
+        v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces)
+    except Exception as exc:  # not a mesh at all
+        return f"not a triangle mesh: {type(exc).__name__}"
+    if len(v) == 0 or len(f) == 0:
+        return f"empty mesh ({len(v)} vertices, {len(f)} faces)"
+    if f.ndim != 2 or f.shape[1] != 3 or f.min() < 0 or f.max() >= len(v):
+        return "face indices out of range"
+    if not np.all(np.isfinite(v)):
+        return "NaN or infinite vertices"
+    tri = v[f]
+    if not np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).any():
+        return "zero surface area"
+    return None
+
+
+def _bvh_model(vertices: np.ndarray, faces: np.ndarray):
+    import fcl
+
+    m = fcl.BVHModel()
+    m.beginModel(len(vertices), len(faces))
+    m.addSubModel(np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces, np.int32))
+    m.endModel()
+    return m
+
+
+def _bvh(vertices: np.ndarray, faces: np.ndarray):
+    """An FCL collision object of a triangle mesh (identity transform)."""
+    import fcl
+
+    return fcl.CollisionObject(_bvh_model(vertices, faces), fcl.Transform())
+
+
+class _Geom:
+    """Everything D2 needs of one mesh in its own frame, built once: FCL BVH, closedness, one vertex
+    per connected component, surface samples, padding sizes."""
+
+    def __init__(self, mesh: trimesh.Trimesh, seed: int, cfg: D2Config):
+        self.vertices = np.asarray(mesh.vertices, np.float64)
+        self.faces = np.asarray(mesh.faces, np.int64)
+        self.bvh = _bvh_model(self.vertices, self.faces)
+        tm = trimesh.Trimesh(self.vertices, self.faces, process=False)
+        closed = bool(tm.is_watertight and tm.is_winding_consistent)
+        self.merged = tm
+        if not closed:  # split seams (duplicate vertices) are no hole: test the merged copy
+            merged = tm.copy()
+            merged.merge_vertices()
+            closed = bool(merged.is_watertight and merged.is_winding_consistent)
+            self.merged = merged
+        self.closed = closed
+        labels = trimesh.graph.connected_component_labels(self.merged.face_adjacency,
+                                                          node_count=len(self.merged.faces))
+        counts = np.bincount(labels)
+        self.n_components = len(counts)
+        order = np.argsort(-counts, kind="stable")[: cfg.max_components]
+        first = np.full(len(counts), -1)
+        first[labels[::-1]] = np.arange(len(labels))[::-1]  # first face of each component
+        self.reps = self.merged.vertices[self.merged.faces[first[order], 0]] if len(order) else np.zeros((0, 3))
+        self.components_capped = self.n_components > cfg.max_components
+        if cfg.n_samples > 0:
+            self.samples = np.asarray(trimesh.sample.sample_surface(tm, cfg.n_samples, seed=seed)[0], np.float64)
+        else:
+            self.samples = np.zeros((0, 3))
+        self.v_size = bucket_size(len(self.vertices))
+        self.f_size = bucket_size(len(self.faces))
+        self.faces32 = np.zeros((self.f_size, 3), np.int32)
+        self.faces32[: len(self.faces)] = self.faces
+        self.face_mask = np.zeros(self.f_size, bool)
+        self.face_mask[: len(self.faces)] = True
+        self._manifold = None
+
+    def manifold(self):
+        """manifold3d.Manifold of the (merged) mesh, or False when manifold3d rejects it."""
+        if self._manifold is None:
+            import manifold3d
+
+            mesh = manifold3d.Mesh64(vert_properties=np.ascontiguousarray(self.merged.vertices, np.float64),
+                                     tri_verts=np.ascontiguousarray(self.merged.faces, np.uint64)) \
+                if hasattr(manifold3d, "Mesh64") else \
+                manifold3d.Mesh(vert_properties=np.ascontiguousarray(self.merged.vertices, np.float32),
+                                tri_verts=np.ascontiguousarray(self.merged.faces, np.uint32))
+            man = manifold3d.Manifold(mesh)
+            self._manifold = man if man.status() == manifold3d.Error.NoError else False
+        return self._manifold
+
+
+def _rigid(pose: np.ndarray | None) -> bool:
+    if pose is None:
+        return True
+    R = np.asarray(pose, np.float64)[:3, :3]
+    return bool(np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0)
+
+
+class _Prep:
+    """A geometry placed in the scene frame by a rigid pose [4, 4] (None = identity); ``centre``:
+    the scene centre subtracted before the float32 kernels."""
+
+    def __init__(self, geom: _Geom, pose: np.ndarray | None, centre: np.ndarray):
+        import fcl
+
+        self.geom = geom
+        T = np.eye(4) if pose is None else np.asarray(pose, np.float64)
+        R, t = T[:3, :3], T[:3, 3]
+        self.R, self.t = R, t
+        self.obj = fcl.CollisionObject(geom.bvh, fcl.Transform(R, t))
+        self.vertices = geom.vertices @ R.T + t
+        self.lo, self.hi = self.vertices.min(0), self.vertices.max(0)
+        self.samples = geom.samples @ R.T + t
+        self.reps = geom.reps @ R.T + t
+        self.closed, self.components_capped = geom.closed, geom.components_capped
+        self.v_size, self.f_size = geom.v_size, geom.f_size
+        self.centre = centre
+        self._padded = None
+
+    def padded(self):
+        """float32 vertices [V, 3] (centred), faces [F, 3] int32, face mask [F]."""
+        if self._padded is None:
+            v = np.zeros((self.v_size, 3), np.float32)
+            v[: len(self.vertices)] = self.vertices - self.centre
+            self._padded = (v, self.geom.faces32, self.geom.face_mask)
+        return self._padded
+
+    def query_points(self, other: "_Prep", margin: float) -> np.ndarray:
+        """Component vertices, then the surface samples inside ``other``'s box grown by ``margin``."""
+        s = self.samples
+        keep = np.all((s >= other.lo - margin) & (s <= other.hi + margin), axis=1)
+        return np.concatenate([self.reps, s[keep]], 0)
+
+    def manifold(self):
+        """The manifold placed and centred, or False."""
+        man = self.geom.manifold()
+        if man is False:
+            return False
+        m = np.concatenate([self.R, (self.t - self.centre)[:, None]], 1)
+        return man.transform(m)
+
+
+class D2Cache:
+    """Per-mesh geometries (BVHs, samples; keyed by mesh identity) and per-scene ground-truth pair
+    selections and control verdicts (keyed by the GT key), each kept LRU. Hold one per run and pass
+    it to every call; pass ground truth in the object frame with ``gt_poses`` so that each object's
+    BVH is built once for all scenes."""
+
+    def __init__(self, max_scenes: int = 256, max_geoms: int = 128):
+        self.max_scenes, self.max_geoms = max_scenes, max_geoms
+        self._scenes: collections.OrderedDict[tuple, dict] = collections.OrderedDict()
+        self._geoms: collections.OrderedDict[int, tuple] = collections.OrderedDict()
+        self.geom_builds = 0
+
+    @staticmethod
+    def _lru_get(d, key):
+        got = d.get(key)
+        if got is not None:
+            d.move_to_end(key)
+        return got
+
+    def get(self, key: tuple) -> dict | None:
+        return self._lru_get(self._scenes, key)
+
+    def put(self, key: tuple, value: dict) -> None:
+        self._scenes[key] = value
+        self._scenes.move_to_end(key)
+        while len(self._scenes) > self.max_scenes:
+            self._scenes.popitem(last=False)
+
+    def geom(self, mesh: trimesh.Trimesh, seed: int, cfg: D2Config) -> _Geom:
+        got = self._lru_get(self._geoms, id(mesh))
+        if got is not None and got[0] is mesh and got[1] == cfg:
+            return got[2]
+        g = _Geom(mesh, seed, cfg)
+        self.geom_builds += 1
+        self._geoms[id(mesh)] = (mesh, cfg, g)  # the mesh reference keeps its id unique
+        while len(self._geoms) > self.max_geoms:
+            self._geoms.popitem(last=False)
+        return g
+
+    def __len__(self) -> int:
+        return len(self._scenes)
+
+
+def _seed(cfg: D2Config, *parts: Any) -> int:
+    return zlib.crc32("|".join([str(cfg.seed), "d2", *map(str, parts)]).encode())
+
+
+def _map(fn, items: Sequence, threads: int) -> list:
+    if threads <= 1 or len(items) < 2:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(threads) as ex:
+        return list(ex.map(fn, items))
+
+
+def _box_gap(a: _Prep, b: _Prep) -> float:
+    """Lower bound on the distance of two meshes: the gap between their bounding boxes."""
+    gap = np.maximum(0.0, np.maximum(a.lo - b.hi, b.lo - a.hi))
+    return float(np.linalg.norm(gap))
+
+
+def _fcl_distance(a: _Prep, b: _Prep) -> float:
+    import fcl
+
+    res = fcl.DistanceResult()
+    d = fcl.distance(a.obj, b.obj, fcl.DistanceRequest(), res)
+    return max(0.0, float(d))
+
+
+def _fcl_collide(a: _Prep, b: _Prep) -> bool:
+    import fcl
+
+    res = fcl.CollisionResult()
+    return fcl.collide(a.obj, b.obj, fcl.CollisionRequest(num_max_contacts=1, enable_contact=False), res) > 0
+
+
+# ----------------------------------------------------------------------------- the batched kernels
+
+
+def _pow2(n: int, lo: int = 32) -> int:
+    return max(lo, 1 << max(0, int(n - 1).bit_length()))
+
+
+def _run_kernel(jobs: list[tuple[np.ndarray, "_Prep"]], kind: str, cfg: D2Config) -> list[np.ndarray]:
+    """jobs: (points [P_i, 3] in the scene frame, container prep) -> per job [P_i] winding numbers
+    (kind ``winding``) or surface distances in metres (kind ``distance``). Jobs are grouped by
+    (padded points, container face bucket); each group runs in launches of a power-of-two batch."""
+    out: list[np.ndarray | None] = [None] * len(jobs)
+    groups: dict[tuple[int, int, int], list[int]] = collections.defaultdict(list)
+    for i, (pts, prep) in enumerate(jobs):
+        if len(pts) == 0:
+            out[i] = np.zeros(0)
+            continue
+        groups[(_pow2(len(pts)), prep.v_size, prep.f_size)].append(i)
+    fn = W.winding_number_batch if kind == "winding" else W.surface_distance_batch
+    for (p_size, v_size, f_size), idx in sorted(groups.items()):
+        per_launch = max(1, min(len(idx), cfg.max_points_per_launch // p_size))
+        batch = _pow2(per_launch, 1)
+        if batch > per_launch:
+            batch //= 2
+        batch = max(1, batch)
+        for b0 in range(0, len(idx), batch):
+            part = idx[b0:b0 + batch]
+            size = _pow2(len(part), 1)
+            padded = part + [part[0]] * (size - len(part))
+            q = np.zeros((size, p_size, 3), np.float32)
+            vs, fs, ms = [], [], []
+            for j, i in enumerate(padded):
+                pts, prep = jobs[i]
+                q[j, : len(pts)] = pts - prep.centre
+                q[j, len(pts):] = q[j, 0]
+                v, f, m = prep.padded()
+                vs.append(v), fs.append(f), ms.append(m)
+            res = np.asarray(jax.device_get(fn(q, np.stack(vs), np.stack(fs), np.stack(ms), tile=cfg.tile)))
+            for j, i in enumerate(part):
+                out[i] = res[j, : len(jobs[i][0])].astype(np.float64)
+    return out  # type: ignore[return-value]
+
+
+# ----------------------------------------------------------------------------- verdicts
+
+VERDICT_COLUMNS = ("collision", "intersects", "contains_ab", "contains_ba", "penetration_depth_m",
+                   "depth_a_in_b_m", "depth_b_in_a_m", "intersection_volume_m3", "flags")
+
+
+def _verdicts(pairs: list[tuple["_Prep", "_Prep"]], cfg: D2Config) -> list[dict]:
+    """The D2 verdict of each (a, b) pair of prepared meshes."""
+    intersects = _map(lambda ab: _fcl_collide(*ab), pairs, cfg.threads)
+    # containment / depth: a's points against b (direction 0) and b's points against a (direction 1).
+    # Intersecting pairs: component vertices + samples (depth). Disjoint surfaces: component vertices
+    # first (a component is wholly inside or outside); samples only where one of them is inside.
+    jobs, where, full = [], [], []
+    for k, (a, b) in enumerate(pairs):
+        for d, (src, dst) in enumerate(((a, b), (b, a))):
+            if dst.closed:
+                pts = src.query_points(dst, cfg.aabb_margin_m) if intersects[k] else src.reps
+                jobs.append((pts, dst))
+                where.append((k, d))
+                full.append(bool(intersects[k]))
+    wind = _run_kernel(jobs, "winding", cfg)
+    redo = [n for n, (w, f) in enumerate(zip(wind, full)) if not f and np.any(np.abs(w) > cfg.winding_threshold)]
+    if redo and cfg.n_samples > 0:
+        more = [(pairs[where[n][0]][where[n][1]].query_points(jobs[n][1], cfg.aabb_margin_m), jobs[n][1])
+                for n in redo]
+        for n, job, w in zip(redo, more, _run_kernel(more, "winding", cfg)):
+            jobs[n], wind[n] = job, w
+    inside = [np.abs(w) > cfg.winding_threshold for w in wind]
+    dist = _run_kernel([(pts[m], dst) for (pts, dst), m in zip(jobs, inside)], "distance", cfg)
+    per = {}
+    for (k, d), (pts, _), m, dd in zip(where, jobs, inside, dist):
+        per[(k, d)] = (bool(m.any()), float(dd.max()) if len(dd) else 0.0, int(m.sum()))
+    rows = []
+    for k, (a, b) in enumerate(pairs):
+        flags = []
+        hit = bool(intersects[k])
+        # d = 0: a's points in b -> b contains a; d = 1: b's points in a -> a contains b
+        in_b, in_a = per.get((k, 0)), per.get((k, 1))
+        contains_ba = None if in_b is None else (not hit and in_b[0])
+        contains_ab = None if in_a is None else (not hit and in_a[0])
+        if in_a is None:
+            flags.append("containment_undefined_a_open")
+        if in_b is None:
+            flags.append("containment_undefined_b_open")
+        if a.components_capped or b.components_capped:
+            flags.append("components_capped")
+        collision = hit or bool(contains_ab) or bool(contains_ba)
+        depth_ab = math.nan if in_b is None else in_b[1]  # a inside b
+        depth_ba = math.nan if in_a is None else in_a[1]
+        finite = [x for x in (depth_ab, depth_ba) if math.isfinite(x)]
+        depth = max(finite) if finite else math.nan
+        if collision and finite and depth == 0.0:
+            flags.append("depth_unresolved")
+        rows.append({"collision": collision, "intersects": hit, "contains_ab": contains_ab,
+                     "contains_ba": contains_ba, "penetration_depth_m": depth, "depth_a_in_b_m": depth_ab,
+                     "depth_b_in_a_m": depth_ba, "n_inside_a_in_b": None if in_b is None else in_b[2],
+                     "n_inside_b_in_a": None if in_a is None else in_a[2],
+                     "intersection_volume_m3": math.nan, "_flags": flags})
+    # volumes: 0 without collision; manifold3d for colliding closed pairs
+    need = []
+    for k, (a, b) in enumerate(pairs):
+        r = rows[k]
+        if not cfg.volume:
+            continue
+        if not r["collision"]:
+            r["intersection_volume_m3"] = 0.0
+        elif a.closed and b.closed:
+            need.append(k)
+        else:
+            r["_flags"].append("volume_undefined_open")
+    vols = _map(lambda k: _volume(*pairs[k]), need, cfg.threads)
+    for k, v in zip(need, vols):
+        rows[k]["intersection_volume_m3"] = v
+        if not math.isfinite(v):
+            rows[k]["_flags"].append("volume_failed")
+    for r in rows:
+        r["flags"] = ",".join(r.pop("_flags"))
+    return rows
+
+
+def _volume(a: "_Prep", b: "_Prep") -> float:
+    try:
+        ma, mb = a.manifold(), b.manifold()
+        if ma is False or mb is False:
+            return math.nan
+        return float((ma ^ mb).volume())
+    except Exception:  # manifold3d rejects some inputs; recorded as a flag
+        return math.nan
+
+
+# ----------------------------------------------------------------------------- the entry point
+
+
+def _gt_scene(sm: SceneMeshes, cfg: D2Config, cache: D2Cache) -> dict:
+    """Ground-truth preparation of one scene: placed meshes and the pair selection (GT distances)."""
+    gkey = sm.resolved_gt_key()
+    n = len(sm.gt)
+    poses = sm.gt_poses if sm.gt_poses is not None else [None] * n
+    problems = [("missing" if sm.gt[i] is None else _mesh_problem(sm.gt[i])) for i in range(n)]
+    for i in range(n):
+        if problems[i] is None and poses[i] is not None and not _rigid(poses[i]):
+            problems[i] = "gt pose is not a rigid transform"
+    ok = [i for i in range(n) if problems[i] is None]
+    placed_mean = [np.asarray(sm.gt[i].vertices, np.float64).mean(0) if poses[i] is None else
+                   np.asarray(poses[i], np.float64)[:3, :3] @ np.asarray(sm.gt[i].vertices, np.float64).mean(0)
+                   + np.asarray(poses[i], np.float64)[:3, 3] for i in ok]
+    centre = np.mean(placed_mean, 0) if ok else np.zeros(3)
+    preps: list[_Prep | None] = [None] * n
+    for i in ok:
+        geom = cache.geom(sm.gt[i], _seed(cfg, "gt", sm.object_ids[i]), cfg)
+        preps[i] = _Prep(geom, poses[i], centre)
+    cand = [(i, j) for i in ok for j in ok if i < j and _box_gap(preps[i], preps[j]) < cfg.pair_distance_m]
+    dists = _map(lambda ij: _fcl_distance(preps[ij[0]], preps[ij[1]]), cand, cfg.threads)
+    pairs = [(i, j, d) for (i, j), d in zip(cand, dists) if d < cfg.pair_distance_m]
+    bad = [f"bad_gt_{sm.object_ids[i]}" for i in range(n) if problems[i] is not None]
+    return {"key": gkey, "preps": preps, "pairs": pairs, "centre": centre, "bad_gt": bad, "verdicts": None}
+
+
+def evaluate_scenes(scenes: Sequence[SceneMeshes], cfg: D2Config, cache: D2Cache | None = None
+                    ) -> tuple[list[dict], list[dict]]:
+    """D2 for many scenes (and models) at once; one batched verdict pass over every pair of the call
+    (model pairs and not yet judged GT pairs together). Returns (pair_rows, scene_rows).
+
+    Pair rows: ``scene_key`` fields, ``object_a``/``object_b``, ``index_a``/``index_b``,
+    ``gt_distance_m`` (FCL distance of the GT pair, 0 if intersecting), ``status`` (ok |
+    missing_recon | bad_recon), ``reason``, the model verdict (``VERDICT_COLUMNS`` and
+    ``n_inside_a_in_b``/``n_inside_b_in_a``) and the control (``gt_`` + the same names).
+    Scene rows: ``scene_key`` fields, ``status`` (ok | incomplete: a pair lacked a usable
+    reconstruction), ``n_objects``, ``n_pairs``, ``n_pairs_failed``, ``collision`` (any ok pair
+    collides), ``n_colliding_pairs``, ``max_penetration_depth_m``, the same with ``gt_``, ``d2_pass``
+    (status ok and no collision), ``flags`` (``bad_gt_<object>`` for unusable GT meshes)."""
+    cache = cache if cache is not None else D2Cache()
+    gts: dict[tuple, dict] = {}
+    for sm in scenes:
+        gk = sm.resolved_gt_key()
+        if gk not in gts:
+            got = cache.get(gk)
+            if got is None:
+                got = _gt_scene(sm, cfg, cache)
+                cache.put(gk, got)
+            gts[gk] = got
+    # reconstructions: only those in a selected pair
+    rec_preps: dict[tuple[int, int], _Prep | str] = {}
+    for s, sm in enumerate(scenes):
+        g = gts[sm.resolved_gt_key()]
+        for i in sorted({k for (i, j, _) in g["pairs"] for k in (i, j)}):
+            m = sm.rec[i] if i < len(sm.rec) else None
+            if m is None:
+                st = (sm.rec_status[i] if sm.rec_status and i < len(sm.rec_status) else None) or "missing_recon"
+                rec_preps[(s, i)] = f"{st}: no reconstruction"
+                continue
+            problem = _mesh_problem(m)
+            if problem is not None:
+                rec_preps[(s, i)] = f"bad_recon: {problem}"
+                continue
+            try:
+                geom = _Geom(m, _seed(cfg, "rec", sorted(sm.scene_key.items()), i, sm.object_ids[i]), cfg)
+                rec_preps[(s, i)] = _Prep(geom, None, g["centre"])
+            except Exception as exc:  # a mesh FCL or trimesh cannot digest: a row, not a crash
+                rec_preps[(s, i)] = f"bad_recon: {type(exc).__name__}: {exc}"
+    # one verdict pass: GT pairs not yet judged, then every model pair
+    jobs, keys = [], []
+    for g in gts.values():
+        if g["verdicts"] is None:
+            g["verdicts"] = {}
+            for (i, j, _) in g["pairs"]:
+                jobs.append((g["preps"][i], g["preps"][j]))
+                keys.append(("gt", g["key"], i, j))
+    for s, sm in enumerate(scenes):
+        for (i, j, _) in gts[sm.resolved_gt_key()]["pairs"]:
+            a, b = rec_preps[(s, i)], rec_preps[(s, j)]
+            if isinstance(a, _Prep) and isinstance(b, _Prep):
+                jobs.append((a, b))
+                keys.append(("rec", s, i, j))
+    model = {}
+    for key, v in zip(keys, _verdicts(jobs, cfg)):
+        if key[0] == "gt":
+            gts[key[1]]["verdicts"][key[2:]] = v
+        else:
+            model[key[1:]] = v
+    # rows
+    pair_rows, scene_rows = [], []
+    for s, sm in enumerate(scenes):
+        g = gts[sm.resolved_gt_key()]
+        rows = []
+        for (i, j, dist) in g["pairs"]:
+            row = dict(sm.scene_key)
+            row.update(object_a=sm.object_ids[i], object_b=sm.object_ids[j], index_a=i, index_b=j,
+                       gt_distance_m=dist)
+            v = model.get((s, i, j))
+            if v is None:
+                reasons = [f"{sm.object_ids[k]}: {rec_preps[(s, k)]}" for k in (i, j)
+                           if not isinstance(rec_preps[(s, k)], _Prep)]
+                status = "bad_recon" if all(r.split(": ", 1)[1].startswith("bad_recon") for r in reasons) \
+                    else "missing_recon"
+                row.update(status=status, reason="; ".join(reasons))
+                row.update(collision=None, intersects=None, contains_ab=None, contains_ba=None,
+                           penetration_depth_m=math.nan, depth_a_in_b_m=math.nan, depth_b_in_a_m=math.nan,
+                           n_inside_a_in_b=None, n_inside_b_in_a=None, intersection_volume_m3=math.nan, flags="")
+            else:
+                row.update(status="ok", reason="")
+                row.update(v)
+            row.update({f"gt_{k}": val for k, val in g["verdicts"][(i, j)].items()})
+            rows.append(row)
+        pair_rows.extend(rows)
+        ok = [r for r in rows if r["status"] == "ok"]
+        depth = [r["penetration_depth_m"] for r in ok if math.isfinite(r["penetration_depth_m"])]
+        gdepth = [r["gt_penetration_depth_m"] for r in rows if math.isfinite(r["gt_penetration_depth_m"])]
+        collision = any(r["collision"] for r in ok)
+        status = "ok" if len(ok) == len(rows) else "incomplete"
+        srow = dict(sm.scene_key)
+        srow.update(status=status, n_objects=len(sm.gt), n_pairs=len(rows), n_pairs_failed=len(rows) - len(ok),
+                    collision=collision, n_colliding_pairs=sum(bool(r["collision"]) for r in ok),
+                    max_penetration_depth_m=max(depth) if depth else (0.0 if not rows else math.nan),
+                    gt_collision=any(r["gt_collision"] for r in rows),
+                    gt_n_colliding_pairs=sum(bool(r["gt_collision"]) for r in rows),
+                    gt_max_penetration_depth_m=max(gdepth) if gdepth else (0.0 if not rows else math.nan),
+                    d2_pass=status == "ok" and not collision, flags=",".join(g["bad_gt"]))
+        scene_rows.append(srow)
+    return pair_rows, scene_rows
+
+
+# ----------------------------------------------------------------------------- summary
+
+
+def summarise(scene_rows: Iterable[dict], group_by: str = "model", incomplete_as_collision: bool = True,
+              confidence: float = 0.95) -> list[dict]:
+    """Per model: share of colliding scenes with its Wilson interval, for the model and the GT control.
+
+    Scenes with a failed pair (``status`` incomplete) count as colliding when
+    ``incomplete_as_collision`` (a scene that cannot be assembled cannot be simulated), else they are
+    left out of the model's share (``n_incomplete`` says how many either way)."""
+    from ..report.summary import wilson_interval
+
+    groups: dict[Any, list[dict]] = collections.defaultdict(list)
+    for r in scene_rows:
+        groups[r.get(group_by)].append(r)
+    out = []
+    for name in sorted(groups, key=str):
+        rows = groups[name]
+        inc = [r for r in rows if r["status"] != "ok"]
+        if incomplete_as_collision:
+            n, k = len(rows), sum(bool(r["collision"]) or r["status"] != "ok" for r in rows)
+        else:
+            n, k = len(rows) - len(inc), sum(bool(r["collision"]) for r in rows if r["status"] == "ok")
+        gk = sum(bool(r["gt_collision"]) for r in rows)
+        lo, hi = wilson_interval(k, n, confidence)
+        glo, ghi = wilson_interval(gk, len(rows), confidence)
+        out.append({group_by: name, "n_scenes": len(rows), "n_incomplete": len(inc),
+                    "n_scenes_with_pairs": sum(r["n_pairs"] > 0 for r in rows),
+                    "d2_collide_share": k / n if n else math.nan, "d2_ci_low": lo, "d2_ci_high": hi,
+                    "d2_pass_share": 1 - k / n if n else math.nan,
+                    "gt_collide_share": gk / len(rows) if rows else math.nan, "gt_ci_low": glo, "gt_ci_high": ghi})
+    return out
