@@ -4,6 +4,7 @@ defaults:
   - model: probes
   - metric: d1_accuracy
   - align: coarse_to_fine
+  - collision: default
   - _self_
 
 seed: 0                 # base seed: every sample's PRNG key derives from it and the sample's ids

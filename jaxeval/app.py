@@ -20,6 +20,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from .datasets.base import DatasetError
+from .metrics.plugins import build_metrics
 from .report.summary import write_summary
 from .runner import ConfigError, Evaluator, config_hash, d1_config
 from .sources import build_sources
@@ -80,6 +81,7 @@ def evaluate(cfg: DictConfig, run_dir: Path) -> dict:
 
     plain = OmegaConf.to_container(cfg, resolve=True)
     d1 = d1_config(plain)
+    metrics = build_metrics(plain, seed=int(cfg.seed))
     chash = config_hash(semantic_config(plain))
     try:
         dataset = instantiate(cfg.dataset, _convert_="all")
@@ -102,7 +104,8 @@ def evaluate(cfg: DictConfig, run_dir: Path) -> dict:
     (run_dir / "protocol.json").write_text(json.dumps(card, indent=2, default=str))
     buckets = tuple(cfg.buckets) if cfg.buckets else DEFAULT_BUCKETS
     ev = Evaluator(dataset, sources, d1, seed=int(cfg.seed), batch_size=int(cfg.batch_size),
-                   chunk_size=int(cfg.chunk_size), buckets=buckets, progress=bool(cfg.progress), cfg_hash=chash)
+                   chunk_size=int(cfg.chunk_size), buckets=buckets, progress=bool(cfg.progress), cfg_hash=chash,
+                   metrics=metrics)
     df = ev.run(store)
     _, md = write_summary(df, run_dir, d1.threshold)
     if cfg.summary_print:

@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import json
 import logging
 import time
 import zlib
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Protocol, Sequence
 
 import jax
 import numpy as np
@@ -163,13 +164,75 @@ class Prepared:
     flags: list[str]
 
 
+@dataclasses.dataclass
+class ObjectResult:
+    """One object after D1, handed to the scene-level metrics (host side).
+
+    ``row`` is the result row (metrics add columns to it in place); ``gt``/``rec`` are None when the
+    sample failed before scoring. ``similarity`` [4, 4] maps the reconstruction's frame into the
+    ground truth's object frame (D1 alignment, scale included): ``x_gt = similarity @ x_rec``.
+    ``rec_samples``/``gt_samples``: (points [n, 3], normals [n, 3], valid, pca sigmas [3]) in their own
+    frames. ``model_pose_cam`` [4, 4]: the model's own object-to-camera pose of ``rec`` when it
+    supplies one (``rec.metadata["pose_cam"]``)."""
+
+    item: WorkItem
+    row: dict
+    gt: trimesh.Trimesh | None = None
+    rec: trimesh.Trimesh | None = None
+    similarity: np.ndarray | None = None
+    rec_samples: tuple | None = None
+    gt_samples: tuple | None = None
+    model_pose_cam: np.ndarray | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.row.get("status") == "ok" and self.similarity is not None
+
+    def rec_pose_cam(self, placement: str = "aligned") -> np.ndarray | None:
+        """Object-to-camera pose [4, 4] of the reconstruction's own frame: the D1 alignment carried by
+        the ground-truth pose (``aligned``), or the model's own pose where it supplies one (``model``)."""
+        if placement == "model" and self.model_pose_cam is not None:
+            return self.model_pose_cam
+        if self.similarity is None or self.item.obj.pose_cam is None:
+            return None
+        return np.asarray(self.item.obj.pose_cam) @ self.similarity
+
+
+@dataclasses.dataclass
+class SceneResult:
+    """All objects of one (model, scene), in the scene's object order."""
+
+    source: ReconSource
+    scene: Scene
+    objects: list[ObjectResult]
+
+    @property
+    def key(self) -> dict:
+        return {"model": self.source.name, "dataset": self.scene.dataset, "scene_id": self.scene.scene_id}
+
+
+class Metric(Protocol):
+    """A metric evaluated after D1 on whole chunks (scene-level metrics D2, D3, D4).
+
+    ``evaluate`` adds columns to ``ObjectResult.row`` in place and returns rows of extra tables by
+    name (e.g. ``{"pairs": [...], "scenes": [...]}``); ``tables`` names those tables' key columns.
+    It must not raise on bad input: a failing object gets a status column of its own."""
+
+    name: str
+    tables: dict[str, tuple[str, ...]]
+
+    def evaluate(self, scenes: list[SceneResult]) -> dict[str, list[dict]]: ...
+
+
 class Evaluator:
     """Runs the D1 evaluation of ``sources`` on ``dataset`` into ``store``."""
 
     def __init__(self, dataset: Dataset, sources: Sequence[ReconSource], d1: accuracy.D1Config, *,
                  seed: int = 0, batch_size: int = 4, chunk_size: int = 16,
-                 buckets: Sequence[int] = DEFAULT_BUCKETS, progress: bool = True, cfg_hash: str = ""):
+                 buckets: Sequence[int] = DEFAULT_BUCKETS, progress: bool = True, cfg_hash: str = "",
+                 metrics: Sequence[Metric] = ()):
         self.dataset, self.sources, self.d1 = dataset, list(sources), d1
+        self.metrics = list(metrics)
         self.seed, self.batch_size, self.chunk_size = seed, batch_size, chunk_size
         self.buckets, self.progress, self.cfg_hash = tuple(buckets), progress, cfg_hash
         self._gt_cache: dict[str, trimesh.Trimesh | Exception] = {}
@@ -179,6 +242,19 @@ class Evaluator:
         """Every (model, scene, object) in a fixed order: models outermost."""
         scenes = list(self.dataset.scenes())
         return [WorkItem(src, sc, ob) for src in self.sources for sc in scenes for ob in sc.objects]
+
+    def chunks(self, work: list[WorkItem]) -> list[list[WorkItem]]:
+        """Consecutive whole (model, scene) groups packed up to ``chunk_size`` objects (a scene is
+        never split, so scene-level metrics see all its objects). Deterministic: the unit of resume."""
+        out: list[list[WorkItem]] = []
+        for _, group in itertools.groupby(work, key=lambda it: (it.source.name, it.scene.dataset, it.scene.scene_id,
+                                                                 id(it.scene))):
+            group = list(group)
+            if out and len(out[-1]) + len(group) <= self.chunk_size:
+                out[-1].extend(group)
+            else:
+                out.append(group)
+        return out
 
     def _gt(self, object_id: str) -> trimesh.Trimesh:
         if object_id not in self._gt_cache:
@@ -249,8 +325,33 @@ class Evaluator:
         return item_seed(self.seed, "rec", it.source.name, it.scene.dataset, it.scene.scene_id, it.obj.object_id)
 
     def run_chunk(self, items: list[WorkItem]) -> list[dict]:
-        """Rows for one chunk, in item order."""
+        """Rows for one chunk, in item order (D1 only; ``run_chunk_all`` adds the scene metrics)."""
+        return self.run_chunk_all(items)[0]
+
+    def run_chunk_all(self, items: list[WorkItem]) -> tuple[list[dict], dict[str, list[dict]]]:
+        """Object rows for one chunk in item order, and the extra tables of the scene metrics."""
+        results = self._d1_chunk(items)
+        tables: dict[str, list[dict]] = {}
+        if self.metrics:
+            scenes: list[SceneResult] = []
+            for _, group in itertools.groupby(results, key=lambda r: (r.item.source.name, id(r.item.scene))):
+                group = list(group)
+                scenes.append(SceneResult(group[0].item.source, group[0].item.scene, group))
+            for metric in self.metrics:
+                try:
+                    got = metric.evaluate(scenes)
+                except Exception as exc:  # a metric bug must not lose the chunk's D1 rows
+                    log.exception("metric %s failed on a chunk", metric.name)
+                    for r in results:
+                        r.row[f"{metric.name}_status"] = f"metric_error: {type(exc).__name__}: {exc}"
+                    continue
+                for name, extra in got.items():
+                    tables.setdefault(name, []).extend(extra)
+        return [r.row for r in results], tables
+
+    def _d1_chunk(self, items: list[WorkItem]) -> list[ObjectResult]:
         rows: list[dict | None] = [None] * len(items)
+        extra: dict[int, dict] = {}
         prepared: list[Prepared] = []
         for i, it in enumerate(items):
             got = self.prepare(i, it)
@@ -288,24 +389,46 @@ class Evaluator:
                 row.update(metrics)
                 row.update(n_gt_vertices=len(p.gt.vertices), n_gt_faces=len(p.gt.faces),
                            n_rec_vertices=len(p.rec.vertices), n_rec_faces=len(p.rec.faces))
+                if item.obj.visib_fract is not None:
+                    row["visib_fract"] = float(item.obj.visib_fract)
                 rows[p.index] = row
-        return rows  # type: ignore[return-value]
+                sim = np.eye(4)
+                sim[:3, :3] = metrics["align_scale"] * np.asarray(metrics["align_R"]).reshape(3, 3)
+                sim[:3, 3] = metrics["align_t"]
+                pose = p.rec.metadata.get("pose_cam")
+                extra[p.index] = dict(gt=p.gt, rec=p.rec, similarity=sim if finite else None,
+                                      rec_samples=recs[j], gt_samples=gts[j],
+                                      model_pose_cam=None if pose is None else np.asarray(pose, np.float64))
+        prepared_by_index = {p.index: p for p in prepared}
+        out = []
+        for i, it in enumerate(items):
+            kw = extra.get(i)
+            if kw is None and i in prepared_by_index:  # prepared but not scored (e.g. zero area samples)
+                kw = dict(gt=prepared_by_index[i].gt, rec=prepared_by_index[i].rec)
+            elif kw is None:  # the reconstruction failed: scene metrics still need the ground truth
+                try:
+                    kw = dict(gt=self._gt(it.obj.object_id))
+                except Exception:
+                    kw = {}
+            out.append(ObjectResult(it, rows[i], **(kw or {})))
+        return out
 
     def run(self, store: ResultStore, on_chunk: Callable[[int], None] | None = None) -> pd.DataFrame:
         """Evaluate every chunk not yet in the store, then merge. Returns the full results table."""
         work = self.work()
-        chunks = [work[i:i + self.chunk_size] for i in range(0, len(work), self.chunk_size)]
+        chunks = self.chunks(work)
         todo = [c for c in range(len(chunks)) if not store.done(c)]
         log.info("%d samples in %d chunks, %d chunks to do", len(work), len(chunks), len(todo))
         bar = tqdm(total=sum(len(chunks[c]) for c in todo), unit="sample", disable=not self.progress,
                    desc="D1", dynamic_ncols=True)
         for c in todo:
             t0 = time.perf_counter()
-            rows = self.run_chunk(chunks[c])
-            store.write(c, rows)
+            rows, tables = self.run_chunk_all(chunks[c])
+            store.write(c, rows, tables)
             bar.update(len(chunks[c]))
             log.debug("chunk %d: %d samples in %.2f s", c, len(rows), time.perf_counter() - t0)
             if on_chunk is not None:
                 on_chunk(c)
         bar.close()
-        return store.merge(len(chunks))
+        keys = {name: k for m in self.metrics for name, k in m.tables.items()}
+        return store.merge(len(chunks), keys)

@@ -53,33 +53,50 @@ class ResultStore:
     def done(self, chunk: int) -> bool:
         return self.shard(chunk).exists()
 
-    def write(self, chunk: int, rows: list[dict]) -> None:
-        df = pd.DataFrame(rows)
-        path = self.shard(chunk)
-        tmp = path.with_suffix(".parquet.tmp")
-        df.to_parquet(tmp, index=False)
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
+    def table_shard(self, table: str, chunk: int) -> Path:
+        return self.shard_dir / f"{table}-chunk-{chunk:06d}.parquet"
+
+    def write(self, chunk: int, rows: list[dict], tables: dict[str, list[dict]] | None = None) -> None:
+        """Chunk ``chunk``'s object rows, plus rows of extra tables (e.g. ``pairs``, ``scenes``).
+        Extra tables are written first and the object shard last: it marks the chunk done."""
+        for name, extra in (tables or {}).items():
+            if extra:
+                _atomic_parquet(pd.DataFrame(extra), self.table_shard(name, chunk))
+        _atomic_parquet(pd.DataFrame(rows), self.shard(chunk))
 
     def read(self, chunk: int) -> pd.DataFrame:
         return pd.read_parquet(self.shard(chunk))
 
-    def merge(self, n_chunks: int) -> pd.DataFrame:
-        """All shards 0..n_chunks-1 in order -> results.parquet (atomically). Checks no key repeats."""
+    def merge(self, n_chunks: int, table_keys: dict[str, tuple[str, ...]] | None = None) -> pd.DataFrame:
+        """All shards 0..n_chunks-1 in order -> results.parquet (atomically), and each extra table
+        -> ``<table>.parquet``. Checks that no key repeats. Returns the object table."""
         frames = [self.read(i) for i in range(n_chunks) if self.done(i)]
-        df = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=list(KEY_COLUMNS))
-        # a canonical column order, whatever mix of failed and scored rows each shard holds
-        first = [c for c in (*KEY_COLUMNS, "status", "reason", "flags") if c in df.columns]
-        df = df[first + sorted(c for c in df.columns if c not in first)]
-        dup = df.duplicated(subset=list(KEY_COLUMNS), keep=False)
-        if dup.any():
-            raise StoreError(f"duplicate result rows for {df.loc[dup, list(KEY_COLUMNS)].head().to_dict('records')}")
-        out = self.dir / "results.parquet"
-        tmp = out.with_suffix(".parquet.tmp")
-        df.to_parquet(tmp, index=False)
-        os.replace(tmp, out)
+        df = _merge(frames, KEY_COLUMNS, self.dir / "results.parquet")
+        for name, keys in (table_keys or {}).items():
+            parts = [pd.read_parquet(self.table_shard(name, i)) for i in range(n_chunks)
+                     if self.done(i) and self.table_shard(name, i).exists()]
+            _merge(parts, keys, self.dir / f"{name}.parquet")
         return df
+
+
+def _merge(frames: list[pd.DataFrame], keys: tuple[str, ...], out: Path) -> pd.DataFrame:
+    df = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=list(keys))
+    # a canonical column order, whatever mix of failed and scored rows each shard holds
+    first = [c for c in (*keys, "status", "reason", "flags") if c in df.columns]
+    df = df[first + sorted(c for c in df.columns if c not in first)]
+    dup = df.duplicated(subset=[k for k in keys if k in df.columns], keep=False) if len(df) else None
+    if dup is not None and dup.any():
+        raise StoreError(f"duplicate rows in {out.name} for {df.loc[dup, list(keys)].head().to_dict('records')}")
+    _atomic_parquet(df, out)
+    return df
+
+
+def _atomic_parquet(df: pd.DataFrame, path: Path) -> None:
+    tmp = path.with_suffix(".parquet.tmp")
+    df.to_parquet(tmp, index=False)
+    with open(tmp, "rb") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
 
 
 def _atomic_write_text(path: Path, text: str) -> None:

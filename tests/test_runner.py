@@ -80,7 +80,7 @@ def _cli(args: list[str], cwd: Path, timeout: float = 240) -> subprocess.Complet
 def synth(tmp_path_factory) -> list[str]:
     """Small overrides on the embedded synthetic dataset, cached in a temporary folder."""
     cache = tmp_path_factory.mktemp("synthetic_cache")
-    return SMALL + [f"dataset.cache_dir={cache}"]
+    return SMALL + ["dataset=objects", f"dataset.cache_dir={cache}"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -238,13 +238,13 @@ def test_kill_and_resume_is_identical(resume_setup, tmp_path, monkeypatch):
     overrides, ref = resume_setup
     run_dir = tmp_path / "run"
     calls: list[list[tuple]] = []
-    orig_chunk, orig_run = Evaluator.run_chunk, Evaluator.run
+    orig_chunk, orig_run = Evaluator.run_chunk_all, Evaluator.run
 
     def counting(self, items):
         calls.append([tuple(it.key[k] for k in KEYS) for it in items])
         return orig_chunk(self, items)
 
-    monkeypatch.setattr(Evaluator, "run_chunk", counting)
+    monkeypatch.setattr(Evaluator, "run_chunk_all", counting)
     monkeypatch.setattr(Evaluator, "run", _killing_run(orig_run))
     with pytest.raises(_Killed):
         evaluate(_cfg(overrides), run_dir)
@@ -352,7 +352,7 @@ def test_other_config_in_same_dir_fails_fast_and_resume_false_discards(synth, tm
     def no_work(self, items):
         raise AssertionError("work started despite a config clash")
 
-    monkeypatch.setattr(Evaluator, "run_chunk", no_work)
+    monkeypatch.setattr(Evaluator, "run_chunk_all", no_work)
     changed = overrides + ["seed=1", "chunk_size=2"]
     with pytest.raises(StoreError, match="another config") as info:
         evaluate(_cfg(changed), run_dir)
@@ -365,13 +365,13 @@ def test_other_config_in_same_dir_fails_fast_and_resume_false_discards(synth, tm
 
     # resume=false: old shards are discarded and everything is recomputed under the new config
     calls = []
-    orig_chunk = Evaluator.run_chunk
+    orig_chunk = Evaluator.run_chunk_all
 
     def counting(self, items):
         calls.append(len(items))
         return orig_chunk(self, items)
 
-    monkeypatch.setattr(Evaluator, "run_chunk", counting)
+    monkeypatch.setattr(Evaluator, "run_chunk_all", counting)
     new = _run(changed + ["resume=false"], run_dir)
     assert calls == [2, 1]
     new_hash = new["config_hash"].iloc[0]
@@ -442,7 +442,7 @@ def test_console_script_exits_2_with_message(tmp_path, args, message):
 
 def test_multirun_sweep(tmp_path):
     sweep = tmp_path / "sweep"
-    res = _cli(["-m", "model=oracle,inflated", "metric.d1_threshold_mm=1,5", "dataset.n=2",
+    res = _cli(["-m", "model=oracle,inflated", "metric.d1_threshold_mm=1,5", "dataset=objects", "dataset.n=2",
                 *SMALL_CLI, f"hydra.sweep.dir={sweep}"], tmp_path, timeout=400)
     assert res.returncode == 0, res.stderr[-3000:]
     jobs = sorted(p.parent for p in sweep.rglob("results.parquet"))
