@@ -17,6 +17,10 @@ buckets: null           # mesh padding sizes (null = jaxeval.types.DEFAULT_BUCKE
 resume: true            # reuse finished shards in the run directory (false: start afresh)
 progress: true
 summary_print: true
+figures:                # per-scene PNGs (depth, masks, placed reconstructions) under <run dir>/figures
+  enabled: true
+  max_scenes: 4
+  scale: 0.5            # overlay resolution relative to the camera image
 
 hydra:
   run:

@@ -21,6 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from .datasets.base import DatasetError
 from .metrics.plugins import build_metrics
+from .report.figures import OverlayMetric, write_scene_figures
 from .report.summary import write_summary
 from .runner import ConfigError, Evaluator, config_hash, d1_config
 from .sources import build_sources
@@ -44,7 +45,7 @@ OmegaConf.register_new_resolver("jaxeval_dirname", short_dirname, replace=True)
 log = logging.getLogger("jaxeval")
 
 # Keys that do not change results (excluded from the config hash).
-NON_SEMANTIC = ("resume", "progress", "summary_print", "batch_size", "chunk_size")
+NON_SEMANTIC = ("resume", "progress", "summary_print", "batch_size", "chunk_size", "figures")
 VERSIONED = ("jax", "jaxlib", "numpy", "scipy", "trimesh", "pandas", "pyarrow", "hydra-core",
              "mujoco", "mujoco-mjx", "optax", "orbax-checkpoint", "jaxeval")
 
@@ -102,11 +103,20 @@ def evaluate(cfg: DictConfig, run_dir: Path) -> dict:
     # the store first: a clash with the directory's earlier results must leave its protocol card alone
     store = ResultStore(run_dir, chash, resume=bool(cfg.resume), chunk_size=int(cfg.chunk_size))
     (run_dir / "protocol.json").write_text(json.dumps(card, indent=2, default=str))
+    fig_cfg = plain.get("figures") or {}
+    if fig_cfg.get("enabled", False):
+        metrics.append(OverlayMetric(run_dir / "figures", max_scenes=int(fig_cfg.get("max_scenes", 4)),
+                                     scale=float(fig_cfg.get("scale", 0.5)),
+                                     placement=str((plain.get("collision") or {}).get("placement", "aligned"))))
     buckets = tuple(cfg.buckets) if cfg.buckets else DEFAULT_BUCKETS
     ev = Evaluator(dataset, sources, d1, seed=int(cfg.seed), batch_size=int(cfg.batch_size),
                    chunk_size=int(cfg.chunk_size), buckets=buckets, progress=bool(cfg.progress), cfg_hash=chash,
                    metrics=metrics)
     df = ev.run(store)
+    if fig_cfg.get("enabled", False):
+        for path in write_scene_figures(run_dir, dataset.scenes(), [s.name for s in sources],
+                                        scale=float(fig_cfg.get("scale", 0.5))):
+            log.info("figure %s", path)
     _, md = write_summary(df, run_dir, d1.threshold)
     if cfg.summary_print:
         print(f"\njaxeval: {len(df)} rows -> {run_dir / 'results.parquet'}\n")
