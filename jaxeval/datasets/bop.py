@@ -22,6 +22,7 @@ from scipy.spatial.distance import pdist
 
 from jaxeval.datasets.base import UNIT_SCALE, DatasetError, ObjectRecord, ReconUnreadable, Scene, load_mesh
 from jaxeval.datasets.ycbv import YCBV_CLASSES, YCBVideo, read_png
+from jaxeval.geometry.plane import table_up
 
 
 def _read_json(path: Path) -> dict:
@@ -188,8 +189,9 @@ class BOP:
             meta["depth_path"] = str(depth_path)
         if rgb_path is not None:
             meta["color_path"] = str(rgb_path)
+        up_cam, meta["table_plane"] = table_up(depth, labels, K)  # BOP has no gravity: RANSAC table plane
         return Scene(self.name, sid, objects, K=K, image_size=image_size, depth=depth, labels=labels,
-                     up_cam=None, world_from_cam=world_from_cam, meta=meta)
+                     up_cam=up_cam, world_from_cam=world_from_cam, meta=meta)
 
 
 def _model_info(mesh_mm: trimesh.Trimesh) -> dict:

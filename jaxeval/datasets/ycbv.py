@@ -26,6 +26,7 @@ import trimesh
 from PIL import Image
 
 from jaxeval.datasets.base import DatasetError, ObjectRecord, ReconUnreadable, Scene, load_mesh
+from jaxeval.geometry.plane import table_up
 
 YCBV_CLASSES: tuple[str, ...] = (
     "002_master_chef_can", "003_cracker_box", "004_sugar_box", "005_tomato_soup_can",
@@ -282,10 +283,12 @@ class YCBVideo:
                 obj.visib_fract = None if not n_all else min(1.0, obj.meta["px_count_visib"] / n_all)
             objects.append(obj)
         h, w = depth.shape
+        up_cam, table_plane = table_up(depth, labels, K)  # YCB-Video has no gravity: RANSAC table plane
         return Scene(
             dataset=self.name, scene_id=scene_id, objects=objects, K=K, image_size=(w, h),
-            depth=depth, labels=labels, up_cam=None, world_from_cam=None,
-            meta={"factor_depth": factor, **{f"{k}_path": str(p) for k, p in paths.items() if p.is_file()}},
+            depth=depth, labels=labels, up_cam=up_cam, world_from_cam=None,
+            meta={"factor_depth": factor, "table_plane": table_plane,
+                  **{f"{k}_path": str(p) for k, p in paths.items() if p.is_file()}},
         )
 
     def scenes(self) -> Iterator[Scene]:
