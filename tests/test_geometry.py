@@ -1,6 +1,8 @@
 """D1 kernels against independent float64 references (scipy cKDTree, numpy) on real YCB meshes."""
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -237,3 +239,62 @@ def test_matmuls_request_full_float32_precision():
         text = str(jp)
         n_dots = text.count("dot_general")
         assert n_dots > 0 and text.count("Precision.HIGHEST") >= n_dots, text
+
+
+# ---------------------------------------------------------------------------------------------
+# the fused Pallas argmin kernel (run here through the Pallas interpreter; Triton on GPUs)
+
+def test_pallas_argmin_matches_exact_neighbours(ycb):
+    from jaxeval.geometry import nn_pallas as NP
+
+    g, _ = samples(ycb("025_mug"), 700, 0)
+    q, _ = samples(ycb("025_mug"), 300, 1)
+    q = q + np.random.default_rng(0).normal(scale=0.003, size=q.shape).astype(np.float32)
+    mask = np.arange(700) < 650  # masked references are never chosen
+    idx = np.asarray(NP.nn_index_pallas(jnp.asarray(q), jnp.asarray(g), jnp.asarray(mask), interpret=True))
+    from scipy.spatial import cKDTree
+
+    d_ref, i_ref = cKDTree(g[:650].astype(np.float64)).query(q.astype(np.float64))
+    assert idx.max() < 650
+    np.testing.assert_allclose(np.linalg.norm(q - g[idx], axis=1), d_ref, rtol=0, atol=2e-7)
+    assert (idx == i_ref).mean() > 0.99  # identical up to float32 near-ties
+    # ties go to the lowest index (as jnp.argmin); no valid reference gives index 0
+    dup = np.concatenate([g[:100], g[:100]])
+    i_dup = np.asarray(NP.nn_index_pallas(jnp.asarray(g[:50]), jnp.asarray(dup), jnp.ones(200, bool), interpret=True))
+    np.testing.assert_array_equal(i_dup, np.arange(50))
+    none = NP.nn_index_pallas(jnp.asarray(q[:5]), jnp.asarray(g), jnp.zeros(700, bool), interpret=True)
+    np.testing.assert_array_equal(np.asarray(none), 0)
+    # inactive query blocks are skipped (index 0); active ones are exact; vmap adds a grid axis
+    act = np.arange(300) < 64
+    i_act = np.asarray(NP.nn_index_pallas(jnp.asarray(q), jnp.asarray(g), jnp.asarray(mask), jnp.asarray(act),
+                                          interpret=True))
+    np.testing.assert_array_equal(i_act[:64], idx[:64])
+    np.testing.assert_array_equal(i_act[64:], 0)
+    iv = jax.vmap(lambda a, b: NP.nn_index_pallas(a, b, jnp.asarray(mask), interpret=True))(
+        jnp.stack([q, q[::-1]]), jnp.stack([g, g]))
+    np.testing.assert_array_equal(np.asarray(iv), np.stack([idx, idx[::-1]]))
+
+
+def test_chamfer_pallas_matches_ckdtree_float64_with_gradients(ycb):
+    g, _ = samples(ycb("006_mustard_bottle"), 1500, 0)
+    p, _ = samples(ycb("006_mustard_bottle"), 1200, 1)
+    p = (p + [0.002, 0, 0]).astype(np.float32)
+    pb, gb = jaxeval.point_batch([p]), jaxeval.point_batch([g])
+    ours = jaxeval.chamfer(pb, gb, nn_method="pallas")
+    ref = chamfer_ref(p, g)
+    for k in ("acc", "comp", "cd", "cd_sq", "cd_max"):
+        np.testing.assert_allclose(float(ours[k][0]), ref[k], rtol=1e-5, err_msg=k)
+    grad = jax.grad(lambda x: jaxeval.chamfer(jaxeval.PointBatch(x, gb.mask), gb, nn_method="pallas")["cd"].sum())(
+        gb.points)  # coincident points: safe sqrt
+    assert np.all(np.isfinite(np.asarray(grad)))
+
+
+def test_icp_pallas_equals_brute_force(ycb):
+    _, _, g, r, s = _case(ycb, "011_banana", "noisy", 400)
+    ones = jnp.ones(400, bool)
+    cfg = jaxeval.AlignConfig(n_starts=8, stages=(jaxeval.Stage(0, 0, 15, 1),), dedupe_deg=0.0)
+    out = {m: A.align_single(jnp.asarray(r), ones, jnp.asarray(g), ones, scale=s,
+                             config=dataclasses.replace(cfg, nn_method=m, loop="device"))
+           for m in ("brute", "pallas")}
+    assert int(out["pallas"].start) == int(out["brute"].start)
+    np.testing.assert_allclose(float(out["pallas"].rmse), float(out["brute"].rmse), rtol=1e-5)

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .nn import DEFAULT_TILE, HostKDTree, nn_index, resolve_method, safe_sqrt
+from .nn import DEFAULT_TILE, HostKDTree, nn_index, resolve_method, safe_sqrt, traced_method
 from .rotations import quat_to_matrix, rotation_angle, super_fibonacci
 from .sampling import farthest_point_sampling
 
@@ -66,13 +66,13 @@ class AlignConfig:
     scale_from: str = "vertices"  # "vertices" (the paper) or "samples"
     estimate_scale: bool = True
     tile: int = DEFAULT_TILE
-    nn_method: str = "auto"  # exact nearest neighbours: auto | brute | kdtree (see geometry.nn)
+    nn_method: str = "auto"  # exact nearest neighbours: auto | brute | kdtree | pallas (see geometry.nn)
     loop: str = "auto"  # ICP loop: device (jittable) | host (needed by kdtree) | auto (follows nn_method)
 
     def resolved(self, traced: bool = False) -> "AlignConfig":
         """nn_method and loop made concrete for the default backend; under tracing (jit/vmap of the
         caller) "auto" means brute force in a device loop."""
-        nn = "brute" if (traced and self.nn_method == "auto") else resolve_method(self.nn_method)
+        nn = traced_method(self.nn_method) if traced else resolve_method(self.nn_method)
         loop = self.loop if self.loop != "auto" else ("host" if nn == "kdtree" else "device")
         if nn == "kdtree" and loop == "device":
             raise ValueError("nn_method='kdtree' needs loop='host' (see icp)")
@@ -191,9 +191,20 @@ def _start_state(r0, t0, idx, rmse):
     return jnp.int32(0), r0, t0, idx, rmse, jnp.zeros(s, bool), jnp.zeros(s, jnp.int32)
 
 
-def _nn_all(moved, tgt, tgt_mask, tile, nn_method):
+def _nn_all(moved, tgt, tgt_mask, tile, nn_method, active=None, prepared=None):
+    """Nearest target index of every moved source point [S, N, 3] -> [S, N]. ``active`` [S] (pallas):
+    converged starts are skipped (their indices come back as 0); ``prepared``: the target arrays
+    of ``nn_pallas.prepare_ref``, built once per ICP stage."""
     s, n = moved.shape[:2]
-    return nn_index(moved.reshape(s * n, 3), tgt, tgt_mask, tile, nn_method).reshape(s, n)
+    flat = moved.reshape(s * n, 3)
+    if nn_method == "pallas":
+        from . import nn_pallas
+
+        act = None if active is None else jnp.broadcast_to(active[:, None], (s, n)).reshape(s * n)
+        centre, cols = prepared if prepared is not None else nn_pallas.prepare_ref(tgt, tgt_mask)
+        idx = nn_pallas.argmin_prepared(flat, centre, cols, act, interpret=jax.default_backend() == "cpu")
+        return idx.reshape(s, n)
+    return nn_index(flat, tgt, tgt_mask, tile, nn_method).reshape(s, n)
 
 
 _move_jit = jax.jit(_move)
@@ -235,13 +246,19 @@ def icp(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, ti
             idx_new = nn_host(moved, state[3], running)
             state = _accept_jit(state, r_new, t_new, idx_new, _rmse_jit(moved, tgt, idx_new, src_mask), rel_tol=rel_tol)
     else:
+        prepared = None
+        if nn_method == "pallas":  # target arrays built once per stage; converged starts skipped
+            from .nn_pallas import prepare_ref
+
+            prepared = prepare_ref(tgt, tgt_mask)
+
         def body(st):
             r_new, t_new, moved = _fit(src, src_mask, tgt, st[3])
-            idx_new = _nn_all(moved, tgt, tgt_mask, tile, nn_method)
+            idx_new = _nn_all(moved, tgt, tgt_mask, tile, nn_method, ~st[5], prepared)
             return _accept(st, r_new, t_new, idx_new, _rmse(moved, tgt, idx_new, src_mask), rel_tol)
 
         moved = _move(src, r0, t0)
-        idx = _nn_all(moved, tgt, tgt_mask, tile, nn_method)
+        idx = _nn_all(moved, tgt, tgt_mask, tile, nn_method, None, prepared)
         state = _start_state(r0, t0, idx, _rmse(moved, tgt, idx, src_mask))
         state = jax.lax.while_loop(lambda st: (st[0] < max_iters) & ~jnp.all(st[5]), body, state)
     _, r, t, _, rmse, _, iters = state

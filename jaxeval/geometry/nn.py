@@ -1,9 +1,11 @@
 """Exact nearest neighbours: tiled brute force (any backend) or a k-d tree on the host (CPU).
 
-``method="brute"`` never materialises more than [tile, M] distances; it is the fast choice on GPUs.
+``method="pallas"`` is a fused distance+argmin kernel (``nn_pallas``, Triton on GPUs) that never writes the distance
+matrix; ``auto`` picks it on GPUs. ``method="brute"`` is the tiled XLA fallback: it never materialises more than
+[tile, M] distances (any backend).
 ``method="kdtree"`` uses a k-d tree (pykdtree, else scipy's cKDTree; exact, O(N log M)): directly when called eagerly, through
 ``jax.pure_callback`` under tracing; on a CPU it is 20-50x faster than brute force at 10k x 10k. ``method="auto"`` picks kdtree when the
-default backend is the CPU, brute otherwise. Both return the same neighbours (ties aside).
+default backend is the CPU, pallas otherwise. All return the same neighbours (ties aside).
 
 In the brute-force path the argmin is found with the |q|^2 - 2 q.r + |r|^2 expansion (a matrix product, fast on every
 backend) after centring both sets on the reference centroid; the returned squared distances are then
@@ -22,12 +24,24 @@ DEFAULT_TILE = 1024
 HI = jax.lax.Precision.HIGHEST
 
 
+METHODS = ("auto", "brute", "kdtree", "pallas")
+
+
 def resolve_method(method: str) -> str:
+    """"auto" -> "kdtree" on a CPU, "pallas" on an accelerator; others are returned as given."""
     if method == "auto":
-        return "kdtree" if jax.default_backend() == "cpu" else "brute"
-    if method not in ("brute", "kdtree"):
-        raise ValueError(f"unknown nearest-neighbour method {method!r} (auto | brute | kdtree)")
+        return "kdtree" if jax.default_backend() == "cpu" else "pallas"
+    if method not in METHODS:
+        raise ValueError(f"unknown nearest-neighbour method {method!r} (auto | brute | kdtree | pallas)")
     return method
+
+
+def traced_method(method: str) -> str:
+    """The method used under a caller's tracing: "auto" means no host callback (pallas on an
+    accelerator, the tiled brute force on a CPU)."""
+    if method == "auto":
+        return "brute" if jax.default_backend() == "cpu" else "pallas"
+    return resolve_method(method)
 
 
 class HostKDTree:
@@ -65,14 +79,20 @@ def _kdtree_host(query, ref, ref_mask):
     return HostKDTree(ref, ref_mask).query(query)
 
 
-def nn_index(query, ref, ref_mask, tile: int = DEFAULT_TILE, method: str = "auto"):
+def nn_index(query, ref, ref_mask, tile: int = DEFAULT_TILE, method: str = "auto", active=None):
     """query: [N, 3]; ref: [M, 3]; ref_mask: [M] bool -> idx: [N] int32 of the nearest valid ref point.
 
     Brute force: memory O(tile x M). With no valid reference point, returns index 0 (callers mask
-    such rows). No gradient flows through the index."""
+    such rows). No gradient flows through the index. ``active`` [N] bool (optional, pallas only, a
+    hint): blocks of inactive queries may be skipped and then return index 0."""
     query = jax.lax.stop_gradient(query)
     ref = jax.lax.stop_gradient(ref)
-    if resolve_method(method) == "kdtree":
+    method = resolve_method(method)
+    if method == "pallas":
+        from .nn_pallas import nn_index_pallas
+
+        return nn_index_pallas(query, ref, ref_mask, active, interpret=jax.default_backend() == "cpu")
+    if method == "kdtree":
         if not any(isinstance(a, jax.core.Tracer) for a in (query, ref, ref_mask)):
             return jnp.asarray(_kdtree_host(query, ref, ref_mask))  # eager: no XLA callback at all
         out = jax.ShapeDtypeStruct(query.shape[:-1], jnp.int32)
