@@ -84,14 +84,44 @@ def score_kernel(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_val
     return jax.vmap(fn)(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_sigmas)
 
 
+def _shard_map(fn, mesh, spec):
+    try:
+        return jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    except (AttributeError, TypeError):  # older jax
+        from jax.experimental.shard_map import shard_map
+
+        return shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_rep=False)
 
 
-def score(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_sigmas, cfg: D1Config):
-    """``score_kernel`` where the alignment runs on the device (GPU: one jitted launch per batch);
-    with the CPU k-d tree backend (host ICP loop) item by item. Returns host numpy columns [B, ...]."""
+@functools.partial(jax.jit, static_argnames=("cfg", "mesh"))
+def score_kernel_sharded(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_sigmas,
+                         cfg: D1Config, mesh):
+    """``score_kernel`` with the batch axis split over the devices of ``mesh`` (a 1-D mesh named
+    "batch", ``jaxeval.batching.batch_mesh()``): each device scores its own items (``shard_map``, so
+    the fused Pallas kernels and the ICP while loop run unpartitioned per device). B must be a
+    multiple of the device count. Items are independent, so the results equal the one-device run."""
+    from jax.sharding import PartitionSpec as P
+
+    fn = lambda *a: jax.vmap(lambda *b: _score_single(*b, cfg=cfg))(*a)  # noqa: E731
+    return _shard_map(fn, mesh, P("batch"))(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid,
+                                            gt_sigmas)
+
+
+def score(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_sigmas, cfg: D1Config,
+          mesh="auto"):
+    """``score_kernel`` where the alignment runs on the device (GPU: one jitted launch per batch,
+    sharded over all local devices when there are several and B divides evenly; ``mesh``: "auto",
+    None for one device, or a ``batching.batch_mesh``); with the CPU k-d tree backend (host ICP
+    loop) item by item. Returns host numpy columns [B, ...]."""
     cfg = dataclasses.replace(cfg, align=cfg.align.resolved())
     args = (rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_sigmas)
     if cfg.align.loop == "device":
+        if isinstance(mesh, str):
+            from ..batching import batch_mesh
+
+            mesh = batch_mesh()
+        if mesh is not None and rec.shape[0] % mesh.size == 0:
+            return jax.device_get(score_kernel_sharded(*args, cfg=cfg, mesh=mesh))
         return jax.device_get(score_kernel(*args, cfg=cfg))
     items = [jax.device_get(_score_single(*[a[b] for a in args], cfg=cfg)) for b in range(rec.shape[0])]
     return {k: np.stack([it[k] for it in items]) for k in items[0]}
