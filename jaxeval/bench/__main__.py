@@ -1,20 +1,26 @@
 """Benchmarks of the D1 kernels against references run in the same process.
 
-    python -m jaxeval.bench chamfer --pairs 8 --points 10000 --out bench_chamfer.json
-    python -m jaxeval.bench align --points 10000 --starts 512 --out bench_align.json
+    python -m jaxeval.bench chamfer --pairs 64            # (a) batched Chamfer, 10k x 10k pairs
+    python -m jaxeval.bench align --object 024_bowl       # (b) one object, 512 starts x 10k points
+    python -m jaxeval.bench d1 --objects 177 --check-exhaustive   # (c) the whole D1 protocol, YCB-sized set
+    python -m jaxeval.bench WORKLOAD ...                  # any module jaxeval/bench/WORKLOAD.py with main(argv)
 
-Each prints a table (time per pair/object, throughput, ratio to the reference) and writes JSON with
-the device, versions and every timing. References: naive JAX broadcast-and-min (chamfer), the scipy
-cKDTree float64 pipeline on all CPU cores (chamfer), and the exhaustive alignment (align).
-Meshes: real YCB models from --models (default ../shared/data/ycb_models), else procedural objects.
+Each prints a table (time per pair/object, throughput, peak device memory, ratio to the reference)
+and writes JSON (``--out``, default bench_<workload>.json) with the device, versions and every
+timing. References, run in the same process: naive JAX brute force (broadcast-and-min), torch.cdist
+when torch is installed, and the float64 scipy cKDTree pipeline on all CPU cores (``workers=-1``).
+Meshes: the 21 YCB models (--models: a ycb_models folder or an .npz of them), probe models as in
+``jaxeval.bench.protocol``. PERFORMANCE.md records the numbers and what changed.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -22,8 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import jaxeval
-from jaxeval.geometry import align as A
+WORKLOADS = ("chamfer", "align", "d1")
 
 
 def _timeit(fn, repeat: int) -> list[float]:
@@ -36,120 +41,303 @@ def _timeit(fn, repeat: int) -> list[float]:
     return out
 
 
-def _meshes(models: Path, n: int):
-    import trimesh
-
-    paths = sorted(models.glob("*/nontextured.ply"))[:n] if models.is_dir() else []
-    if paths:
-        return [trimesh.load(p, process=False) for p in paths], [p.parent.name for p in paths]
-    from jaxeval.datasets.synthetic import generate_objects
-
-    objs = generate_objects(n, 0)
-    return list(objs.values()), list(objs)
+def _peak_bytes() -> int | None:
+    st = jax.devices()[0].memory_stats()
+    return int(st["peak_bytes_in_use"]) if st and "peak_bytes_in_use" in st else None
 
 
-def _samples(meshes, n_points: int, seed: int = 0) -> np.ndarray:
-    pts, _ = jaxeval.sample_surface(jaxeval.mesh_batch(meshes), jax.random.key(seed), n=n_points)
-    return np.asarray(pts.points)
+def _temp_bytes(jitted, *args) -> int | None:
+    """XLA's planned temporary buffer bytes of a jitted function (per launch)."""
+    try:
+        ma = jitted.lower(*args).compile().memory_analysis()
+        return int(ma.temp_size_in_bytes + ma.output_size_in_bytes)
+    except Exception:
+        return None
 
+
+def _torch():
+    try:
+        import torch
+
+        return torch, ("cuda" if torch.cuda.is_available() else "cpu")
+    except ImportError:
+        return None, None
+
+
+# ----------------------------------------------------------------------------- (a) chamfer
 
 def bench_chamfer(args) -> dict:
+    import jaxeval
     from scipy.spatial import cKDTree
 
-    meshes, names = _meshes(Path(args.models), args.pairs)
-    g = _samples(meshes, args.points, 0)
-    p = _samples(meshes, args.points, 1) + np.float32(0.002)
+    from . import protocol as P
+
+    models = P.load_models(args.models)
+    names = sorted(models)
+    meshes = [models[names[k % len(names)]] for k in range(args.pairs)]
+    mb = lambda s: jaxeval.sample_surface(jaxeval.mesh_batch(meshes), jax.random.key(s), n=args.points)[0]  # noqa: E731
+    g = np.asarray(mb(0).points)
+    p = np.asarray(mb(1).points) + np.float32(0.002)
     pb, gb = jaxeval.point_batch(list(p)), jaxeval.point_batch(list(g))
-    rows = {}
-    for method in ("brute", "kdtree") if jax.default_backend() == "cpu" else ("brute",):
+    ref_cd = [0.5 * (cKDTree(b.astype(np.float64)).query(a.astype(np.float64), workers=-1)[0].mean()
+                     + cKDTree(a.astype(np.float64)).query(b.astype(np.float64), workers=-1)[0].mean())
+              for a, b in zip(p, g)]
+    rows, err, mem = {}, {}, {}
+    methods = ("kdtree", "brute") if jax.default_backend() == "cpu" else ("pallas", "brute")
+    for method in methods:
         f = jax.jit(lambda a, b, m=method: jaxeval.chamfer(a, b, nn_method=m)["cd"])
-        rows[f"jaxeval ({method})"] = _timeit(lambda: f(pb, gb), args.repeat)
+        key = f"jaxeval ({method})"
+        rows[key] = _timeit(lambda: f(pb, gb), args.repeat)
+        err[key] = float(np.max(np.abs(np.asarray(f(pb, gb)) - ref_cd) / np.asarray(ref_cd)))
+        mem[key] = _temp_bytes(f, pb, gb)
 
     @jax.jit
     def naive(a, b):
         d = jnp.sqrt(jnp.sum((a[:, :, None] - b[:, None]) ** 2, -1))
         return 0.5 * (d.min(2).mean(1) + d.min(1).mean(1))
 
-    if args.points <= 10_000:
-        rows["naive JAX broadcast-min"] = _timeit(lambda: naive(pb.points, gb.points), args.repeat)
+    if args.points <= 10_000 and (jax.default_backend() != "cpu" or args.pairs * args.points ** 2 <= 4e8):
+        pj, gj = jnp.asarray(p), jnp.asarray(g)  # unpadded: the naive kernel knows no masks
+        rows["naive JAX broadcast-min"] = _timeit(lambda: naive(pj, gj), args.repeat)
+        err["naive JAX broadcast-min"] = float(np.max(np.abs(np.asarray(naive(pj, gj)) - ref_cd) / np.asarray(ref_cd)))
+        mem["naive JAX broadcast-min"] = _temp_bytes(naive, pj, gj)
 
     def scipy_ref():
         return [0.5 * (cKDTree(b.astype(np.float64)).query(a.astype(np.float64), workers=-1)[0].mean()
                        + cKDTree(a.astype(np.float64)).query(b.astype(np.float64), workers=-1)[0].mean())
                 for a, b in zip(p, g)]
-    rows["scipy cKDTree float64 (all cores)"] = _timeit(scipy_ref, args.repeat)
-    try:
-        import torch
-
-        tp, tg = torch.as_tensor(p), torch.as_tensor(g)
-        if torch.cuda.is_available():
-            tp, tg = tp.cuda(), tg.cuda()
+    rows["scipy cKDTree float64 (all cores)"] = _timeit(scipy_ref, max(1, args.repeat // 2))
+    torch, dev = _torch()
+    if torch is not None:
+        tp, tg = torch.as_tensor(p).to(dev), torch.as_tensor(g).to(dev)
 
         def torch_ref():
             d = torch.cdist(tp, tg)
             out = 0.5 * (d.min(2).values.mean(1) + d.min(1).values.mean(1))
             if out.is_cuda:
                 torch.cuda.synchronize()
-            return out.cpu().numpy()
+            return out
         rows["torch.cdist"] = _timeit(torch_ref, args.repeat)
-    except ImportError:
-        pass
-    return {"workload": "chamfer", "pairs": args.pairs, "points": args.points, "objects": names,
-            "unit": "seconds per pair", "times": {k: [t / args.pairs for t in v] for k, v in rows.items()},
-            "reference": "scipy cKDTree float64 (all cores)"}
+        err["torch.cdist"] = float(np.max(np.abs(torch_ref().cpu().numpy() - ref_cd) / np.asarray(ref_cd)))
+        if dev == "cuda":
+            mem["torch.cdist"] = int(torch.cuda.max_memory_allocated())
+    return {"workload": "chamfer", "pairs": args.pairs, "points": args.points, "unit": "seconds per pair",
+            "times": {k: [t / args.pairs for t in v] for k, v in rows.items()}, "max_rel_err_cd_vs_float64": err,
+            "device_bytes": mem, "reference": "scipy cKDTree float64 (all cores)",
+            "floor_note": "2 x N x M distance evaluations per pair"}
 
+
+# ----------------------------------------------------------------------------- (b) align
 
 def bench_align(args) -> dict:
-    meshes, names = _meshes(Path(args.models), args.objects)
-    rows, rmse = {}, {}
-    schedules = {"coarse_to_fine": A.AlignConfig(n_starts=args.starts)}
+    from ..geometry import align as A
+    from ..geometry import nn as NN
+    from ..metrics import accuracy
+    from . import protocol as P
+    from .schedule import exhaustive_trace
+
+    models = P.load_models(args.models)
+    items = [it for it in P.protocol_set(models, 126) if it.object_id == args.object and it.probe == args.probe]
+    it = items[0]
+    cfg = accuracy.D1Config(n_points=args.points, align=A.AlignConfig(n_starts=args.starts))
+    g = P.sample_set([it.gt], [0], cfg, 1)
+    r = P.sample_set([it.rec], [1000], cfg, 1)
+    scale = A.scale_from_sigmas(jnp.asarray(g[3][0]), jnp.asarray(r[3][0]))
+    rec, gt = jnp.asarray(r[0][0]), jnp.asarray(g[0][0])
+    ones = jnp.ones(rec.shape[0], bool)
+    rows, rmse, mem = {}, {}, {}
+    acfg = cfg.align.resolved(traced=True)
+    f = jax.jit(lambda a, b, s: A.align_single(a, ones, b, ones, config=acfg, scale=s))
+    rows["jaxeval coarse-to-fine"] = _timeit(lambda: f(rec, gt, scale), args.repeat)
+    al = f(rec, gt, scale)
+    rmse["jaxeval coarse-to-fine"] = (float(al.rmse), int(al.start))
+    mem["jaxeval coarse-to-fine"] = _temp_bytes(f, rec, gt, scale)
     if args.exhaustive:
-        schedules["exhaustive"] = A.AlignConfig.exhaustive(n_starts=args.starts, max_iters=100)
-    for name, mesh in zip(names, meshes):
-        rot = jnp.asarray(jaxeval.geometry.rotations.quat_to_matrix(np.array([0.3, 0.5, -0.2, 0.8])), jnp.float32)
-        g = _samples([mesh], args.points, 0)[0]
-        r = (_samples([mesh], args.points, 1)[0] @ np.asarray(rot).T) * 1.3 + 0.1
-        for sched, cfg in schedules.items():
-            ones = jnp.ones(args.points, bool)
-            fn = lambda c=cfg: A.align_single(jnp.asarray(r), ones, jnp.asarray(g), ones, config=c)  # noqa: E731
-            rows.setdefault(sched, []).extend(_timeit(fn, args.repeat))
-            rmse.setdefault(sched, []).append(float(fn().rmse))
-    return {"workload": "align", "objects": names, "points": args.points, "starts": args.starts,
-            "unit": "seconds per object", "times": rows, "rmse": rmse,
-            "reference": "exhaustive" if args.exhaustive else "coarse_to_fine"}
+        nn = NN.traced_method("auto")
+
+        @jax.jit
+        def exh(a, b, s):
+            src, tgt = s * (a - a.mean(0)), b - b.mean(0)
+            last, ref, its = exhaustive_trace(src, tgt, ones, args.starts, 100, 1e-5, 200, 1e-6, nn)
+            return ref.min(), jnp.argmin(ref), last
+        rows["exhaustive JAX (all starts, full resolution, 200 it, tol 1e-6)"] = _timeit(lambda: exh(rec, gt, scale), 1)
+        m, i, _ = exh(rec, gt, scale)
+        rmse["exhaustive JAX (all starts, full resolution, 200 it, tol 1e-6)"] = (float(m), int(i))
+    # one exhaustive nearest-neighbour step: every start's 10k moved points against the 10k target
+    src = scale * (rec - rec.mean(0))
+    rs = A.quat_to_matrix(jnp.asarray(A.super_fibonacci(args.starts), jnp.float32))
+    moved = A._move(src, rs, jnp.zeros((args.starts, 3)))
+    step = {}
+    for m in (["pallas"] if jax.default_backend() != "cpu" else []) + ["brute"]:
+        fn = jax.jit(lambda x, m=m: A._nn_all(x, gt, ones, 1024, m))
+        step[f"jaxeval ({m})"] = statistics.median(_timeit(lambda: fn(moved), args.repeat))
+
+    @jax.jit
+    def naive_step(x):  # per start: [N, M] distances materialised, then argmin
+        return jax.lax.map(lambda y: jnp.argmin(jnp.sum((y[:, None] - gt[None]) ** 2, -1), 1), x)
+    step["naive JAX broadcast-argmin"] = statistics.median(_timeit(lambda: naive_step(moved), 1))
+    torch, dev = _torch()
+    if torch is not None:
+        tm, tg = torch.as_tensor(np.asarray(moved)).to(dev), torch.as_tensor(np.asarray(gt)).to(dev)
+
+        def torch_step():
+            out = [torch.cdist(tm[i:i + 16], tg[None]).argmin(-1) for i in range(0, tm.shape[0], 16)]
+            if dev == "cuda":
+                torch.cuda.synchronize()
+            return out
+        step["torch.cdist argmin"] = statistics.median(_timeit(torch_step, 1))
+    # the float64 scipy pipeline of the same schedule, all cores
+    t0 = time.perf_counter()
+    ref = P.scipy_pipeline(np.asarray(rec), np.asarray(gt), float(scale), cfg.align)
+    rows["scipy cKDTree float64 coarse-to-fine (all cores)"] = [time.perf_counter() - t0]
+    rmse["scipy cKDTree float64 coarse-to-fine (all cores)"] = (ref["rmse"], ref["start"])
+    return {"workload": "align", "object": f"{it.object_id}/{it.probe}", "points": args.points,
+            "starts": args.starts, "unit": "seconds per object", "times": rows, "rmse_start": rmse,
+            "device_bytes": mem, "nn_step_seconds": step,
+            "reference": "scipy cKDTree float64 coarse-to-fine (all cores)"}
+
+
+# ----------------------------------------------------------------------------- (c) d1
+
+def bench_d1(args) -> dict:
+    from ..batching import auto_batch_size
+    from ..geometry import align as A
+    from ..geometry import nn as NN
+    from ..metrics import accuracy
+    from . import protocol as P
+    from .schedule import exhaustive_trace
+
+    models = P.load_models(args.models)
+    t0 = time.perf_counter()
+    items = P.protocol_set(models, args.objects)
+    t_prep = time.perf_counter() - t0
+    cfg = accuracy.D1Config(n_points=args.points, align=A.AlignConfig(n_starts=args.starts))
+    batch = args.batch or auto_batch_size(cfg, len(items))
+    rows, mem = {}, {}
+    t0 = time.perf_counter()
+    out = P.d1_pipeline(items, cfg, batch)
+    t_first = time.perf_counter() - t0
+    warm = []
+    for _ in range(args.repeat):
+        t0 = time.perf_counter()
+        out = P.d1_pipeline(items, cfg, batch)
+        warm.append(time.perf_counter() - t0)
+    n = len(items)
+    rows["jaxeval (sample + scale + align + Chamfer)"] = [w / n for w in warm]
+    mem["jaxeval (sample + scale + align + Chamfer)"] = _peak_bytes()
+    result = {"workload": "d1", "objects": n, "points": args.points, "starts": args.starts, "batch": batch,
+              "unit": "seconds per object", "first_run_s_incl_compile": t_first, "probe_build_s": t_prep,
+              "cd_median": float(np.median(out["cd"]))}
+    sub = items[: args.ref_objects]
+    if args.naive and sub:  # the same pipeline with XLA's tiled brute force
+        ncfg = dataclasses.replace(cfg, align=dataclasses.replace(cfg.align, nn_method="brute"))
+        P.d1_pipeline(sub, ncfg, len(sub))
+        t0 = time.perf_counter()
+        P.d1_pipeline(sub, ncfg, len(sub))
+        rows["JAX tiled brute force (same pipeline)"] = [(time.perf_counter() - t0) / len(sub)]
+    # float64 scipy reference pipeline on all cores: same samples, same schedule
+    gt_ids = sorted({it.object_id for it in items})
+    gsm = P.sample_set([next(it.gt for it in items if it.object_id == g) for g in gt_ids], list(range(len(gt_ids))), cfg, batch)
+    where = {g: i for i, g in enumerate(gt_ids)}
+    gi = np.array([where[it.object_id] for it in items])
+    rsm = P.sample_set([it.rec for it in items], [1000 + k for k in range(n)], cfg, batch)
+    scale = np.asarray(jax.vmap(A.scale_from_sigmas)(jnp.asarray(gsm[3][gi]), jnp.asarray(rsm[3])))
+    if sub:
+        t0 = time.perf_counter()
+        sp = [P.scipy_pipeline(rsm[0][k], gsm[0][gi[k]], float(scale[k]), cfg.align) for k in range(len(sub))]
+        rows["scipy cKDTree float64 pipeline (all cores)"] = [(time.perf_counter() - t0) / len(sub)]
+        result["scipy_vs_jaxeval_cd_rel"] = [float(abs(s["cd"] - out["cd"][k]) / s["cd"]) for k, s in enumerate(sp)]
+        result["scipy_same_start"] = [int(s["start"]) == int(out["align_start"][k]) for k, s in enumerate(sp)]
+    if args.check_exhaustive:
+        nn = NN.traced_method("auto")
+
+        @jax.jit
+        def exh(a, b, s):
+            def one(a, b, s):
+                m = jnp.ones(a.shape[0], bool)
+                src, tgt = s * (a - a.mean(0)), b - b.mean(0)
+                _, ref, _ = exhaustive_trace(src, tgt, m, args.starts, 100, 1e-5, 200, 1e-6, nn)
+                return ref.min(), jnp.argmin(ref), ref
+            return jax.vmap(one)(a, b, s)
+        eb = args.exhaustive_batch
+        ref_min, ref_arg, ref_all = [], [], []
+        t0 = time.perf_counter()
+        for b0 in range(0, n, eb):
+            sl = np.arange(b0, min(b0 + eb, n))
+            pad = np.concatenate([sl, np.full(eb - len(sl), sl[0])])
+            m, i, a = jax.device_get(exh(jnp.asarray(rsm[0][pad]), jnp.asarray(gsm[0][gi[pad]]), jnp.asarray(scale[pad])))
+            ref_min += list(m[: len(sl)]); ref_arg += list(i[: len(sl)]); ref_all += list(a[: len(sl)])
+        result["exhaustive_s_per_object"] = (time.perf_counter() - t0) / n
+        ref_min = np.asarray(ref_min)
+        gap = (out["align_rmse"] - ref_min) / ref_min
+        # the exhaustive RMSE reached from our winning start (equal winner up to near-ties)
+        from_ours = np.asarray([ref_all[k][int(out["align_start"][k])] for k in range(n)])
+        result.update(exhaustive_max_gap=float(gap.max()), exhaustive_n_over_0p1pct=int((gap > 1e-3).sum()),
+                      exhaustive_same_start=int((out["align_start"] == np.asarray(ref_arg)).sum()),
+                      exhaustive_winner_gap_max=float(((from_ours - ref_min) / ref_min).max()),
+                      exhaustive_worst=[f"{items[k].object_id}/{items[k].probe}/{items[k].seed}: {100 * gap[k]:+.4f}%"
+                                        for k in np.argsort(-gap)[:5]])
+    result.update(times=rows, device_bytes=mem, reference="scipy cKDTree float64 pipeline (all cores)")
+    return result
 
 
 def _report(result: dict) -> str:
-    ref = statistics.median(result["times"][result["reference"]])
+    ref = statistics.median(result["times"][result["reference"]]) if result["reference"] in result["times"] else None
     lines = [f"workload {result['workload']} on {result['device']} ({result['unit']})",
-             f"{'method':42s} {'median':>12s} {'min':>12s} {'x vs ref':>10s}"]
+             f"{'method':58s} {'median':>12s} {'min':>12s} {'per s':>10s} {'x vs ref':>9s} {'dev MB':>8s}"]
+    mem = result.get("device_bytes", {})
     for k, v in result["times"].items():
         med = statistics.median(v)
-        lines.append(f"{k:42s} {med:12.6f} {min(v):12.6f} {ref / med:10.2f}")
+        mb = mem.get(k)
+        lines.append(f"{k:58s} {med:12.6f} {min(v):12.6f} {1 / med:10.1f} "
+                     f"{(ref / med if ref else float('nan')):9.1f} {(mb / 2**20 if mb else float('nan')):8.1f}")
+    for k, v in result.items():
+        if k not in ("times", "device_bytes", "workload", "unit", "reference", "device"):
+            lines.append(f"  {k}: {v}")
     return "\n".join(lines)
 
 
 def main(argv=None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and not argv[0].startswith("-") and argv[0] not in WORKLOADS:
+        import importlib
+
+        try:  # another benchmark module registers itself by its name: jaxeval/bench/<workload>.py
+            mod = importlib.import_module(f"jaxeval.bench.{argv[0]}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"jaxeval.bench.{argv[0]}":
+                raise
+            raise SystemExit(f"unknown workload {argv[0]!r}: built in {WORKLOADS}, or a module "
+                             f"jaxeval/bench/<workload>.py with main(argv)")
+        return mod.main(argv[1:])
+    from . import protocol as P
+
     ap = argparse.ArgumentParser(prog="python -m jaxeval.bench", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("workload", choices=["chamfer", "align"])
+    ap.add_argument("workload", choices=WORKLOADS)
     ap.add_argument("--points", type=int, default=10_000)
-    ap.add_argument("--pairs", type=int, default=8)
-    ap.add_argument("--objects", type=int, default=2)
+    ap.add_argument("--pairs", type=int, default=64, help="chamfer: pairs per batch")
+    ap.add_argument("--objects", type=int, default=177, help="d1: objects in the protocol set")
+    ap.add_argument("--object", default="024_bowl", help="align: the YCB object")
+    ap.add_argument("--probe", default="noisy", help="align: its probe model")
     ap.add_argument("--starts", type=int, default=512)
-    ap.add_argument("--exhaustive", action="store_true", help="also time the exhaustive alignment")
+    ap.add_argument("--batch", type=int, default=0, help="d1: items per launch (0: jaxeval.batching auto)")
+    ap.add_argument("--exhaustive", action="store_true", help="align: also time the exhaustive procedure")
+    ap.add_argument("--check-exhaustive", action="store_true", help="d1: every winner vs the exhaustive procedure")
+    ap.add_argument("--exhaustive-batch", type=int, default=8)
+    ap.add_argument("--ref-objects", type=int, default=2, help="d1: objects timed with the scipy reference")
+    ap.add_argument("--naive", action="store_true", help="d1: also time the tiled XLA brute-force pipeline")
     ap.add_argument("--repeat", type=int, default=3)
-    default_models = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "ycb_models"
-    ap.add_argument("--models", default=os.environ.get("JAXEVAL_YCB_MODELS", str(default_models)))
+    ap.add_argument("--models", default=os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))
     ap.add_argument("--out", default=None, help="JSON output path (default bench_<workload>.json)")
     args = ap.parse_args(argv)
-    result = {"chamfer": bench_chamfer, "align": bench_align}[args.workload](args)
+    result = {"chamfer": bench_chamfer, "align": bench_align, "d1": bench_d1}[args.workload](args)
     dev = jax.devices()[0]
     result.update(device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", jax=jax.__version__,
-                  python=platform.python_version(), host_cpus=os.cpu_count())
-    print(_report(result))
+                  python=platform.python_version(), host_cpus=os.cpu_count(), n_devices=jax.device_count())
+    print(_report(result), flush=True)
     out = Path(args.out or f"bench_{args.workload}.json")
-    out.write_text(json.dumps(result, indent=2))
+    out.write_text(json.dumps(result, indent=2, default=float))
     print(f"wrote {out}")
 
 

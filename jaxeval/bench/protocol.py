@@ -1,0 +1,202 @@
+"""The D1 protocol benchmark set and pipelines shared by the benchmarks.
+
+``protocol_set`` builds the YCB-sized set: object k of n (default 177) is YCB mesh ``k % 21`` under
+probe ``PROBE_ORDER[(k // 21) % 6]`` with probe seed ``k // 126`` (so the first 126 are every mesh
+under every probe once). ``sample_set`` samples them like the runner (one compile per padding
+bucket); ``score_set`` runs the jitted scale + align + Chamfer kernel in fixed-size batches;
+``scipy_pipeline`` is the float64 scipy cKDTree reference of the same procedure (all CPU cores).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from ..geometry import align as A
+from ..metrics import accuracy
+from ..types import bucket_size, mesh_batch
+
+PROBE_ORDER = ("oracle", "noisy", "smoothed", "inflated", "convex_hull", "flat_base_removed")
+
+
+def default_models() -> Path:
+    return Path(__file__).resolve().parents[2].parent / "shared" / "data" / "ycb_models"
+
+
+def load_models(path) -> dict:
+    """{name: trimesh} from a ycb_models folder (``*/nontextured.ply``) or an .npz of
+    ``<name>/v`` float32 vertices and ``<name>/f`` int32 faces (the same meshes, smaller to carry)."""
+    import trimesh
+
+    path = Path(path)
+    if path.suffix == ".npz":
+        z = np.load(path)
+        names = sorted({k.split("/")[0] for k in z.files})
+        return {n: trimesh.Trimesh(z[f"{n}/v"].astype(np.float64), z[f"{n}/f"].astype(np.int64), process=False)
+                for n in names}
+    return {p.parent.name: trimesh.load(p, process=False) for p in sorted(path.glob("*/nontextured.ply"))}
+
+
+@dataclasses.dataclass
+class Item:
+    object_id: str
+    probe: str
+    seed: int
+    gt: object
+    rec: object
+
+
+def protocol_set(models: dict, n: int = 177) -> list[Item]:
+    from ..datasets.base import ObjectRecord, Scene
+    from ..datasets.probes import make_probe
+
+    names = sorted(models)
+    scene = Scene("ycb", None, [])
+    items = []
+    for k in range(n):
+        name = names[k % len(names)]
+        probe = PROBE_ORDER[(k // len(names)) % len(PROBE_ORDER)]
+        seed = k // (len(names) * len(PROBE_ORDER))
+        rec = make_probe(probe, seed=seed).reconstruct(scene, ObjectRecord(name), models[name])
+        items.append(Item(name, probe, seed, models[name], rec))
+    return items
+
+
+def sample_set(meshes: list, seeds: list[int], cfg: accuracy.D1Config, batch: int = 16) -> list[np.ndarray]:
+    """(points [n, N, 3], normals, valid [n], sigmas [n, 3]) numpy, sampled per padding bucket."""
+    out: list = [None] * len(meshes)
+    groups: dict = {}
+    for i, m in enumerate(meshes):
+        groups.setdefault((bucket_size(len(m.vertices)), bucket_size(len(m.faces))), []).append(i)
+    for (nv, nf), idx in sorted(groups.items()):
+        for b0 in range(0, len(idx), batch):
+            part = idx[b0:b0 + batch]
+            padded = part + [part[0]] * (batch - len(part))
+            keys = jax.vmap(jax.random.key)(np.asarray([seeds[i] for i in padded], np.uint32))
+            res = jax.device_get(accuracy.sample_kernel(keys, mesh_batch([meshes[i] for i in padded], nv, nf), cfg))
+            for j, i in enumerate(part):
+                out[i] = tuple(np.asarray(a[j]) for a in res)
+    return [np.stack([o[f] for o in out]) for f in range(4)]
+
+
+def score_set(rec: list[np.ndarray], gt: list[np.ndarray], cfg: accuracy.D1Config, batch: int) -> dict:
+    """Score every item (rec/gt from ``sample_set``) in launches of ``batch``; -> dict of [n] columns."""
+    n = rec[0].shape[0]
+    outs = []
+    for b0 in range(0, n, batch):
+        part = np.arange(b0, min(b0 + batch, n))
+        padded = np.concatenate([part, np.full(batch - len(part), part[0])])
+        o = accuracy.score(*[a[padded] for a in rec], *[a[padded] for a in gt], cfg=cfg)
+        outs.append({k: np.asarray(v)[: len(part)] for k, v in o.items()})
+    return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+
+
+def d1_pipeline(items: list[Item], cfg: accuracy.D1Config, batch: int) -> dict:
+    """Sampling (ground truth once per object id) + scoring of every item, on the device."""
+    gt_ids = sorted({it.object_id for it in items})
+    gsm = sample_set([next(it.gt for it in items if it.object_id == g) for g in gt_ids],
+                     list(range(len(gt_ids))), cfg, batch)
+    where = {g: i for i, g in enumerate(gt_ids)}
+    gi = np.array([where[it.object_id] for it in items])
+    rsm = sample_set([it.rec for it in items], [1000 + k for k in range(len(items))], cfg, batch)
+    return score_set(rsm, [a[gi] for a in gsm], cfg, batch)
+
+
+# ----------------------------------------------------------------------------- float64 reference
+
+def _kabsch64(src, tgt):
+    cs, ct = src.mean(-2, keepdims=True), tgt.mean(-2, keepdims=True)
+    h = np.einsum("sni,snj->sij", src - cs, tgt - ct)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(np.einsum("sji,skj->sik", vt, u)))
+    d[d == 0] = 1.0
+    vt = vt.copy()
+    vt[:, 2, :] *= d[:, None]
+    r = np.einsum("sji,skj->sik", vt, u)
+    return r, ct[:, 0] - np.einsum("sij,sj->si", r, cs[:, 0])
+
+
+def icp64(src, tgt, r, t, max_iters: int, rel_tol: float, workers: int = -1):
+    """The documented ICP (align.py) in float64 for S starts at once with one scipy cKDTree, all cores.
+    src [N, 3], tgt [M, 3], r [S, 3, 3], t [S, 3] -> (r, t, rmse [S])."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(tgt)
+    s, n = r.shape[0], src.shape[0]
+
+    def corr(r, t, sel):
+        moved = np.einsum("sij,nj->sni", r[sel], src) + t[sel][:, None]
+        d, i = tree.query(moved.reshape(-1, 3), workers=workers)
+        return i.reshape(len(sel), n), np.sqrt((d.reshape(len(sel), n) ** 2).mean(1))
+
+    idx, rmse = corr(r, t, np.arange(s))
+    done = np.zeros(s, bool)
+    for _ in range(max_iters):
+        run = np.flatnonzero(~done)
+        if len(run) == 0:
+            break
+        r_new, t_new = _kabsch64(np.broadcast_to(src, (len(run), n, 3)), tgt[idx[run]])
+        rr, tt = r.copy(), t.copy()
+        rr[run], tt[run] = r_new, t_new
+        i_new, rm_new = corr(rr, tt, run)
+        acc = rm_new <= rmse[run]
+        conv = (rmse[run] - rm_new) <= rel_tol * rmse[run]
+        ok = run[acc]
+        r[ok], t[ok], idx[ok], rmse[ok] = r_new[acc], t_new[acc], i_new[acc], rm_new[acc]
+        done[run[~acc | conv]] = True
+    return r, t, rmse
+
+
+def fps64(points, n: int):
+    if n == 0 or n >= len(points):
+        return points
+    idx = [0]
+    d = np.full(len(points), np.inf)
+    for _ in range(n - 1):
+        d = np.minimum(d, ((points - points[idx[-1]]) ** 2).sum(1))
+        idx.append(int(np.argmax(d)))
+    return points[idx]
+
+
+def scipy_pipeline(rec_pts, gt_pts, scale: float, cfg: A.AlignConfig, taus=(0.005, 0.01)) -> dict:
+    """The alignment schedule of ``cfg`` and the Chamfer family in float64 with scipy (all cores),
+    from the same samples and scale. Returns {"rmse", "start", "cd", ...}."""
+    from scipy.spatial import cKDTree
+
+    from ..geometry.rotations import quat_to_matrix, super_fibonacci
+
+    rec, gt = np.asarray(rec_pts, np.float64), np.asarray(gt_pts, np.float64)
+    c_rec, c_gt = rec.mean(0), gt.mean(0)
+    src, tgt = scale * (rec - c_rec), gt - c_gt
+    r_starts = np.asarray(quat_to_matrix(np.asarray(super_fibonacci(cfg.n_starts)))).astype(np.float64)
+    ids = np.arange(cfg.n_starts)
+    r, t = r_starts.copy(), np.zeros((cfg.n_starts, 3))
+    dedupe = math.radians(cfg.dedupe_deg)
+    for st in cfg.stages:
+        if st.restart:
+            r, t = r_starts[ids].copy(), np.zeros((len(ids), 3))
+        r, t, rmse = icp64(fps64(src, st.n_source), fps64(tgt, st.n_target), r, t, st.max_iters,
+                           cfg.rel_tol if st.rel_tol is None else st.rel_tol)
+        sel = np.asarray(A.select_candidates(rmse, r.astype(np.float32), st.keep, dedupe))
+        r, t, rmse, ids = r[sel], t[sel], rmse[sel], ids[sel]
+    b = int(np.argmin(rmse))
+    moved = (src @ r[b].T + t[b]) + c_gt
+    d_pg, _ = cKDTree(gt).query(moved, workers=-1)
+    d_gp, _ = cKDTree(moved).query(gt, workers=-1)
+    out = {"rmse": float(rmse[b]), "start": int(ids[b]), "cd": 0.5 * (d_pg.mean() + d_gp.mean()),
+           "cd_max": max(d_pg.max(), d_gp.max())}
+    for tau in taus:
+        p, q = (d_pg < tau).mean(), (d_gp < tau).mean()
+        out[f"fscore_{tau * 1000:g}mm"] = 2 * p * q / (p + q) if p + q > 0 else 0.0
+    return out
+
+
+def timed(fn, *a, **k):
+    t0 = time.perf_counter()
+    out = fn(*a, **k)
+    jax.block_until_ready(out)
+    return out, time.perf_counter() - t0
