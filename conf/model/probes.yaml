@@ -1,7 +1,8 @@
 # Built-in probe models that degrade the ground truth in known ways (jaxeval.datasets.probes).
 kind: probes
 seed: 0
-names: [oracle, noisy, smoothed, inflated, convex_hull, flat_base_removed]
+names: [oracle, noisy, smoothed, inflated, convex_hull, flat_base_removed, visible_only, pose_jitter]
 params:
   noisy: {sigma: 0.001}
   inflated: {offset: 0.006}
+  pose_jitter: {rotation_deg: 5.0, translation: 0.01}   # the model's own poses (collision.placement=model uses them)

@@ -1,0 +1,5 @@
+# One probe model: visible_only
+kind: probes
+seed: 0
+names: [visible_only]
+params: {}

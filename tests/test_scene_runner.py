@@ -1,0 +1,91 @@
+"""The scene-aware run on the embedded scenes: scene metrics add columns and tables, the probes behave
+as their degradations predict, figures are drawn, and kill/resume keeps every table identical."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from hydra import compose, initialize_config_dir
+
+from jaxeval.app import evaluate
+from jaxeval.runner import Evaluator
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+SMALL = ["n_points=2000", "align.n_starts=64", "progress=false", "summary_print=false",
+         "align.stages=[{n_source:128,n_target:512,max_iters:20,keep:8,restart:true},"
+         "{n_source:0,n_target:0,max_iters:40,keep:1,restart:true}]"]
+
+
+def _cfg(overrides):
+    with initialize_config_dir(config_dir=str(CONF), version_base=None):
+        return compose(config_name="config", overrides=list(overrides))
+
+
+@pytest.fixture(scope="module")
+def scene_overrides(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("scene_cache")
+    return SMALL + [f"dataset.cache_dir={cache}", "dataset.n_scenes=3", "dataset.objects_per_scene=[3,4]"]
+
+
+@pytest.fixture(scope="module")
+def scene_run(scene_overrides, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("scene_run")
+    # scale estimation (PCA) undoes most of a uniform offset, so the inflation is made large enough
+    # to survive it on the thin parts
+    evaluate(_cfg(scene_overrides + ["model.names=[oracle,inflated,visible_only]", "chunk_size=4",
+                                     "model.params.inflated.offset=0.012"]), run_dir)
+    return run_dir
+
+
+def test_scene_run_writes_every_table(scene_run) -> None:
+    res = pd.read_parquet(scene_run / "results.parquet")
+    pairs = pd.read_parquet(scene_run / "pairs.parquet")
+    scenes = pd.read_parquet(scene_run / "scenes.parquet")
+    assert set(res["model"]) == {"oracle", "inflated", "visible_only"}
+    assert res["visib_fract"].between(0.1, 1.0).all()
+    assert len(scenes) == 3 * 3 and not scenes.duplicated(["model", "scene_id"]).any()
+    assert len(pairs) >= 3 and (pairs["gt_distance_m"] < 0.01).all()
+    assert not pairs["gt_collision"].any(), "generated scenes are collision-free"
+    md = (scene_run / "summary.md").read_text()
+    assert "Verdicts (D1-D5)" in md and "D2 GT control" in md
+    figs = sorted((scene_run / "figures").glob("*.png"))
+    assert len(figs) == 3 and all(f.stat().st_size > 10_000 for f in figs)
+
+
+def test_inflated_collides_where_oracle_does_not(scene_run) -> None:
+    pairs = pd.read_parquet(scene_run / "pairs.parquet").set_index(["model", "scene_id", "index_a", "index_b"])
+    oracle, inflated = pairs.loc["oracle"], pairs.loc["inflated"]
+    assert not oracle["collision"].any(), oracle[["collision", "penetration_depth_m"]]
+    assert inflated["collision"].any(), inflated[["gt_distance_m", "collision"]]
+    # open partial reconstructions get verdicts; containment is reported as undefined, not guessed
+    vis = pairs.loc["visible_only"]
+    assert vis["collision"].notna().all() and vis["flags"].str.contains("containment_undefined").any()
+
+
+def test_scene_kill_and_resume_keeps_all_tables(scene_overrides, tmp_path, monkeypatch) -> None:
+    overrides = scene_overrides + ["model.names=[oracle]", "dataset.n_scenes=2", "chunk_size=4", "figures.enabled=false"]
+    ref_dir = tmp_path / "ref"
+    evaluate(_cfg(overrides), ref_dir)
+    orig_run = Evaluator.run
+
+    class Killed(Exception):
+        pass
+
+    def dying(self, store, on_chunk=None):
+        def hook(c):
+            if c >= 1:
+                raise Killed
+        return orig_run(self, store, on_chunk=hook)
+
+    run_dir = tmp_path / "run"
+    monkeypatch.setattr(Evaluator, "run", dying)
+    with pytest.raises(Killed):
+        evaluate(_cfg(overrides), run_dir)
+    monkeypatch.setattr(Evaluator, "run", orig_run)
+    evaluate(_cfg(overrides), run_dir)
+    for name, keys in (("results", ["model", "scene_id", "object_id"]), ("pairs", ["model", "scene_id", "index_a", "index_b"]),
+                       ("scenes", ["model", "scene_id"])):
+        a = pd.read_parquet(ref_dir / f"{name}.parquet").sort_values(keys).reset_index(drop=True)
+        b = pd.read_parquet(run_dir / f"{name}.parquet").sort_values(keys).reset_index(drop=True)
+        pd.testing.assert_frame_equal(a, b, check_exact=False, rtol=1e-6)
