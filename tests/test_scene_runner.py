@@ -73,15 +73,16 @@ def test_scene_kill_and_resume_keeps_all_tables(scene_overrides, tmp_path, monke
         pass
 
     def dying(self, store, on_chunk=None):
-        def hook(c):
-            if c >= 1:
-                raise Killed
+        def hook(c):  # dies right after the first chunk (one whole scene) is stored
+            raise Killed
         return orig_run(self, store, on_chunk=hook)
 
     run_dir = tmp_path / "run"
     monkeypatch.setattr(Evaluator, "run", dying)
     with pytest.raises(Killed):
         evaluate(_cfg(overrides), run_dir)
+    assert len(list((run_dir / "shards").glob("chunk-*.parquet"))) == 1
+    assert len(list((run_dir / "shards").glob("scenes-chunk-*.parquet"))) == 1
     monkeypatch.setattr(Evaluator, "run", orig_run)
     evaluate(_cfg(overrides), run_dir)
     for name, keys in (("results", ["model", "scene_id", "object_id"]), ("pairs", ["model", "scene_id", "index_a", "index_b"]),
