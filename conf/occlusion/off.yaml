@@ -1,0 +1,2 @@
+# D4 occlusion switched off.
+enabled: false

@@ -1,0 +1,309 @@
+"""D4 occlusion (PROTOCOL.md 6, paper Section 4 "Partial Occlusion Resolution").
+
+Per object: classify the ground-truth samples under the true camera (``geometry.visibility``; the
+rendered-depth rule when the object's own render depth is given, else the point z-buffer), align the
+reconstruction by masked ICP (``geometry.masked_align``; the reconstruction's visibility recomputed
+every iteration for every start), try the declared symmetric equivalents (``datasets.symmetry``,
+lowest full-surface RMSE wins, index recorded), classify the aligned reconstruction's samples by the
+point z-buffer rule, then score the Chamfer family (``chamfer_single``) on the VISIBLE and on the
+OCCLUDED (by other objects) class:
+
+- ``targets="full"`` (default): each direction's *query* points are restricted to the class and their
+  nearest neighbours are searched in the whole other surface: ``acc_c`` = mean over reconstruction
+  points of class c of d(p, GT), ``comp_c`` = mean over ground-truth points of class c of d(g, rec),
+  ``cd_c = (acc_c + comp_c) / 2``. A reconstruction that leaves out the hidden part then pays with
+  large ``comp_occluded`` (and no class boundary artefacts), which the class-to-class version cannot
+  express when the reconstruction has no points in the class.
+- ``targets="class"``: both sets restricted to the class (``chamfer_single`` on the two masked sets).
+
+``d4_ratio = cd_occluded / cd_visible``; D4 met iff ``cd_occluded <= threshold x cd_visible``
+(threshold 1.10). ``occlusion_fraction`` = occluded / (occluded + visible) ground-truth samples (the
+share of the camera-facing surface hidden by others), a column to bin by. Objects whose ground truth
+has fewer than ``min_points`` samples in a class get a flag and ``d4_pass = None`` (``d4_evaluable``
+False); they stay in the table. Few reconstruction points in a class is recorded (flag
+``rec_few_<class>``) but does not stop scoring.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..datasets.symmetry import Symmetry, declarations, padded
+from ..geometry.align import AlignConfig, pca_sigmas, scale_from_sigmas
+from ..geometry.chamfer import chamfer_single, tau_name
+from ..geometry.masked_align import MaskedAlignConfig, View, masked_align_single, symmetric_best
+from ..geometry.visibility import (CLASS_NAMES, INVALID, OCCLUDED, OUTSIDE, SELF_OCCLUDED, VISIBLE,
+                                   VisibilityConfig, classify, mask_code_from_bool, mask_crop)
+
+HI = jax.lax.Precision.HIGHEST
+MAX_SYMMETRIES = 64  # padded symmetry candidates per object (one compile)
+
+
+@dataclasses.dataclass(frozen=True)
+class D4Config:
+    """Static D4 settings (hashable)."""
+
+    threshold: float = 1.10  # D4 met if cd_occluded <= threshold * cd_visible
+    min_points: int = 50  # ground-truth samples needed in a class to evaluate it
+    targets: str = "full"  # "full" | "class" (module docstring)
+    taus: tuple[float, ...] = (0.005, 0.01)
+    symmetry: bool = True
+    masked: MaskedAlignConfig = MaskedAlignConfig()
+
+    @property
+    def visibility(self) -> VisibilityConfig:
+        return self.masked.visibility
+
+
+@dataclasses.dataclass
+class OcclusionInput:
+    """One object in one scene (host numpy).
+
+    rec_points, rec_normals [N, 3]: reconstruction samples in its own frame and their outward unit
+    normals; rec_valid: the sampling succeeded. gt_points, gt_normals [M, 3]: ground-truth samples in
+    the ground-truth object frame. pose_cam [4, 4] object-to-camera; K [3, 3]; visible_mask [H, W]
+    bool (dataset mask, YCB-Video labels / BOP mask_visib / renderer labels) or mask_code [H, W] int8
+    (visibility.py: 1 own, 2 occluder, 0 background; preferred, e.g. ``mask_code_from_labels``).
+    scale: the D1 similarity scale, or rec_sigmas / gt_sigmas [3] (vertex PCA) to compute it.
+    gt_depth [H, W]: this object rendered alone (``visibility.render_alone``), or None. gt_area m^2
+    (ground-truth surface area). symmetry: declaration or None (then looked up by object_id in the
+    config's declarations)."""
+
+    object_id: str
+    rec_points: np.ndarray
+    rec_normals: np.ndarray
+    gt_points: np.ndarray
+    gt_normals: np.ndarray
+    pose_cam: np.ndarray
+    K: np.ndarray
+    gt_area: float
+    visible_mask: np.ndarray | None = None
+    mask_code: np.ndarray | None = None
+    rec_valid: bool = True
+    scale: float | None = None
+    rec_sigmas: np.ndarray | None = None
+    gt_sigmas: np.ndarray | None = None
+    gt_depth: np.ndarray | None = None
+    symmetry: Symmetry | None = None
+
+
+def _code(inp: OcclusionInput) -> np.ndarray:
+    if inp.mask_code is not None:
+        return np.asarray(inp.mask_code, np.int8)
+    if inp.visible_mask is None:
+        raise ValueError(f"{inp.object_id}: OcclusionInput needs visible_mask or mask_code")
+    return mask_code_from_bool(inp.visible_mask)
+
+
+def _classify_host(points_obj, normals_obj, pose, code, K, spacing, depth, cfg: VisibilityConfig):
+    p = jnp.asarray(points_obj, jnp.float32)
+    n = jnp.asarray(normals_obj, jnp.float32)
+    P = jnp.asarray(pose, jnp.float32)
+    cam = jnp.einsum("ij,nj->ni", P[:3, :3], p, precision=HI) + P[:3, 3]
+    ncam = jnp.einsum("ij,nj->ni", P[:3, :3], n, precision=HI)
+    d = None if depth is None else jnp.asarray(depth, jnp.float32)
+    return np.asarray(_classify_jit(cam, ncam, jnp.ones(p.shape[0], bool), jnp.asarray(code), jnp.asarray(K, jnp.float32),
+                                    jnp.float32(spacing), d, cfg=cfg))
+
+
+_classify_jit = jax.jit(lambda c, n, v, code, K, s, d, cfg: classify(c, n, v, code, K, s, d, None, cfg),
+                        static_argnames=("cfg",))
+
+
+def _class_chamfer(rec, rec_cls, gt, gt_cls, cfg: D4Config, tile: int, nn_method: str) -> dict:
+    """Chamfer family of one class (module docstring) -> dict of floats."""
+    rm, gm = jnp.asarray(rec_cls), jnp.asarray(gt_cls)
+    if cfg.targets == "class":
+        out = chamfer_single(rec, rm, gt, gm, cfg.taus, tile=tile, nn_method=nn_method)
+        return {k: float(v) for k, v in out.items()}
+    ones_r, ones_g = jnp.ones(rec.shape[0], bool), jnp.ones(gt.shape[0], bool)
+    a = chamfer_single(rec, rm, gt, ones_g, cfg.taus, tile=tile, nn_method=nn_method)  # rec class -> all GT
+    b = chamfer_single(rec, ones_r, gt, gm, cfg.taus, tile=tile, nn_method=nn_method)  # GT class -> all rec
+    acc = float(a["acc"]) if bool(jnp.any(rm)) else float("nan")
+    comp = float(b["comp"])
+    out = {"acc": acc, "comp": comp,
+           "cd": 0.5 * (acc + comp) if math.isfinite(acc) else comp}
+    for tau in cfg.taus:
+        nm = tau_name(tau)
+        p = float(a[f"precision_{nm}"]) if math.isfinite(acc) else float("nan")
+        r = float(b[f"recall_{nm}"])
+        out[f"precision_{nm}"], out[f"recall_{nm}"] = p, r
+        out[f"fscore_{nm}"] = 2 * p * r / (p + r) if math.isfinite(p) and p + r > 0 else 0.0
+    return out
+
+
+def evaluate_object(inp: OcclusionInput, cfg: D4Config = D4Config(),
+                    symmetries: Mapping[str, Symmetry] | None = None) -> dict:
+    """The whole D4 pipeline for one object -> one result row (dict of plain Python values)."""
+    row: dict = {"object_id": inp.object_id, "flags": []}
+    vcfg = cfg.visibility
+    try:
+        code = _code(inp)
+    except ValueError as exc:
+        return {**row, "status": "bad_input", "reason": str(exc), "d4_pass": None, "d4_evaluable": False}
+    rec = np.asarray(inp.rec_points, np.float32)
+    gt = np.asarray(inp.gt_points, np.float32)
+    if not inp.rec_valid or len(rec) == 0 or not np.all(np.isfinite(rec)):
+        return {**row, "status": "bad_reconstruction", "reason": "no valid reconstruction samples",
+                "d4_pass": None, "d4_evaluable": False}
+    spacing_gt = math.sqrt(inp.gt_area / max(len(gt), 1))
+    gcls = _classify_host(gt, inp.gt_normals, inp.pose_cam, code, inp.K, spacing_gt, inp.gt_depth, vcfg)
+    counts = {n: int(np.sum(gcls == c)) for c, n in enumerate(CLASS_NAMES)}
+    row.update({f"n_gt_{n}": counts[n] for n in CLASS_NAMES[:4]})
+    n_vis, n_occ = counts["visible"], counts["occluded_by_others"]
+    row["occlusion_fraction"] = n_occ / (n_vis + n_occ) if n_vis + n_occ else float("nan")
+    if n_vis < cfg.masked.min_visible:
+        return {**row, "status": "not_visible", "reason": f"{n_vis} visible ground-truth samples",
+                "flags": ["few_visible"], "d4_pass": None, "d4_evaluable": False}
+    if inp.scale is not None:
+        s = float(inp.scale)
+    elif inp.rec_sigmas is not None and inp.gt_sigmas is not None:
+        s = float(scale_from_sigmas(jnp.asarray(inp.gt_sigmas, jnp.float32), jnp.asarray(inp.rec_sigmas, jnp.float32)))
+    else:  # the protocol's option: PCA of the samples
+        ones = lambda x: jnp.ones(x.shape[0], bool)  # noqa: E731
+        s = float(scale_from_sigmas(pca_sigmas(jnp.asarray(gt), ones(gt)), pca_sigmas(jnp.asarray(rec), ones(rec))))
+    K = jnp.asarray(inp.K, jnp.float32)
+    view = View(pose_cam=jnp.asarray(inp.pose_cam, jnp.float32), K=K, mask_code=jnp.asarray(code),
+                crop=jnp.asarray(mask_crop(code == 1)), area=jnp.float32(inp.gt_area), c_gt=jnp.zeros(3, jnp.float32))
+    mcfg = dataclasses.replace(cfg.masked, align=cfg.masked.align.resolved())
+    rj, rnj = jnp.asarray(rec), jnp.asarray(inp.rec_normals, jnp.float32)
+    gj = jnp.asarray(gt)
+    ones_r, ones_g = jnp.ones(rec.shape[0], bool), jnp.ones(gt.shape[0], bool)
+    al, info = masked_align_single(rj, rnj, ones_r, gj, ones_g, jnp.asarray(gcls == VISIBLE), s, view, mcfg)
+    rmse_masked = float(al.rmse)
+    sym = inp.symmetry if inp.symmetry is not None else (symmetries or {}).get(inp.object_id)
+    sym_idx, sym_rmse = 0, float("nan")
+    if cfg.symmetry and sym is not None and not sym.is_trivial:
+        sr, st, sm = padded(sym, MAX_SYMMETRIES)
+        al, k, rm = symmetric_best(rj, ones_r, gj, ones_g, al, jnp.asarray(sr), jnp.asarray(st), jnp.asarray(sm),
+                                   mcfg.align.tile, mcfg.align.nn_method)
+        sym_idx, sym_rmse = int(k), float(rm[int(k)])
+    moved = al.apply(rj)
+    rot_n = jnp.einsum("ij,nj->ni", al.rotation, rnj, precision=HI)
+    spacing_rec = math.sqrt(inp.gt_area / max(len(rec), 1))
+    rcls = _classify_host(np.asarray(moved), np.asarray(rot_n), inp.pose_cam, code, inp.K, spacing_rec, None, vcfg)
+    row.update({f"n_rec_{n}": int(np.sum(rcls == c)) for c, n in enumerate(CLASS_NAMES[:4])})
+    tile, nnm = mcfg.align.tile, mcfg.align.nn_method
+    full = chamfer_single(moved, ones_r, gj, ones_g, cfg.taus, tile=tile, nn_method=nnm)
+    row["cd_full"] = float(full["cd"])
+    for cname, c in (("visible", VISIBLE), ("occluded", OCCLUDED)):
+        fam = _class_chamfer(moved, rcls == c, gj, gcls == c, cfg, tile, nnm)
+        row.update({f"{k}_{cname}": v for k, v in fam.items()})
+    flags = []
+    if n_vis < cfg.min_points:
+        flags.append("few_visible")
+    if n_occ < cfg.min_points:
+        flags.append("few_occluded")
+    for cname, c in (("visible", VISIBLE), ("occluded", OCCLUDED)):
+        if np.sum(rcls == c) < cfg.min_points:
+            flags.append(f"rec_few_{cname}")
+    evaluable = "few_visible" not in flags and "few_occluded" not in flags
+    cv, co = row["cd_visible"], row["cd_occluded"]
+    ratio = co / cv if cv > 0 else float("inf")
+    row.update({
+        "status": "ok", "flags": flags, "d4_evaluable": evaluable,
+        "d4_ratio": ratio if evaluable else float("nan"),
+        "d4_increase": ratio - 1.0 if evaluable else float("nan"),
+        "d4_pass": bool(co <= cfg.threshold * cv) if evaluable else None,
+        "align_scale": float(al.scale), "align_R": [float(x) for x in np.ravel(al.rotation)],
+        "align_t": [float(x) for x in np.ravel(al.translation)], "align_rmse_masked": rmse_masked,
+        "align_score": float(info["score"]), "align_start": int(al.start), "align_visible": int(info["visible_count"]),
+        "symmetry_index": sym_idx, "symmetry_rmse": sym_rmse,
+    })
+    return row
+
+
+def evaluate_objects(inputs: Sequence[OcclusionInput], cfg: D4Config = D4Config(),
+                     symmetries: Mapping[str, Symmetry] | None = None) -> list[dict]:
+    """Host entry point: one row per input, in order (bad inputs give a row with a ``status``; nothing
+    is dropped). Objects run one by one; within an object every start runs at once. ``symmetries``
+    defaults to the YCB-Video declarations."""
+    syms = declarations() if symmetries is None else symmetries
+    rows = []
+    for inp in inputs:
+        try:
+            rows.append(evaluate_object(inp, cfg, syms))
+        except Exception as exc:  # never crash the run on one object
+            rows.append({"object_id": inp.object_id, "status": "error", "reason": f"{type(exc).__name__}: {exc}",
+                         "flags": [], "d4_pass": None, "d4_evaluable": False})
+    return rows
+
+
+def summarise(rows, threshold: float = 1.10):
+    """Per-model D4 summary of result rows (list of dicts or a DataFrame with a ``model`` column; all
+    rows one model if absent) -> DataFrame: n, n_evaluable, n_flagged (too few points in a class),
+    n_failed (status != ok), median / q25 / q75 of ``d4_increase`` (relative, 0.1 = +10%), and the
+    share of evaluable objects meeting D4 with its 95% Wilson interval."""
+    import pandas as pd
+
+    from ..report.summary import wilson_interval
+
+    df = pd.DataFrame(rows) if not isinstance(rows, pd.DataFrame) else rows
+    if "model" not in df:
+        df = df.assign(model="all")
+    out = []
+    for model, g in df.groupby("model", sort=True):
+        ok = g[g["status"] == "ok"] if "status" in g else g
+        ev = ok[ok["d4_evaluable"].astype(bool)] if len(ok) else ok
+        inc = ev["d4_increase"].astype(float).to_numpy() if len(ev) else np.array([])
+        k = int(ev["d4_pass"].astype(bool).sum()) if len(ev) else 0
+        lo, hi = wilson_interval(k, len(ev))
+        q = np.quantile(inc, [0.25, 0.5, 0.75]) if len(inc) else [np.nan] * 3
+        out.append({"model": model, "n": len(g), "n_evaluable": len(ev), "n_flagged": len(ok) - len(ev),
+                    "n_failed": len(g) - len(ok), "d4_increase_q25": q[0], "d4_increase_median": q[1],
+                    "d4_increase_q75": q[2], "d4_share": k / len(ev) if len(ev) else np.nan,
+                    "d4_ci_low": lo, "d4_ci_high": hi, "d4_threshold": threshold})
+    return pd.DataFrame(out)
+
+
+def config_from_dict(d: Mapping | None, align_cfg: AlignConfig | None = None) -> tuple[D4Config | None, dict]:
+    """The ``occlusion`` Hydra group as a plain dict (+ the run's D1 ``AlignConfig``: starts, stages,
+    tolerances, backend) -> (D4Config, or None when ``enabled`` is false; symmetry declarations
+    {object_id: Symmetry}). Lengths in the yaml are millimetres (``_mm`` keys).
+    Raises ``jaxeval.runner.ConfigError`` on anything unworkable."""
+    from ..runner import ConfigError
+
+    d = dict(d or {})
+    if not d.get("enabled", True):
+        return None, {}
+    problems = []
+    vis = dict(d.get("visibility") or {})
+    try:
+        vcfg = VisibilityConfig(grid=int(vis.get("grid", 64)), splat=float(vis.get("splat", 1.5)),
+                                tol_abs=float(vis.get("tol_mm", 2.0)) * 1e-3,
+                                depth_tol_abs=float(vis.get("depth_tol_mm", 0.5)) * 1e-3,
+                                max_slope=float(vis.get("max_slope", 8.0)), use_normals=bool(vis.get("use_normals", True)))
+        cfg = D4Config(threshold=float(d.get("threshold", 1.10)), min_points=int(d.get("min_points", 50)),
+                       targets=str(d.get("targets", "full")),
+                       taus=tuple(float(t) * 1e-3 for t in d.get("fscore_taus_mm", (5.0, 10.0))),
+                       symmetry=bool(d.get("symmetry", True)),
+                       masked=MaskedAlignConfig(align=align_cfg or AlignConfig(), visibility=vcfg,
+                                                min_visible=int(d.get("min_visible", 8)),
+                                                min_visible_ratio=float(d.get("min_visible_ratio", 0.25))))
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"invalid occlusion config: {exc}") from exc
+    if cfg.threshold < 1.0:
+        problems.append(f"occlusion.threshold={cfg.threshold} must be >= 1 (a ratio cd_occluded / cd_visible)")
+    if cfg.min_points < 1:
+        problems.append("occlusion.min_points must be >= 1")
+    if cfg.targets not in ("full", "class"):
+        problems.append(f"occlusion.targets={cfg.targets!r} must be 'full' or 'class'")
+    if vcfg.grid < 4 or vcfg.splat <= 0 or vcfg.tol_abs < 0 or vcfg.depth_tol_abs < 0 or vcfg.max_slope <= 0:
+        problems.append("occlusion.visibility: grid >= 4, splat > 0, tolerances >= 0, max_slope > 0")
+    if not 0.0 <= cfg.masked.min_visible_ratio <= 1.0:
+        problems.append("occlusion.min_visible_ratio must be in [0, 1]")
+    n_cont = int(d.get("n_continuous", 12))
+    if n_cont < 1:
+        problems.append("occlusion.n_continuous must be >= 1")
+    if problems:
+        raise ConfigError("invalid config: " + "; ".join(problems))
+    try:
+        syms = declarations(d.get("symmetries"), d.get("symmetry_defaults", "ycbv"), n_cont)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(f"invalid occlusion.symmetries: {exc}") from exc
+    return cfg, syms
