@@ -5,6 +5,7 @@ defaults:
   - metric: d1_accuracy
   - align: coarse_to_fine
   - collision: default
+  - occlusion: default
   - _self_
 
 seed: 0                 # base seed: every sample's PRNG key derives from it and the sample's ids

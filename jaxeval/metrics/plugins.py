@@ -52,6 +52,76 @@ class CollisionMetric:
         return {"pairs": pairs, "scenes": scene_rows}
 
 
+def _prefixed(row: dict, prefix: str, keep: tuple[str, ...] = ()) -> dict:
+    """Result fields under ``prefix`` (unless they carry it or are in ``keep``); lists of flags joined."""
+    out = {}
+    for k, v in row.items():
+        if k == "object_id":
+            continue
+        if k == "flags" and isinstance(v, (list, tuple)):
+            v = ",".join(map(str, v))
+        out[k if k.startswith(prefix) or k in keep else prefix + k] = v
+    return out
+
+
+class OcclusionMetric:
+    """D4: visibility under the true camera, masked ICP, occluded vs visible Chamfer. Adds ``d4_*``
+    columns (and ``occlusion_fraction``) to every object row of scenes with a camera and masks."""
+
+    name = "d4"
+    tables: dict = {}
+
+    def __init__(self, cfg, symmetries):
+        self.cfg, self.symmetries = cfg, symmetries
+        self._alone: dict[tuple, np.ndarray] = {}
+
+    def _gt_depths(self, sr) -> np.ndarray:
+        """Each ground-truth object rendered alone [O, H, W] (shared by every model of the scene)."""
+        from ..geometry.visibility import render_alone
+
+        key = (sr.scene.dataset, sr.scene.scene_id)
+        if key not in self._alone:
+            sc = sr.scene
+            present = [i for i, o in enumerate(sr.objects) if o.gt is not None]
+            w, h = sc.image_size
+            depth = np.zeros((len(sr.objects), h, w), np.float32)
+            if present:
+                got = render_alone([sr.objects[i].gt for i in present],
+                                   [np.asarray(sr.objects[i].item.obj.pose_cam) for i in present], sc.K, sc.image_size)
+                depth[present] = got
+            self._alone = {key: depth}  # one scene at a time: models of a scene are consecutive
+        return self._alone[key]
+
+    def evaluate(self, scenes) -> dict[str, list[dict]]:
+        from . import occlusion
+        from ..geometry.visibility import mask_code_from_labels
+
+        todo, inputs = [], []
+        for sr in scenes:
+            sc = sr.scene
+            if sc.K is None or sc.labels is None or any(o.item.obj.pose_cam is None for o in sr.objects):
+                for o in sr.objects:
+                    o.row["d4_status"] = "no_camera"
+                continue
+            depths = self._gt_depths(sr)
+            for i, o in enumerate(sr.objects):
+                if not o.ok or o.rec_samples is None or o.gt_samples is None:
+                    o.row["d4_status"] = "no_reconstruction"
+                    continue
+                rp, rn, rv, _ = o.rec_samples
+                gp, gn, _, _ = o.gt_samples
+                inputs.append(occlusion.OcclusionInput(
+                    object_id=o.item.obj.object_id, rec_points=rp, rec_normals=rn, gt_points=gp, gt_normals=gn,
+                    pose_cam=np.asarray(o.item.obj.pose_cam, np.float64), K=np.asarray(sc.K, np.float64),
+                    gt_area=float(o.gt.area), mask_code=mask_code_from_labels(sc.labels, i, depths[i] > 0),
+                    rec_valid=bool(rv), scale=float(o.row["align_scale"]), gt_depth=depths[i]))
+                todo.append(o)
+        if inputs:
+            for o, got in zip(todo, occlusion.evaluate_objects(inputs, self.cfg, self.symmetries)):
+                o.row.update(_prefixed(got, "d4_", keep=("occlusion_fraction",)))
+        return {}
+
+
 def _section(cfg: dict, name: str) -> dict | None:
     sec = cfg.get(name)
     if not sec or not sec.get("enabled", True):
@@ -72,4 +142,11 @@ def build_metrics(cfg: dict, seed: int = 0) -> list[Any]:
         if placement not in PLACEMENTS:
             raise ConfigError(f"collision.placement={placement!r} must be one of {PLACEMENTS}")
         out.append(CollisionMetric(collision.config_from_dict({**sec, "seed": seed}), placement))
+    if (cfg.get("occlusion") or {}).get("enabled", False):
+        from ..runner import d1_config
+        from . import occlusion
+
+        d4, syms = occlusion.config_from_dict(cfg["occlusion"], d1_config(cfg).align)
+        if d4 is not None:
+            out.append(OcclusionMetric(d4, syms))
     return out
