@@ -139,7 +139,7 @@ def bench_align(args) -> dict:
     models = P.load_models(args.models)
     items = [it for it in P.protocol_set(models, 126) if it.object_id == args.object and it.probe == args.probe]
     it = items[0]
-    cfg = accuracy.D1Config(n_points=args.points, align=A.AlignConfig(n_starts=args.starts))
+    cfg = accuracy.D1Config(n_points=args.points, align=_align_config(args))
     g = P.sample_set([it.gt], [0], cfg, 1)
     r = P.sample_set([it.rec], [1000], cfg, 1)
     scale = A.scale_from_sigmas(jnp.asarray(g[3][0]), jnp.asarray(r[3][0]))
@@ -211,7 +211,7 @@ def bench_d1(args) -> dict:
     t0 = time.perf_counter()
     items = P.protocol_set(models, args.objects)
     t_prep = time.perf_counter() - t0
-    cfg = accuracy.D1Config(n_points=args.points, align=A.AlignConfig(n_starts=args.starts))
+    cfg = accuracy.D1Config(n_points=args.points, align=_align_config(args))
     batch = args.batch or auto_batch_size(cfg, len(items))
     rows, mem = {}, {}
     t0 = time.perf_counter()
@@ -225,7 +225,8 @@ def bench_d1(args) -> dict:
     n = len(items)
     rows["jaxeval (sample + scale + align + Chamfer)"] = [w / n for w in warm]
     mem["jaxeval (sample + scale + align + Chamfer)"] = _peak_bytes()
-    result = {"workload": "d1", "objects": n, "points": args.points, "starts": args.starts, "batch": batch,
+    result = {"workload": "d1", "objects": n, "stages": [dataclasses.astuple(s_) for s_ in cfg.align.stages],
+              "nn_blocks": os.environ.get("JAXEVAL_PALLAS_BLOCKS", "default"), "points": args.points, "starts": args.starts, "batch": batch,
               "unit": "seconds per object", "first_run_s_incl_compile": t_first, "probe_build_s": t_prep,
               "cd_median": float(np.median(out["cd"]))}
     sub = items[: args.ref_objects]
@@ -248,6 +249,21 @@ def bench_d1(args) -> dict:
         rows["scipy cKDTree float64 pipeline (all cores)"] = [(time.perf_counter() - t0) / len(sub)]
         result["scipy_vs_jaxeval_cd_rel"] = [float(abs(s["cd"] - out["cd"][k]) / s["cd"]) for k, s in enumerate(sp)]
         result["scipy_same_start"] = [int(s["start"]) == int(out["align_start"][k]) for k, s in enumerate(sp)]
+    if args.exhaustive_from:
+        z = np.load(args.exhaustive_from)
+        meta = json.loads(str(z["meta"]))
+        m = min(len(meta), n)
+        assert all(meta[k]["object_id"] == items[k].object_id and meta[k]["probe"] == items[k].probe for k in range(m))
+        ref_all = z["exh_ref"][:m]
+        ref_min, ref_arg = ref_all.min(1), ref_all.argmin(1)
+        gap = (out["align_rmse"][:m] - ref_min) / ref_min
+        from_ours = ref_all[np.arange(m), out["align_start"][:m].astype(int)]
+        result.update(exhaustive_objects=m, exhaustive_max_gap=float(gap.max()),
+                      exhaustive_n_over_0p1pct=int((gap > 1e-3).sum()),
+                      exhaustive_same_start=int((out["align_start"][:m] == ref_arg).sum()),
+                      exhaustive_winner_gap_max=float(((from_ours - ref_min) / ref_min).max()),
+                      exhaustive_worst=[f"{items[k].object_id}/{items[k].probe}/{items[k].seed}: {100 * gap[k]:+.4f}%"
+                                        for k in np.argsort(-gap)[:5]])
     if args.check_exhaustive:
         nn = NN.traced_method("auto")
 
@@ -279,6 +295,18 @@ def bench_d1(args) -> dict:
                                         for k in np.argsort(-gap)[:5]])
     result.update(times=rows, device_bytes=mem, reference="scipy cKDTree float64 pipeline (all cores)")
     return result
+
+
+def _align_config(args):
+    from ..geometry import align as A
+
+    if not args.stages:
+        return A.AlignConfig(n_starts=args.starts)
+    st = []
+    for part in args.stages.split(","):
+        ns, nt, it, keep = (int(x) for x in part.split(":"))
+        st.append(A.Stage(ns, nt, it, keep))
+    return A.AlignConfig(n_starts=args.starts, stages=tuple(st))
 
 
 def _report(result: dict) -> str:
@@ -327,6 +355,10 @@ def main(argv=None) -> None:
     ap.add_argument("--exhaustive-batch", type=int, default=8)
     ap.add_argument("--ref-objects", type=int, default=2, help="d1: objects timed with the scipy reference")
     ap.add_argument("--naive", action="store_true", help="d1: also time the tiled XLA brute-force pipeline")
+    ap.add_argument("--stages", default="", help="alignment schedule n_source:n_target:max_iters:keep,... "
+                    "(default: AlignConfig's)")
+    ap.add_argument("--exhaustive-from", default="", help="d1: reference per-start RMSEs from a schedule study "
+                    "(same objects, samples and scales) instead of --check-exhaustive")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--models", default=os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))
     ap.add_argument("--out", default=None, help="JSON output path (default bench_<workload>.json)")

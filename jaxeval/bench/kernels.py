@@ -38,6 +38,7 @@ def main(argv=None) -> None:
     ap.add_argument("--points", type=int, default=10_000)
     ap.add_argument("--starts", type=int, default=512)
     ap.add_argument("--out", default="bench_kernels.json")
+    ap.add_argument("--best-out", default=None, help="write the fastest exact block config (JAXEVAL_PALLAS_BLOCKS)")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
     n = args.points
@@ -48,9 +49,8 @@ def main(argv=None) -> None:
     res = {"device": str(jax.devices()[0].device_kind), "jax": jax.__version__, "blocks": {}}
     exact = np.asarray(NN.nn_index(q, ref, mask, method="brute"))
     d_exact = np.linalg.norm(np.asarray(q) - np.asarray(ref)[exact], axis=1)
-    for bq, br, w, ns in [(64, 64, 4, 1), (64, 64, 4, 2), (128, 32, 4, 1), (32, 128, 4, 1), (128, 64, 4, 1),
-                          (128, 64, 8, 1), (64, 128, 4, 1), (128, 128, 8, 1), (128, 128, 8, 2), (256, 64, 8, 1),
-                          (64, 32, 2, 1), (32, 64, 2, 1)]:
+    for bq, br, w, ns in [(64, 64, 4, 1), (128, 32, 4, 1), (32, 128, 4, 1), (128, 64, 8, 1), (64, 128, 4, 1),
+                          (128, 128, 8, 1)]:
         try:
             c, cols = NP.prepare_ref(ref, mask, br)
             f1 = jax.jit(lambda a: NP.argmin_prepared(a, c, cols, block_q=bq, block_r=br, num_warps=w, num_stages=ns))
@@ -58,7 +58,7 @@ def main(argv=None) -> None:
             d = np.linalg.norm(np.asarray(q) - np.asarray(ref)[idx], axis=1)
             t1 = _t(lambda: f1(q))
             ts = _t(lambda: f1(qs), 3)
-            res["blocks"][f"{bq}x{br}w{w}s{ns}"] = {"t_10k": t1, "t_icp_step": ts, "max_abs_dd": float(np.abs(d - d_exact).max()),
+            res["blocks"][f"{bq},{br},{w},{ns}"] = {"t_10k": t1, "t_icp_step": ts, "max_abs_dd": float(np.abs(d - d_exact).max()),
                                                "same_idx": float((idx == exact).mean()),
                                                "gdist_per_s": args.starts * n * n / ts / 1e9}
             print(f"block {bq}x{br} warps {w} stages {ns}: 10k x 10k {t1 * 1e3:.3f} ms; ICP step {ts * 1e3:.2f} ms "
@@ -85,6 +85,12 @@ def main(argv=None) -> None:
     print(f"fit 512 x {n}: {res['fit_512'] * 1e3:.3f} ms; svd 512 3x3: {res['svd_512'] * 1e3:.3f} ms", flush=True)
     with open(args.out, "w") as f:
         json.dump(res, f, indent=2)
+    good = {k: v for k, v in res["blocks"].items() if v["max_abs_dd"] < 1e-6}
+    if args.best_out and good:
+        best = min(good, key=lambda k: good[k]["t_icp_step"] + 512 * good[k]["t_10k"])
+        print("fastest block config:", best, flush=True)
+        with open(args.best_out, "w") as f:
+            f.write(best)
 
 
 if __name__ == "__main__":

@@ -117,6 +117,38 @@ def simulate(data: dict, stages: list[tuple[str, int]], dedupe_deg: float = 10.0
             "worst": [int(i) for i in np.argsort(-gaps)[:5]], "gaps": gaps}
 
 
+def schedule_cost(stages: list[tuple[str, int]], n_starts: int = 512, n_points: int = 10_000,
+                  last_iters: int = 100) -> float:
+    """Worst-case distance evaluations of a schedule (starts in x source x target x iterations)."""
+    cost, s_in = 0.0, n_starts
+    for name, keep in stages:
+        ns, nt, it = CANDIDATES[name]
+        cost += s_in * ns * nt * it
+        s_in = min(keep, s_in)
+    return cost + s_in * n_points * n_points * last_iters
+
+
+def best_schedule(data: dict, tol: float = 1e-3):
+    """The cheapest of DEFAULT_SCHEDULES (``schedule_cost``) whose pruned winner is within ``tol``
+    of the exhaustive reference on every studied object -> (stages, simulate result) or None."""
+    ok = []
+    for sch in DEFAULT_SCHEDULES:
+        if all(f"{n}_rmse" in data for n, _ in sch):
+            res = simulate(data, sch, tol=tol)
+            if res["n_bad"] == 0:
+                ok.append((schedule_cost(sch), sch, res))
+    if not ok:
+        return None
+    _, sch, res = min(ok, key=lambda x: x[0])
+    return sch, res
+
+
+def stages_arg(stages: list[tuple[str, int]], last_iters: int = 100) -> str:
+    """The ``--stages`` string of the benchmarks for a schedule (last stage full resolution)."""
+    parts = [f"{CANDIDATES[n][0]}:{CANDIDATES[n][1]}:{CANDIDATES[n][2]}:{k}" for n, k in stages]
+    return ",".join(parts + [f"0:0:{last_iters}:1"])
+
+
 DEFAULT_SCHEDULES = [
     [("s64x512", 32), ("s512x2048", 8)],          # the issue-2 schedule
     [("s64x512", 64), ("s512x2048", 8)],
@@ -151,6 +183,7 @@ def main(argv=None) -> None:
     ap.add_argument("--budget-s", type=float, default=1e9, help="stop after this many seconds")
     ap.add_argument("--out", default="schedule_study.npz")
     ap.add_argument("--simulate", default=None, help="only simulate schedules on a saved study")
+    ap.add_argument("--best-out", default=None, help="write the cheapest exact schedule's --stages string here")
     args = ap.parse_args(argv)
     if args.simulate:
         data = dict(np.load(args.simulate))
@@ -195,7 +228,13 @@ def main(argv=None) -> None:
         if all(f"{n}_rmse" in data for n, _ in sch):
             res = simulate(data, sch)
             print(f"{str(sch):60s} max gap {100 * res['max_gap']:+.4f}%  objects > 0.1%: {res['n_bad']}"
+                  f"  cost {schedule_cost(sch):.2e}"
                   f"  worst {[meta[i]['object_id'] + '/' + meta[i]['probe'] for i in res['worst'][:3]]}")
+    best = best_schedule(data)
+    print("cheapest exact schedule:", None if best is None else (best[0], stages_arg(best[0])))
+    if args.best_out and best is not None:
+        with open(args.best_out, "w") as f:
+            f.write(stages_arg(best[0]))
 
 
 def AlignConfig_last() -> tuple[int, float]:

@@ -21,14 +21,25 @@ meant for tests; ``nn.nn_index`` uses the tiled XLA brute force or the k-d tree 
 from __future__ import annotations
 
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
-DEFAULT_BLOCK_Q = 64
-DEFAULT_BLOCK_R = 64
-DEFAULT_WARPS = 4
+
+def _env_blocks():
+    """Block sizes (block_q, block_r, num_warps, num_stages), overridable for tuning runs with
+    JAXEVAL_PALLAS_BLOCKS="64,64,4,1" (see PERFORMANCE.md for the measured choice)."""
+    got = os.environ.get("JAXEVAL_PALLAS_BLOCKS", "")
+    try:
+        bq, br, w, ns = (int(x) for x in got.split(","))
+        return bq, br, w, ns
+    except ValueError:
+        return 64, 64, 4, 1
+
+
+DEFAULT_BLOCK_Q, DEFAULT_BLOCK_R, DEFAULT_WARPS, DEFAULT_STAGES = _env_blocks()
 
 
 def _compiler_params(num_warps: int, num_stages: int):
@@ -96,7 +107,7 @@ def prepare_ref(ref, ref_mask, block_r: int = DEFAULT_BLOCK_R):
 
 @functools.partial(jax.jit, static_argnames=("block_q", "block_r", "num_warps", "num_stages", "interpret"))
 def argmin_prepared(query, centre, rcols, active=None, *, block_q: int = DEFAULT_BLOCK_Q,
-                    block_r: int = DEFAULT_BLOCK_R, num_warps: int = DEFAULT_WARPS, num_stages: int = 1,
+                    block_r: int = DEFAULT_BLOCK_R, num_warps: int = DEFAULT_WARPS, num_stages: int = DEFAULT_STAGES,
                     interpret: bool = False):
     """query [N, 3]; (centre, rcols) from ``prepare_ref``; active [N] bool or None -> idx [N] int32."""
     query = jax.lax.stop_gradient(query).astype(jnp.float32)
