@@ -250,3 +250,14 @@ def test_tilt_loss_forward_and_reverse_agree(ycb):
     g = jax.grad(tilt_loss)(v0, prob)
     gf = jax.jacfwd(tilt_loss)(v0, prob)
     np.testing.assert_allclose(np.asarray(gf), np.asarray(g), atol=1e-5 * float(jnp.max(jnp.abs(g))) + 1e-7)
+
+
+def test_fast_leaves_equal_put_model(ycb):
+    """The fast path (leaves read from the MjModel) equals mjx.put_model leaf by leaf."""
+    for mesh in (ycb("006_mustard_bottle"), ycb("037_scissors"), trimesh.creation.box((0.1, 0.08, 0.06))):
+        mj = MM.build_mjmodel(MM.mass_model(mesh, CFG), CFG)
+        slow, _ = MM.canonical_leaves(mj, CFG)
+        fast, _ = MM.fast_leaves(mj, CFG)
+        assert len(slow) == len(fast)
+        for a, b in zip(slow, fast):
+            assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b, equal_nan=True)

@@ -189,11 +189,13 @@ def test_bad_input_never_crashes(ycb):
     nan = trimesh.creation.box((0.1, 0.1, 0.1))
     nan.vertices[0] = np.nan
     box = trimesh.creation.box((0.1, 0.08, 0.06))
-    rows = S.evaluate_objects([flat, tiny, nan, None, box], [np.array([0, 0, 1.0]), [0, 0, 1], [0, 0, 1],
-                                                            [0, 0, 1], [np.nan, 0, 0]], CFG)
-    assert [r["d3_status"] for r in rows] == ["degenerate", "degenerate", "degenerate", "no_mesh", "no_up"]
-    for r in rows:
+    rows = S.evaluate_objects([flat, tiny, nan, None, box, box], [np.array([0, 0, 1.0]), [0, 0, 1], [0, 0, 1],
+                                                                 [0, 0, 1], [np.nan, 0, 0], [0, 0, 1]], CFG)
+    assert [r["d3_status"] for r in rows] == ["degenerate", "degenerate", "degenerate", "no_mesh", "no_up", "ok"]
+    for r in rows[:5]:
         assert r["d3_pass_5"] is False and r["d3_pass_20"] is False and r["d3_reason"]
+    # an 8-vertex hull (padded to maxhullvert) in the same batch: a box on its face is stable
+    assert rows[5]["d3_hull_vertices"] == 8 and rows[5]["d3_pass_5"] and rows[5]["d3_n_candidates"] == 6
     off = S.evaluate_objects([box], [[0, 0, 1.0]], S.D3Config(enabled=False))
     assert off[0]["d3_status"] == "disabled"
     with pytest.raises(ValueError):

@@ -172,23 +172,45 @@ def _mesh_key(mesh: trimesh.Trimesh) -> str:
     return h.hexdigest()
 
 
-def prepare_objects(meshes: Sequence[trimesh.Trimesh], cfg: D3Config) -> list[MM.ObjectModel]:
-    """Host: ``ObjectModel`` per mesh (cached by mesh content and ``cfg.sim``); never raises."""
-    out = []
+def prepare_objects(meshes: Sequence[trimesh.Trimesh], cfg: D3Config, workers: int | None = None
+                    ) -> list[MM.ObjectModel]:
+    """Host: ``ObjectModel`` per mesh (cached by mesh content and ``cfg.sim``; identical meshes in one
+    call are built once); never raises. New meshes are built on ``workers`` threads (default: up to 8
+    cores; the mass model and MuJoCo's compiler spend most of their time outside the GIL)."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    keys: list = []
+    todo: dict = {}
     for mesh in meshes:
         if mesh is None or not hasattr(mesh, "vertices"):
-            out.append(MM.ObjectModel("no_mesh", "no mesh"))
+            keys.append(None)
             continue
         key = (_mesh_key(mesh), cfg.sim)
-        obj = _CACHE.get(key)
-        if obj is None:
-            obj = MM.build_object(mesh, cfg.sim)
-            if cfg.cache_size > 0:
-                _CACHE[key] = obj
-                while len(_CACHE) > cfg.cache_size:
-                    _CACHE.popitem(last=False)
+        keys.append(key)
+        if key not in _CACHE and key not in todo:
+            todo[key] = mesh
+    n_workers = workers if workers is not None else min(8, os.cpu_count() or 1)
+    built: dict = {}
+    if todo:
+        items = list(todo.items())
+        if n_workers > 1 and len(items) > 1:
+            with ThreadPoolExecutor(n_workers) as ex:
+                objs = list(ex.map(lambda kv: MM.build_object(kv[1], cfg.sim), items))
         else:
+            objs = [MM.build_object(m, cfg.sim) for _, m in items]
+        built = {k: o for (k, _), o in zip(items, objs)}
+    out = []
+    for key in keys:
+        if key is None:
+            out.append(MM.ObjectModel("no_mesh", "no mesh"))
+            continue
+        obj = _CACHE.get(key) or built[key]
+        if cfg.cache_size > 0:
+            _CACHE[key] = obj
             _CACHE.move_to_end(key)
+            while len(_CACHE) > cfg.cache_size:
+                _CACHE.popitem(last=False)
         out.append(obj)
     return out
 
@@ -234,17 +256,60 @@ def _fail_row(status: str, reason: str, flags: list[str], cfg: D3Config) -> dict
     return row
 
 
-def evaluate_objects(meshes: Sequence[trimesh.Trimesh], up_obj: Sequence[np.ndarray], cfg: D3Config) -> list[dict]:
+def plan_rollouts(objs_ok: Sequence[MM.ObjectModel], cands: Sequence[dict], cfg: D3Config) -> dict:
+    """Rollouts for the candidates within the largest threshold: object-major, then candidate, then
+    azimuth (each object's block padded to a multiple of 8, see ``rollout.simulate``). Returns
+    ``obj [R]`` (index into objs_ok), ``up [R, 3]`` (candidate up, object frame), ``qpos0 [R, 7]`` and
+    ``slots`` (per rollout ``(object, candidate position)`` or None for padding)."""
+    tmax = cfg.max_threshold
+    r_obj, r_up, r_az, slots = [], [], [], []
+    az = np.arange(cfg.n_perturb) * (2 * np.pi / cfg.n_perturb)
+    for k, c in enumerate(cands):
+        sel = np.flatnonzero(c["tilt_deg"] <= tmax)
+        n_obj_rollouts = 0
+        for j in sel:
+            for a in az:
+                r_obj.append(k)
+                r_up.append(c["up"][j])
+                r_az.append(a)
+                slots.append((k, int(j)))
+                n_obj_rollouts += 1
+        while n_obj_rollouts % 8:
+            r_obj.append(k)
+            r_up.append(c["up"][sel[0]])
+            r_az.append(0.0)
+            slots.append(None)
+            n_obj_rollouts += 1
+    if not r_obj:
+        return {"obj": np.zeros(0, np.int64), "up": np.zeros((0, 3)), "qpos0": np.zeros((0, 7)), "slots": []}
+    r_obj = np.asarray(r_obj)
+    r_up = np.asarray(r_up)
+    R0 = RO.perturbed_rotations(r_up, np.asarray(r_az), np.radians(cfg.perturb_deg))
+    nv = max(len(o.hull_vertices) for o in objs_ok)
+    hv = [np.concatenate([o.hull_vertices, np.repeat(o.hull_vertices[:1], nv - len(o.hull_vertices), 0)])
+          for o in objs_ok]  # repeating a vertex leaves the lowest point unchanged
+    q0 = RO.initial_qpos(np.stack([hv[k] for k in r_obj]), np.stack([objs_ok[k].com for k in r_obj]), R0)
+    return {"obj": r_obj, "up": r_up, "qpos0": q0, "slots": slots}
+
+
+def evaluate_objects(meshes: Sequence[trimesh.Trimesh], up_obj: Sequence[np.ndarray], cfg: D3Config,
+                     timings: dict | None = None) -> list[dict]:
     """D3 for a batch of objects (any mix of meshes: one compiled rollout kernel). ``meshes[i]`` in its
     object frame (metres), ``up_obj[i] [3]`` world up in that frame at the scene pose. Returns one dict
     of ``d3_*`` columns per object (see the module docstring); bad input gives a row with
-    ``d3_status != "ok"`` and every ``d3_pass_*`` False, never an exception."""
+    ``d3_status != "ok"`` and every ``d3_pass_*`` False, never an exception. ``timings``, if given,
+    receives seconds per phase (``prepare``, ``candidates``, ``rollouts``) and ``n_rollouts``."""
+    import time
+
     if len(meshes) != len(up_obj):
         raise ValueError(f"{len(meshes)} meshes but {len(up_obj)} up vectors")
+    tm = timings if timings is not None else {}
     rows: list[dict | None] = [None] * len(meshes)
     if not cfg.enabled:
         return [_fail_row("disabled", "stability disabled in config", [], cfg) for _ in meshes]
+    t0 = time.perf_counter()
     objs = prepare_objects(meshes, cfg)
+    tm["prepare"] = time.perf_counter() - t0
     ok, ups = [], []
     for i, (o, u) in enumerate(zip(objs, up_obj)):
         u = np.asarray(u, np.float64).reshape(-1) if u is not None else np.full(3, np.nan)
@@ -255,47 +320,26 @@ def evaluate_objects(meshes: Sequence[trimesh.Trimesh], up_obj: Sequence[np.ndar
         else:
             ok.append(i)
             ups.append(u / np.linalg.norm(u))
+    tm.update(candidates=0.0, rollouts=0.0, n_rollouts=0)
     if not ok:
         return rows  # type: ignore[return-value]
-    cands = find_candidates([objs[i] for i in ok], np.asarray(ups), cfg)
-
-    # rollouts: object-major, candidate, azimuth (blocks of n_perturb, see rollout.simulate)
-    tmax = cfg.max_threshold
-    r_obj, r_cand, r_up, r_az = [], [], [], []
-    az = np.arange(cfg.n_perturb) * (2 * np.pi / cfg.n_perturb)
-    pad_block = -(-cfg.n_perturb // 8) * 8  # keep each object's block a multiple of 8 rollouts
-    slots = []  # (local object position, candidate position) per rollout, None for padding
-    for k, (i, c) in enumerate(zip(ok, cands)):
-        sel = np.flatnonzero(c["tilt_deg"] <= tmax)
-        n_obj_rollouts = 0
-        for j in sel:
-            for a in az:
-                r_obj.append(k)
-                r_up.append(c["up"][j])
-                r_az.append(a)
-                slots.append((k, int(j)))
-                n_obj_rollouts += 1
-        while n_obj_rollouts % pad_block:
-            r_obj.append(k)
-            r_up.append(c["up"][sel[0]])
-            r_az.append(0.0)
-            slots.append(None)
-            n_obj_rollouts += 1
+    t0 = time.perf_counter()
     objs_ok = [objs[i] for i in ok]
-    if r_obj:
-        r_obj = np.asarray(r_obj)
-        r_up = np.asarray(r_up)
-        R0 = RO.perturbed_rotations(r_up, np.asarray(r_az), np.radians(cfg.perturb_deg))
-        nv = max(len(o.hull_vertices) for o in objs_ok)
-        hv = [np.concatenate([o.hull_vertices, np.repeat(o.hull_vertices[:1], nv - len(o.hull_vertices), 0)])
-              for o in objs_ok]  # repeating a vertex leaves the lowest point unchanged
-        q0 = RO.initial_qpos(np.stack([hv[k] for k in r_obj]), np.stack([objs_ok[k].com for k in r_obj]), R0)
-        qpos, qvel = RO.simulate(objs_ok, r_obj, q0, cfg.sim, chunk=cfg.chunk, models_per_chunk=cfg.chunk // 8)
-        tilt = RO.final_tilt_deg(qpos.astype(np.float64), r_up)
+    cands = find_candidates(objs_ok, np.asarray(ups), cfg)
+    plan = plan_rollouts(objs_ok, cands, cfg)
+    slots = plan["slots"]
+    tm["candidates"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if slots:
+        qpos, qvel = RO.simulate(objs_ok, plan["obj"], plan["qpos0"], cfg.sim, chunk=cfg.chunk,
+                                 models_per_chunk=cfg.chunk // 8)
+        tilt = RO.final_tilt_deg(qpos.astype(np.float64), plan["up"])
         lin = np.linalg.norm(qvel[:, :3], axis=1)
         ang = np.linalg.norm(qvel[:, 3:], axis=1)
         finite = np.all(np.isfinite(qpos), axis=1) & np.all(np.isfinite(qvel), axis=1)
         at_rest = finite & (lin < cfg.rest_lin_vel) & (ang < cfg.rest_ang_vel)
+    tm["rollouts"] = time.perf_counter() - t0
+    tm["n_rollouts"] = len(slots)
     per_obj: dict[int, list] = {k: [] for k in range(len(ok))}
     for r, s in enumerate(slots):
         if s is not None:

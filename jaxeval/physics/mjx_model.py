@@ -273,6 +273,46 @@ def template(cfg: SimConfig):
     return treedef, shapes, jax.tree_util.tree_unflatten(treedef, [jax.numpy.asarray(x) for x in leaves])
 
 
+@functools.lru_cache(maxsize=8)
+def _leaf_sources(cfg: SimConfig) -> tuple:
+    """Per template leaf: (source path, dtype, shape); the path names the MjModel attribute it comes from."""
+    import jax
+
+    _, _, tmpl = template(cfg)
+    out = []
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tmpl)[0]:
+        keys = tuple(getattr(k, "name", getattr(k, "idx", None)) for k in path)
+        out.append((keys, np.dtype(leaf.dtype), tuple(leaf.shape)))
+    return tuple(out)
+
+
+def fast_leaves(mj, cfg: SimConfig) -> tuple[list[np.ndarray], object]:
+    """``canonical_leaves`` without ``put_model``'s per-shape device transfers: every leaf read
+    straight from the MjModel (what put_model copies) plus MJX's own hull processing
+    (``mujoco.mjx._src.mesh.convex``). ``tests/test_physics.py`` checks it equals put_model leaf by leaf."""
+    from mujoco.mjx._src import mesh as mjx_mesh
+    from mujoco.mjx._src.types import ConvexMesh
+
+    convex = mjx_mesh.convex(mj, 0)
+    convex = ConvexMesh(*[np.asarray(getattr(convex, f)) for f in ("vert", "face", "face_normal", "edge", "edge_face_normal")])
+    padded = pad_convex(convex, cfg)
+    leaves = []
+    for keys, dtype, shape in _leaf_sources(cfg):
+        if keys[0] == "_impl" and keys[1] == "mesh_convex":
+            v = getattr(padded, keys[3])
+        elif keys[0] in ("opt", "stat"):
+            v = getattr(getattr(mj, keys[0]), keys[-1])
+        elif len(keys) == 1:
+            v = getattr(mj, keys[0])
+        else:
+            raise KeyError(keys)
+        v = np.asarray(v)
+        if v.size != int(np.prod(shape)):
+            raise ValueError(f"leaf {keys}: {v.shape} does not fit the template's {shape}")
+        leaves.append(v.reshape(shape).astype(dtype, copy=False))
+    return leaves, convex
+
+
 def canonical_leaves(mj, cfg: SimConfig) -> tuple[list[np.ndarray], object]:
     """Flattened MJX model leaves of ``mj`` with padded hull arrays, in the template's leaf order;
     also the unpadded ``ConvexMesh`` MJX built (vertices in the mesh frame)."""
@@ -308,8 +348,9 @@ def hull_planes(vert: np.ndarray, pos: np.ndarray, mat: np.ndarray) -> tuple[np.
     return v, n, d
 
 
-def build_object(mesh: trimesh.Trimesh, cfg: SimConfig) -> ObjectModel:
-    """Mesh in its object frame (metres) -> ``ObjectModel``; never raises (status says why)."""
+def build_object(mesh: trimesh.Trimesh, cfg: SimConfig, fast: bool = True) -> ObjectModel:
+    """Mesh in its object frame (metres) -> ``ObjectModel``; never raises (status says why).
+    ``fast=False`` goes through ``mjx.put_model`` (slower: device transfers per new hull shape)."""
     v = np.asarray(mesh.vertices, np.float64)
     if len(v) < 4 or len(mesh.faces) < 4:
         return ObjectModel("degenerate", "fewer than 4 vertices or faces")
@@ -326,7 +367,7 @@ def build_object(mesh: trimesh.Trimesh, cfg: SimConfig) -> ObjectModel:
         status = "degenerate" if "convex hull" in msg or "coplanar" in msg else "mujoco_failed"
         return ObjectModel(status, msg[:300], mm.flags)
     try:
-        leaves, convex = canonical_leaves(mj, cfg)
+        leaves, convex = fast_leaves(mj, cfg) if fast else canonical_leaves(mj, cfg)
     except Exception as exc:  # noqa: BLE001
         return ObjectModel("mjx_failed", f"{type(exc).__name__}: {exc}"[:300], mm.flags)
     pos = np.asarray(mj.geom_pos[1], np.float64)
