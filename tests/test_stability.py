@@ -203,8 +203,9 @@ def test_bad_input_never_crashes(ycb):
 
 
 def test_open_mesh_is_flagged_and_filled(ycb):
-    """A mug with its base removed (the flat_base_removed probe): flagged, voxel-filled mass whose
-    centre lies within 5 mm of the ground truth's, and still simulated."""
+    """A mug with its base removed (the flat_base_removed probe): flagged and voxel-filled. The hole
+    leaks into the interior, so the fill is a shell of voxel thickness (documented): its centre of
+    mass sits about a centimetre above the solid's, laterally within a few millimetres."""
     gt = ycb("025_mug")
     z = gt.vertices[gt.faces][:, :, 2].mean(1)
     drop = (z <= gt.vertices[:, 2].min() + 0.005) & (gt.face_normals[:, 2] < -0.5)
@@ -216,8 +217,9 @@ def test_open_mesh_is_flagged_and_filled(ycb):
     assert "d3_mass_not_watertight" in rows[0]["d3_flags"] and "d3_mass_voxel_fill" in rows[0]["d3_flags"]
     assert rows[1]["d3_flags"] == []
     assert rows[0]["d3_status"] == "ok" and rows[0]["d3_n_candidates"] > 0
-    assert np.linalg.norm(np.subtract(rows[0]["d3_com"], rows[1]["d3_com"])) < 0.005 + 0.01  # shell: higher COM
-    assert rows[1]["d3_pass_5"]
+    dc = np.subtract(rows[0]["d3_com"], rows[1]["d3_com"])
+    assert np.linalg.norm(dc[:2]) < 0.005 and 0.003 < dc[2] < 0.02  # shell: higher COM
+    assert rows[1]["d3_pass_5"] and rows[0]["d3_pass_5"]
 
 
 def test_config_from_dict():

@@ -1,1 +1,14 @@
-"""Physics for D3 stability: mass model, canonical padded MJX models, hull candidates, rollouts, tilt loss."""
+"""Physics for D3 stability: mass model and canonical padded MJX models (``mjx_model``), resting-pose
+candidates over padded hulls (``hull``), batched MJX rollouts (``rollout``), short-horizon tilt loss
+(``loss``). Importing this package does not import MuJoCo; the submodules do when used."""
+
+
+def __getattr__(name):  # lazy: keep `import jaxeval` free of MuJoCo
+    if name in ("tilt_loss", "make_tilt_problem", "TiltProblem"):
+        from . import loss
+
+        return getattr(loss, name)
+    raise AttributeError(name)
+
+
+__all__ = ["tilt_loss", "make_tilt_problem", "TiltProblem"]
