@@ -5,6 +5,7 @@ defaults:
   - metric: d1_accuracy
   - align: coarse_to_fine
   - collision: default
+  - stability: default
   - occlusion: default
   - _self_
 

@@ -122,6 +122,95 @@ class OcclusionMetric:
         return {}
 
 
+def table_offset(scene) -> float | None:
+    """The table plane as ``up_cam . x = offset`` (camera frame, metres), from whichever the dataset
+    has: the synthetic scenes' exact plane, or the loaders' RANSAC fit; None if unknown."""
+    plane = scene.meta.get("table_plane_cam")
+    if plane is not None and scene.up_cam is not None:
+        n = np.asarray(plane[:3], np.float64)
+        return float(-plane[3] / np.linalg.norm(n))
+    fit = scene.meta.get("table_plane") or {}
+    if fit.get("status", "ok") == "ok" and fit.get("offset") is not None:
+        return float(fit["offset"])
+    return None
+
+
+class StabilityMetric:
+    """D3: resting-pose candidates within the tilt thresholds, perturbed MJX rollouts. Adds ``d3_*``
+    columns for the reconstruction (placed by the D1 alignment in the ground truth's object frame,
+    or by the model's own pose) and ``gt_d3_*`` for the ground truth at its pose (the control, computed
+    once per ground-truth instance). Objects that do not rest on the table at their ground-truth
+    pose (stacked, leaning) are simulated but flagged ``d3_excluded`` (PROTOCOL.md 5)."""
+
+    name = "d3"
+    tables: dict = {}
+
+    def __init__(self, cfg, placement: str = "aligned"):
+        self.cfg, self.placement = cfg, placement
+        self._control: dict[tuple, dict] = {}
+
+    @staticmethod
+    def _gt_key(o) -> tuple:
+        return o.item.scene.dataset, o.item.scene.scene_id, o.item.obj.object_id, id(o.item.scene)
+
+    def evaluate(self, scenes) -> dict[str, list[dict]]:
+        import trimesh
+
+        from . import stability
+
+        meshes, ups, targets = [], [], []
+        new_gt: dict[tuple, int] = {}
+        todo = []
+        for sr in scenes:
+            sc = sr.scene
+            if sc.up_cam is None or any(o.item.obj.pose_cam is None for o in sr.objects):
+                for o in sr.objects:
+                    o.row["d3_status"] = "no_up"
+                continue
+            up_cam = np.asarray(sc.up_cam, np.float64)
+            offset = table_offset(sc)
+            for o in sr.objects:
+                pose = np.asarray(o.item.obj.pose_cam, np.float64)
+                up_obj = pose[:3, :3].T @ up_cam
+                if o.gt is not None:
+                    rest = stability.rests_on_table(
+                        np.asarray(o.gt.vertices), pose, up_cam, offset,
+                        com_obj=o.gt.center_mass if o.gt.is_watertight else None,
+                        contact_tol=self.cfg.table_contact_tol, support_band=self.cfg.table_support_band,
+                        max_penetration=self.cfg.table_max_penetration)
+                    o.row.update(d3_excluded=not rest["on_table"], d3_table_reason=rest["reason"],
+                                 d3_table_gap_m=float(rest["gap_m"]))
+                    key = self._gt_key(o)
+                    if key not in self._control and key not in new_gt:
+                        new_gt[key] = len(meshes)
+                        meshes.append(o.gt)
+                        ups.append(up_obj)
+                        targets.append(None)
+                rec_pose = o.rec_pose_cam(self.placement) if (o.ok and o.rec is not None) else None
+                if rec_pose is None:
+                    o.row["d3_status"] = "no_reconstruction"
+                    todo.append((o, None))
+                    continue
+                M = np.linalg.solve(pose, rec_pose)  # reconstruction frame -> ground-truth object frame
+                v = np.asarray(o.rec.vertices, np.float64) @ M[:3, :3].T + M[:3, 3]
+                meshes.append(trimesh.Trimesh(v, np.asarray(o.rec.faces), process=False))
+                ups.append(up_obj)
+                targets.append(o)
+                todo.append((o, len(meshes) - 1))
+        if not meshes:
+            return {}
+        rows = stability.evaluate_objects(meshes, ups, self.cfg)
+        for key, i in new_gt.items():
+            self._control[key] = {"gt_" + k: v for k, v in _prefixed(rows[i], "d3_").items()}
+        for o, i in todo:
+            if i is not None:
+                o.row.update(_prefixed(rows[i], "d3_"))
+            ctl = self._control.get(self._gt_key(o))
+            if ctl is not None:
+                o.row.update(ctl)
+        return {}
+
+
 def _section(cfg: dict, name: str) -> dict | None:
     sec = cfg.get(name)
     if not sec or not sec.get("enabled", True):
@@ -142,6 +231,12 @@ def build_metrics(cfg: dict, seed: int = 0) -> list[Any]:
         if placement not in PLACEMENTS:
             raise ConfigError(f"collision.placement={placement!r} must be one of {PLACEMENTS}")
         out.append(CollisionMetric(collision.config_from_dict({**sec, "seed": seed}), placement))
+    sec = cfg.get("stability") or {}
+    if sec.get("enabled", False):
+        from . import stability
+
+        placement = (cfg.get("collision") or {}).get("placement", "aligned")
+        out.append(StabilityMetric(stability.config_from_dict(dict(sec)), placement))
     if (cfg.get("occlusion") or {}).get("enabled", False):
         from ..runner import d1_config
         from . import occlusion
