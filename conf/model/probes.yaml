@@ -1,7 +1,7 @@
 # Built-in probe models that degrade the ground truth in known ways (jaxeval.datasets.probes).
 kind: probes
 seed: 0
-names: [oracle, noisy, smoothed, inflated, convex_hull, flat_base_removed, visible_only, pose_jitter]
+names: [oracle, noisy, smoothed, inflated, convex_hull, flat_base_removed, rounded_base, visible_only, pose_jitter]
 params:
   noisy: {sigma: 0.001}
   inflated: {offset: 0.006}

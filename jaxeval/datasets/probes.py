@@ -244,6 +244,39 @@ class VisibleOnly(Probe):
         return mesh
 
 
+@dataclasses.dataclass
+class RoundedBase(Probe):
+    """The flat base the object rests on bulged outward into a dome ``bulge`` metres high, as
+    reconstructions that never saw the underside round it off: the object rocks instead of resting.
+    The base is the part within ``band`` (share of the object's height) of its lowest point along
+    gravity at the scene pose (the object frame's -z without a scene); the mesh is first split to
+    ``max_edge`` metres so the dome is smooth."""
+
+    bulge: float = 0.008
+    band: float = 0.25
+    max_edge: float = 0.006
+    kind = "rounded_base"
+
+    def degrade_in_scene(self, gt, rng, scene, obj):
+        down = np.array([0.0, 0.0, -1.0])
+        if scene.up_cam is not None and obj.pose_cam is not None:
+            down = -np.asarray(obj.pose_cam)[:3, :3].T @ np.asarray(scene.up_cam, np.float64)
+            down /= np.linalg.norm(down)
+        mesh = _subdivide(gt, self.max_edge)
+        v = np.array(mesh.vertices)
+        h = v @ down  # larger = lower
+        low, extent = h.max(), np.ptp(h)
+        w = np.clip((h - (low - self.band * extent)) / max(self.band * extent, 1e-9), 0.0, 1.0)
+        perp = v - np.outer(h, down)
+        base = w > 0
+        centre = perp[base].mean(axis=0)
+        r = np.linalg.norm(perp - centre, axis=1)
+        R = max(float(r[base].max()), 1e-9)
+        dome = np.clip(1.0 - (r / R) ** 2, 0.0, 1.0)
+        v += np.outer(self.bulge * dome * w ** 2, down)
+        return trimesh.Trimesh(v, mesh.faces, process=False)
+
+
 def random_rotation_small(rng: np.random.Generator, max_deg: float) -> np.ndarray:
     """A rotation [3, 3] about a uniform random axis by an angle uniform in [0, max_deg] degrees."""
     axis = rng.normal(size=3)
@@ -278,7 +311,7 @@ class PoseJitter(Probe):
 
 
 PROBES: dict[str, type[Probe]] = {
-    cls.kind: cls for cls in (Oracle, Noisy, Smoothed, Inflated, ConvexHull, FlatBaseRemoved, VisibleOnly, PoseJitter)
+    cls.kind: cls for cls in (Oracle, Noisy, Smoothed, Inflated, ConvexHull, FlatBaseRemoved, RoundedBase, VisibleOnly, PoseJitter)
 }
 
 

@@ -58,7 +58,7 @@ def _prefixed(row: dict, prefix: str, keep: tuple[str, ...] = ()) -> dict:
     for k, v in row.items():
         if k == "object_id":
             continue
-        if k == "flags" and isinstance(v, (list, tuple)):
+        if k.endswith("flags") and isinstance(v, (list, tuple)):
             v = ",".join(map(str, v))
         out[k if k.startswith(prefix) or k in keep else prefix + k] = v
     return out
