@@ -60,7 +60,7 @@ def write_summary(df: pd.DataFrame, run_dir: str | Path, d1_threshold: float) ->
     """Write summary.csv, summary.md (D1 five-number summaries, then the D1-D5 verdict table) and
     verdicts.csv into run_dir; reads the run's ``scenes.parquet`` (D2) when present.
     Returns (summary, markdown)."""
-    from .verdicts import verdict_frame, verdict_markdown, verdict_table
+    from .verdicts import metric_sections, verdict_frame, verdict_markdown, verdict_table
 
     run_dir = Path(run_dir)
     summary = summarise(df, d1_threshold)
@@ -69,6 +69,7 @@ def write_summary(df: pd.DataFrame, run_dir: str | Path, d1_threshold: float) ->
     scenes = pd.read_parquet(scenes_path) if scenes_path.exists() else None
     table = verdict_table(df, scenes, d1_threshold) if len(df) else []
     verdict_frame(table).to_csv(run_dir / "verdicts.csv", index=False)
-    md = "## D1 accuracy\n\n" + to_markdown(summary, d1_threshold) + "\n## Verdicts (D1-D5)\n\n" + verdict_markdown(table)
+    md = "## D1 accuracy\n\n" + to_markdown(summary, d1_threshold) + "\n" + metric_sections(df, scenes) \
+        + "\n## Verdicts (D1-D5)\n\n" + verdict_markdown(table)
     (run_dir / "summary.md").write_text(md)
     return summary, md

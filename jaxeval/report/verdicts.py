@@ -43,14 +43,18 @@ def verdict_table(results: pd.DataFrame, scenes: pd.DataFrame | None, d1_thresho
             s = scenes[scenes["model"] == model]
             row["D2"] = _share(int(s["d2_pass"].fillna(False).astype(bool).sum()), len(s))
             row["D2 GT control"] = _share(int((~s["gt_collision"].fillna(False).astype(bool)).sum()), len(s))
+        # D3: objects resting on the table at their GT pose; a reconstruction that could not be
+        # simulated (missing, failed) counts as not stable, like summarise_d3
+        on_table = ~g["d3_excluded"].fillna(False).astype(bool) if "d3_excluded" in g else pd.Series(True, g.index)
+        if "d3_status" in g:
+            on_table &= g["d3_status"].fillna("") != "disabled"
         for t in d3_thresholds(g):
-            col = g[f"d3_pass_{t}"]
-            eligible = col.notna()
-            row[f"D3 @{t} deg"] = _share(int(col[eligible].astype(bool).sum()), int(eligible.sum()))
+            passed = g[f"d3_pass_{t}"].fillna(False).astype(bool) & on_table
+            row[f"D3 @{t} deg"] = _share(int(passed.sum()), int(on_table.sum()))
             gcol = f"gt_d3_pass_{t}"
             if gcol in g.columns:
-                ge = g[gcol].notna()
-                row[f"D3 @{t} deg GT control"] = _share(int(g.loc[ge, gcol].astype(bool).sum()), int(ge.sum()))
+                gpass = g[gcol].fillna(False).astype(bool) & on_table
+                row[f"D3 @{t} deg GT control"] = _share(int(gpass.sum()), int(on_table.sum()))
         if "d4_pass" in g.columns:
             col = g["d4_pass"]
             eligible = col.notna()
@@ -95,3 +99,61 @@ def verdict_frame(table: list[dict]) -> pd.DataFrame:
             flat.update({f"{key}_{k}": v for k, v in cell.items()})
         rows.append(flat)
     return pd.DataFrame(rows)
+
+
+def _md_table(df: pd.DataFrame, cols: list[tuple[str, str, str]]) -> str:
+    """Markdown of ``df`` with (column, header, format) triples; fmt "pct" (0-1 -> %), "mm", or a format spec."""
+    lines = ["| " + " | ".join(h for _, h, _ in cols) + " |", "|" + "---|" * len(cols)]
+    for _, r in df.iterrows():
+        cells = []
+        for c, _, fmt in cols:
+            v = r.get(c)
+            if v is None or (isinstance(v, float) and not np.isfinite(v)):
+                cells.append("n/a")
+            elif fmt == "pct":
+                cells.append(f"{v * 100:.0f}%")
+            elif fmt == "mm":
+                cells.append(f"{v * 1000:.2f}")
+            else:
+                cells.append(format(v, fmt))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def metric_sections(results: pd.DataFrame, scenes: pd.DataFrame | None) -> str:
+    """Markdown sections of the per-desideratum summaries that this run measured (D2, D3, D4)."""
+    out = []
+    if scenes is not None and len(scenes) and "d2_pass" in scenes.columns:
+        from ..metrics.collision import summarise as d2_summary
+
+        s = pd.DataFrame(d2_summary(scenes.to_dict("records")))
+        s["d2_ci"] = [f"[{a * 100:.0f}, {b * 100:.0f}]" for a, b in zip(s["d2_ci_low"], s["d2_ci_high"])]
+        s["gt_ci"] = [f"[{a * 100:.0f}, {b * 100:.0f}]" for a, b in zip(s["gt_ci_low"], s["gt_ci_high"])]
+        out.append("## D2 collisions (scenes with a colliding reconstructed pair)\n\n" + _md_table(s, [
+            ("model", "model", ""), ("n_scenes", "scenes", "d"), ("n_scenes_with_pairs", "with pairs", "d"),
+            ("n_incomplete", "incomplete", "d"), ("d2_collide_share", "colliding", "pct"), ("d2_ci", "95% CI", ""),
+            ("gt_collide_share", "GT control colliding", "pct"), ("gt_ci", "95% CI", "")]))
+    thresholds = d3_thresholds(results)
+    if thresholds:
+        from ..metrics.stability import summarise_d3
+
+        s = summarise_d3(results, [float(t) for t in thresholds])
+        cols = [("model", "model", ""), ("d3_n", "objects on the table", "d"), ("d3_n_ok", "simulated", "d")]
+        for t in thresholds:
+            s[f"ci_{t}"] = [f"[{a * 100:.0f}, {b * 100:.0f}]" for a, b in zip(s[f"d3_ci_low_{t}"], s[f"d3_ci_high_{t}"])]
+            cols += [(f"d3_share_{t}", f"stable @{t} deg", "pct"), (f"ci_{t}", "95% CI", "")]
+        out.append("## D3 stability (share of objects with a stable resting pose near the scene pose)\n\n"
+                   + _md_table(s, cols))
+    if "d4_pass" in results.columns:
+        from ..metrics.occlusion import summarise as d4_summary
+
+        d = results[[c for c in ("model", "d4_status", "d4_evaluable", "d4_increase", "d4_pass") if c in results]]
+        d = d.rename(columns={"d4_status": "status"})
+        d = d.assign(d4_evaluable=d["d4_evaluable"].fillna(False).astype(bool))
+        s = d4_summary(d)
+        s["ci"] = [f"[{a * 100:.0f}, {b * 100:.0f}]" for a, b in zip(s["d4_ci_low"], s["d4_ci_high"])]
+        out.append("## D4 occlusion (occluded-part Chamfer relative to the visible part)\n\n" + _md_table(s, [
+            ("model", "model", ""), ("n", "objects", "d"), ("n_evaluable", "evaluable", "d"),
+            ("d4_increase_q25", "increase q25", "+.0%"), ("d4_increase_median", "median", "+.0%"),
+            ("d4_increase_q75", "q75", "+.0%"), ("d4_share", "meeting D4", "pct"), ("ci", "95% CI", "")]))
+    return "\n".join(out)
