@@ -44,3 +44,20 @@ def test_joblib_launcher_runs_a_sweep_in_parallel_workers(tmp_path):
     # the threshold only changes the verdict, not the distances
     a, b = (t.sort_values("object_id")["cd"].to_numpy() for t in tables)
     assert (a == b).all()
+
+
+def test_bench_dispatches_other_workload_modules(monkeypatch):
+    """`python -m jaxeval.bench WORKLOAD` runs jaxeval/bench/WORKLOAD.py's main(argv) for workloads
+    it does not know itself (how the collision and stability benchmarks register)."""
+    import types
+
+    from jaxeval.bench import __main__ as bench
+
+    seen = []
+    mod = types.ModuleType("jaxeval.bench.fake_workload")
+    mod.main = lambda argv=None: seen.append(argv)
+    monkeypatch.setitem(sys.modules, "jaxeval.bench.fake_workload", mod)
+    bench.main(["fake_workload", "--pairs", "3"])
+    assert seen == [["--pairs", "3"]]
+    with pytest.raises(SystemExit, match="unknown workload"):
+        bench.main(["no_such_workload"])

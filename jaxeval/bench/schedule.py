@@ -76,6 +76,46 @@ def exhaustive_trace(src, tgt, mask, n_starts: int, last_iters: int, last_tol: f
     return snap, st[4], st[6]
 
 
+def study_host(rec, gt, scale, n_starts: int, cands: tuple, ref_iters: int, ref_tol: float, last_iters: int,
+               last_tol: float, rel_tol: float) -> dict:
+    """``study_batch`` for one object on a CPU: k-d tree neighbours in a host loop (only running
+    starts queried), the same procedure and outputs."""
+    from ..geometry.nn import HostKDTree
+
+    src, tgt, m = _centred(jnp.asarray(rec), jnp.asarray(gt), jnp.asarray(scale))
+    r0 = quat_to_matrix(jnp.asarray(super_fibonacci(n_starts), src.dtype))
+    t0 = jnp.zeros((n_starts, 3), src.dtype)
+    tree = HostKDTree(tgt, m)
+    n = src.shape[0]
+    moved = np.asarray(A._move_jit(src, r0, t0))
+    idx = jnp.asarray(tree.query(moved.reshape(-1, 3)).reshape(n_starts, n))
+    st = A._start_state(r0, t0, idx, A._rmse_jit(jnp.asarray(moved), tgt, idx, m))
+    snap, snap_done = np.asarray(st[4]).copy(), np.zeros(n_starts, bool)
+    for k in range(ref_iters):
+        done = np.asarray(st[5])
+        if done.all():
+            break
+        r_new, t_new, mv = A._fit_jit(src, m, tgt, st[3])
+        idx_new = np.array(st[3])
+        run = np.flatnonzero(~done)
+        idx_new[run] = tree.query(np.asarray(mv)[run].reshape(-1, 3)).reshape(len(run), n)
+        idx_new = jnp.asarray(idx_new)
+        rmse_new = A._rmse_jit(mv, tgt, idx_new, m)
+        rm, rn = np.asarray(st[4]), np.asarray(rmse_new)
+        acc = ~snap_done & (rn <= rm)
+        conv = (rm - rn) <= last_tol * rm
+        snap = np.where(acc, rn, snap)
+        snap_done = snap_done | ~acc | conv | (k + 1 >= last_iters)
+        st = A._accept_jit(st, r_new, t_new, idx_new, rmse_new, rel_tol=ref_tol)
+    out = dict(exh_last=snap, exh_ref=np.asarray(st[4]), exh_iters=np.asarray(st[6]))
+    for name, (ns, nt, it) in cands:
+        ps, pm = A._subset(src, m, ns)
+        pt, tm = A._subset(tgt, m, nt)
+        r, _, rmse, _ = A.icp(ps, pm, pt, tm, r0, t0, it, rel_tol, nn_method="kdtree", loop="host")
+        out[f"{name}_rmse"], out[f"{name}_R"] = np.asarray(rmse), np.asarray(r)
+    return {k: np.asarray(v)[None] for k, v in out.items()}
+
+
 @functools.partial(jax.jit, static_argnames=("n_starts", "cands", "ref_iters", "ref_tol", "last_iters",
                                              "last_tol", "rel_tol", "nn_method"))
 def study_batch(rec, gt, scale, n_starts: int, cands: tuple, ref_iters: int, ref_tol: float, last_iters: int,
@@ -181,6 +221,7 @@ def main(argv=None) -> None:
     ap.add_argument("--candidates", default=",".join(CANDIDATES))
     ap.add_argument("--nn-method", default="pallas")
     ap.add_argument("--budget-s", type=float, default=1e9, help="stop after this many seconds")
+    ap.add_argument("--only", default="", help="comma-separated object indices of the set to study")
     ap.add_argument("--out", default="schedule_study.npz")
     ap.add_argument("--simulate", default=None, help="only simulate schedules on a saved study")
     ap.add_argument("--best-out", default=None, help="write the cheapest exact schedule's --stages string here")
@@ -195,12 +236,16 @@ def main(argv=None) -> None:
         return
     cfg = accuracy.D1Config(n_points=args.points)
     items = P.protocol_set(P.load_models(args.models), args.objects)
+    all_gt = sorted({it.object_id for it in items})  # seeds as in the whole set (bench d1)
+    orig = [int(i) for i in args.only.split(",")] if args.only else list(range(len(items)))
+    items = [items[i] for i in orig]
     t0 = time.perf_counter()
     gt_ids = sorted({it.object_id for it in items})
-    gsm = P.sample_set([next(it.gt for it in items if it.object_id == g) for g in gt_ids], list(range(len(gt_ids))), cfg)
+    gsm = P.sample_set([next(it.gt for it in items if it.object_id == g) for g in gt_ids],
+                       [all_gt.index(g) for g in gt_ids], cfg)
     where = {g: i for i, g in enumerate(gt_ids)}
     gi = np.array([where[it.object_id] for it in items])
-    rsm = P.sample_set([it.rec for it in items], [1000 + k for k in range(len(items))], cfg)
+    rsm = P.sample_set([it.rec for it in items], [1000 + k for k in orig], cfg)
     gpts, gsig = gsm[0][gi], gsm[3][gi]
     scale = np.asarray(jax.vmap(A.scale_from_sigmas)(jnp.asarray(gsig), jnp.asarray(rsm[3])))
     print(f"sampled {len(items)} objects in {time.perf_counter() - t0:.1f} s", flush=True)
@@ -211,9 +256,14 @@ def main(argv=None) -> None:
         sl = np.arange(b0, min(b0 + args.batch, len(items)))
         pad = np.concatenate([sl, np.full(args.batch - len(sl), sl[0])])
         t1 = time.perf_counter()
-        out = jax.device_get(study_batch(jnp.asarray(rsm[0][pad]), jnp.asarray(gpts[pad]), jnp.asarray(scale[pad]),
-                                         args.starts, cands, args.ref_iters, args.ref_tol, last[0], last[1],
-                                         1e-5, args.nn_method))
+        if args.nn_method == "kdtree":  # CPU: one object at a time, host loop
+            outs = [study_host(rsm[0][i], gpts[i], scale[i], args.starts, cands, args.ref_iters, args.ref_tol,
+                               last[0], last[1], 1e-5) for i in pad]
+            out = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+        else:
+            out = jax.device_get(study_batch(jnp.asarray(rsm[0][pad]), jnp.asarray(gpts[pad]), jnp.asarray(scale[pad]),
+                                             args.starts, cands, args.ref_iters, args.ref_tol, last[0], last[1],
+                                             1e-5, args.nn_method))
         parts.append({k: np.asarray(v)[: len(sl)] for k, v in out.items()})
         print(f"objects {b0}-{sl[-1]}: {time.perf_counter() - t1:.2f} s; mean ref iters "
               f"{np.asarray(out['exh_iters']).mean():.1f}", flush=True)
