@@ -71,7 +71,8 @@ class AlignConfig:
 
     def resolved(self, traced: bool = False) -> "AlignConfig":
         """nn_method and loop made concrete for the default backend; under tracing (jit/vmap of the
-        caller) "auto" means brute force in a device loop."""
+        caller) "auto" means a device loop with the fused Pallas kernel on an accelerator and the
+        tiled brute force on a CPU (no host callback)."""
         nn = traced_method(self.nn_method) if traced else resolve_method(self.nn_method)
         loop = self.loop if self.loop != "auto" else ("host" if nn == "kdtree" else "device")
         if nn == "kdtree" and loop == "device":
