@@ -20,7 +20,7 @@ import pytest
 
 from jaxeval.metrics import stability as S
 
-pytest.importorskip("pybullet")
+import pybullet  # noqa: F401,E402  (test extra: the reference must run in CI, never skip silently)
 from pybullet_reference import Bullet, axis_angle, ref_candidates, ref_d3  # noqa: E402
 
 DEFAULT_MESHES = ("003_cracker_box", "005_tomato_soup_can", "006_mustard_bottle", "011_banana", "024_bowl",
