@@ -76,33 +76,78 @@ def _classes(sc, m, P, code, depth, pts, nrm):
     return np.asarray(O._classify_host(pts, nrm, P, code, sc.K, np.sqrt(m.area / len(pts)), depth, V.VisibilityConfig()))
 
 
-def test_masked_icp_recovers_visible_only_reconstruction(mug_case) -> None:
-    """The reconstruction is only the visible part of the mug (probe visible_only), in a random
-    similarity frame, scale given: masked ICP recovers the pose, unmasked ICP does not."""
+def _view(sc, m, P, code):
+    return MA.View(pose_cam=jnp.asarray(P, jnp.float32), K=jnp.asarray(sc.K, jnp.float32), mask_code=jnp.asarray(code),
+                   crop=jnp.asarray(V.mask_crop(code == 1)), area=jnp.float32(m.area), c_gt=jnp.zeros(3, jnp.float32))
+
+
+def _similarity(seed=3):
+    rng = np.random.default_rng(seed)
+    return 1.7, Rot.random(random_state=rng).as_matrix(), np.array([0.1, -0.2, 0.3])  # x_gt = s R x_rec + t
+
+
+def _errors(rot, trans, scale, rec, truth, R):
+    rot = np.asarray(rot, np.float64).reshape(3, 3)
+    ang = np.degrees(Rot.from_matrix(rot.T @ R).magnitude())
+    y = float(scale) * rec @ rot.T + np.asarray(trans, np.float64).reshape(3)
+    return ang, np.linalg.norm(y - truth, axis=1).mean()
+
+
+def test_oracle_recovers_known_transform_and_meets_d4(mug_case) -> None:
+    """Probe oracle: the ground-truth mesh itself (other samples) under a known similarity, scale
+    given. Its handle is hidden, so the visible part is nearly symmetric about the mug axis: masked ICP
+    alone ties rotations about it; the full-surface tie-break picks the right one."""
+    sc, m, P, code, depth, (g, gn), (r, rn) = mug_case
+    s, R, t = _similarity()
+    rec, recn = (r - t) @ R / s, rn @ R
+    inp = O.OcclusionInput(object_id="025_mug", rec_points=rec, rec_normals=recn, gt_points=g, gt_normals=gn,
+                           pose_cam=P, K=sc.K, gt_area=float(m.area), mask_code=code, scale=s, gt_depth=depth)
+    row = O.evaluate_objects([inp])[0]
+    assert row["status"] == "ok", row
+    ang, err = _errors(row["align_R"], row["align_t"], row["align_scale"], rec, r, R)
+    print(f"oracle: {ang:.2f} deg {err * 1000:.2f} mm; d4_ratio {row['d4_ratio']:.3f}")
+    assert ang < 1.5 and err < 0.001, (ang, err)
+    assert row["d4_evaluable"] and row["d4_pass"] is True, row
+    assert 0.15 < row["occlusion_fraction"] < 0.4
+
+
+# ranking on every reconstruction point and more refined candidates: what visible_only needs
+VISIBLE_ONLY_CFG = MA.MaskedAlignConfig(rank_source=2048, rank_iters=30, keep=12, refine_iters=100)
+
+
+def _visible_only(mug_case, cfg):
     sc, m, P, code, depth, (g, gn), (r, rn) = mug_case
     gcls = _classes(sc, m, P, code, depth, g, gn)
     keep = _classes(sc, m, P, code, depth, r, rn) == V.VISIBLE
     assert 0.15 < np.sum(gcls == V.OCCLUDED) / np.sum(gcls <= V.OCCLUDED) < 0.4
-    rng = np.random.default_rng(3)
-    s, R, t = 1.7, Rot.random(random_state=rng).as_matrix(), np.array([0.1, -0.2, 0.3])
-    rec, recn = (r[keep] - t) @ R / s, rn[keep] @ R  # x_gt = s R x_rec + t
-    view = MA.View(pose_cam=jnp.asarray(P, jnp.float32), K=jnp.asarray(sc.K, jnp.float32), mask_code=jnp.asarray(code),
-                   crop=jnp.asarray(V.mask_crop(code == 1)), area=jnp.float32(m.area), c_gt=jnp.zeros(3, jnp.float32))
+    s, R, t = _similarity()
+    rec, recn = (r[keep] - t) @ R / s, rn[keep] @ R
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     ones_r, ones_g = jnp.ones(len(rec), bool), jnp.ones(len(g), bool)
-    al, info = MA.masked_align_single(f32(rec), f32(recn), ones_r, f32(g), ones_g, jnp.asarray(gcls == V.VISIBLE), s, view)
-    al_u = align_single(f32(rec), ones_r, f32(g), ones_g, scale=s)
+    view = _view(sc, m, P, code)
+    gvis = MA.gt_visible_disc(f32(g), f32(gn), ones_g, view)
+    al, info = MA.masked_align_single(f32(rec), f32(recn), ones_r, f32(g), ones_g, gvis, s, view, cfg)
+    assert int(info["visible_count"]) > 0.6 * len(rec)
+    return _errors(al.rotation, al.translation, al.scale, rec, r[keep], R), (rec, r[keep], R, s, g)
 
-    def errors(a):
-        ang = np.degrees(Rot.from_matrix(np.asarray(a.rotation, np.float64).T @ R).magnitude())
-        y = float(a.scale) * rec @ np.asarray(a.rotation, np.float64).T + np.asarray(a.translation)
-        return ang, np.linalg.norm(y - r[keep], axis=1).mean()
 
-    ang, err = errors(al)
-    ang_u, err_u = errors(al_u)
+@pytest.mark.slow
+def test_masked_icp_recovers_visible_only_reconstruction(mug_case) -> None:
+    """The reconstruction is only the visible part of the mug (probe visible_only), in a random
+    similarity frame, scale given: masked ICP recovers the pose, unmasked ICP does not (~2 min on 2 cores)."""
+    (ang, err), (rec, truth, R, s, g) = _visible_only(mug_case, VISIBLE_ONLY_CFG)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    al_u = align_single(f32(rec), jnp.ones(len(rec), bool), f32(g), jnp.ones(len(g), bool), scale=s)
+    ang_u, err_u = _errors(al_u.rotation, al_u.translation, al_u.scale, rec, truth, R)
     print(f"masked: {ang:.2f} deg {err * 1000:.2f} mm; unmasked: {ang_u:.2f} deg {err_u * 1000:.2f} mm")
-    # KNOWN SHORTFALL: with this similarity masked ICP ends 8 deg / 5.8 mm off (0.7 deg / 0.5 mm with
-    # another); the bar below is the measured state, not the goal (< 2 deg / 2 mm)
-    assert ang < 10.0 and err < 0.008, (ang, err)
+    assert ang < 2.0 and err < 0.002, (ang, err)
     assert ang_u > 10.0 and err_u > 0.01, (ang_u, err_u)
-    assert int(info["visible_count"]) > 0.9 * len(rec)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="default MaskedAlignConfig (rank_source=1024, keep=8, refine_iters=50) "
+                   "on visible_only 025_mug: no refined candidate near the truth, ends 10.5 deg / 7.5 mm off "
+                   "(VISIBLE_ONLY_CFG reaches 1.6 deg / 1.1 mm)")
+def test_masked_icp_visible_only_default_config(mug_case) -> None:
+    (ang, err), _ = _visible_only(mug_case, MA.MaskedAlignConfig())
+    assert ang < 2.0 and err < 0.002, (ang, err)

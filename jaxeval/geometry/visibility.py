@@ -70,6 +70,15 @@ class VisibilityConfig:
     depth_tol_abs: float = 0.0005  # metres: rendered-depth rule tolerance on top of the slope term
     max_slope: float = 8.0  # cap on tan(angle between normal and viewing ray) in the tolerance
     use_normals: bool = True  # back-face culling with outward normals (point z-buffer and fallback)
+    disc_cell: float = 0.75  # disc z-buffer (visible_under): cell size in units of the sample spacing (pixels)
+    disc_radius: float = 1.0  # disc z-buffer: splat radius in units of the sample spacing (pixels)
+    disc_slope: float = 3.0  # disc z-buffer: cap on tan(normal, ray) when moving a depth along a tangent plane
+    disc_grid: int = 96  # disc z-buffer cells per side of the crop
+    disc_fill: float = 4.0  # disc z-buffer hole test: hidden if deeper than the nearest depth within
+    # disc_window cells by more than tol_abs + disc_fill x the spacing (0 = off)
+    disc_window: int = 3
+    icp_background_counts: bool = True  # visible_under: a self-visible point over background (code 0)
+    # counts as visible (nothing can hide it there, so it must match), only occluder pixels hide
 
 
 def to_camera(points, pose):
@@ -217,13 +226,121 @@ def classify(points_cam, normals_cam, valid, mask_code, K, spacing, depth=None, 
     return jnp.where(valid, cls, INVALID).astype(jnp.int32)
 
 
+def cloud_spacing(points, mask, k: int = 8, n_query: int = 256):
+    """[] metres: mean sample spacing ``sqrt(area per point)`` of a cloud, estimated from the cloud
+    itself: ``sqrt(pi * mean(d_k^2) / k)`` with d_k the distance of a query to its k-th nearest other
+    sample (k samples in a disc of radius d_k), over ``n_query`` evenly strided valid queries.
+    points [N, 3], mask [N]. Used by the disc z-buffer instead of ``sqrt(object area / n)``, which
+    overstates the spacing of a partial cloud (a ``visible_only`` reconstruction covers a fifth of
+    the object) and so its discs; with k = 8 the estimate is within ~10% for random and FPS samples."""
+    n = points.shape[0]
+    nv = jnp.maximum(jnp.sum(mask), 1)
+    order = jnp.argsort(~mask)  # valid first (stable)
+    qi = order[jnp.minimum((jnp.arange(n_query) * nv) // n_query, nv - 1)]
+    q = points[qi]
+    d2 = jnp.sum((q[:, None, :] - points[None, :, :]) ** 2, -1)
+    d2 = jnp.where(mask[None, :] & (jnp.arange(n)[None, :] != qi[:, None]), d2, jnp.inf)
+    kk = min(k, max(n - 1, 1))
+    dk2 = -jax.lax.top_k(-d2, kk)[0][:, -1]
+    dk2 = jnp.where(jnp.isfinite(dk2), dk2, 0.0)
+    return jnp.sqrt(math.pi * jnp.mean(dk2) / kk)
+
+
+def _ray_through(u, v, K):
+    """Ray directions [..., 3] (z = 1) through pixel coordinates u, v (inverse of ``project``)."""
+    y = (v - K[1, 2]) / K[1, 1]
+    x = (u - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    return jnp.stack([x, y, jnp.ones_like(x)], -1)
+
+
+def _plane_depth_at(points_cam, normals_cam, u_pt, v_pt, u, v, K, max_slope):
+    """Depth [N] of each point's tangent plane on the ray through pixel (u, v), the move along the
+    plane capped at ``max_slope`` x the lateral offset (grazing planes, silhouettes)."""
+    d = _ray_through(u, v, K)
+    nd = jnp.sum(normals_cam * d, -1)
+    lam = jnp.sum(normals_cam * points_cam, -1) / jnp.where(jnp.abs(nd) > 1e-9, nd, -1e-9)
+    z = points_cam[..., 2]
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    lateral = jnp.sqrt((u - u_pt) ** 2 + (v - v_pt) ** 2) * z / f
+    lim = lateral * max_slope
+    return z + jnp.clip(lam - z, -lim, lim), lateral * f / jnp.maximum(z, NEAR)
+
+
+def self_visible_disc(points_cam, normals_cam, valid, occ_cam, occ_normals, occ_valid, K, spacing, crop,
+                      cfg: VisibilityConfig = VisibilityConfig()):
+    """Disc z-buffer rule (the test inside masked ICP). Queries points_cam, normals_cam [N, 3] with
+    valid [N]; occluders occ_cam, occ_normals [M, 3] with occ_valid [M] (the same cloud, or a denser
+    sample of it); spacing [] metres, the occluders' mean sample spacing; crop [4] pixels.
+
+    The grid has cells of ``disc_cell`` x the spacing in pixels (at least ``extent / disc_grid``).
+    Every front-facing occluder is a small disc: it writes the depth of its *tangent plane* at the
+    centres of the (up to 3 x 3) cells within ``disc_radius`` x the spacing of its projection (its own
+    cell always), and each cell keeps the nearest. A front-facing query is self-visible iff its own
+    tangent plane's depth at its cell's centre is within ``tol_abs`` of that cell's value. Comparing
+    depths moved along tangent planes to a common pixel removes the slope term of the plain point
+    z-buffer (whose slope-scaled tolerance let points a few cm behind a front surface pass), and the
+    disc footprint fills the holes between samples. Errors are confined to about one sample spacing
+    around silhouettes and lean to *hidden* (the part of a visible surface next to an occluding rim):
+    an ICP that drops a few visible points is unbiased, one that keeps hidden ones is not."""
+    g = cfg.disc_grid
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    uq, vq, zq = project(points_cam, K)
+    uo, vo, zo = project(occ_cam, K)
+    okq, oko = valid & (zq > NEAR), occ_valid & (zo > NEAR)
+    zc = jnp.maximum(jnp.sum(jnp.where(oko, zo, 0.0)) / jnp.maximum(jnp.sum(oko), 1), NEAR)
+    extent = jnp.maximum(crop[2] - crop[0], crop[3] - crop[1]) + 1.0
+    sp_px = spacing * f / zc
+    cell = jnp.maximum(jnp.maximum(cfg.disc_cell * sp_px, extent / g), 1.0)
+
+    def cell_of(u, v):
+        return (jnp.floor((u - crop[0] + 0.5) / cell).astype(jnp.int32),
+                jnp.floor((v - crop[1] + 0.5) / cell).astype(jnp.int32))
+
+    def centre(cu, cv):
+        return crop[0] - 0.5 + (cu + 0.5) * cell, crop[1] - 0.5 + (cv + 0.5) * cell
+
+    cuo, cvo = cell_of(uo, vo)
+    fo = oko & front_facing(occ_cam, occ_normals) if cfg.use_normals else oko
+    zbuf = jnp.full(g * g + 1, jnp.inf, zo.dtype)
+    for a in (-1, 0, 1):
+        for b in (-1, 0, 1):
+            cu, cv = cuo + a, cvo + b
+            uc, vc = centre(cu, cv)
+            z_at, dist_px = _plane_depth_at(occ_cam, occ_normals, uo, vo, uc, vc, K, cfg.disc_slope)
+            ok = fo & (cu >= 0) & (cu < g) & (cv >= 0) & (cv < g)
+            if a or b:
+                ok = ok & (dist_px <= cfg.disc_radius * sp_px)
+            zbuf = zbuf.at[jnp.where(ok, cv * g + cu, g * g)].min(jnp.where(ok, z_at, jnp.inf))
+    cuq, cvq = cell_of(uq, vq)
+    inq = okq & (cuq >= 0) & (cuq < g) & (cvq >= 0) & (cvq < g)
+    uc, vc = centre(cuq, cvq)
+    zq_at, _ = _plane_depth_at(points_cam, normals_cam, uq, vq, uc, vc, K, cfg.disc_slope)
+    front = front_facing(points_cam, normals_cam) if cfg.use_normals else jnp.ones_like(inq)
+    flat = jnp.where(inq, cvq * g + cuq, g * g)
+    ok = inq & front & (zq_at <= zbuf[flat] + cfg.tol_abs)
+    if cfg.disc_fill > 0:  # holes: a back sample alone in its cell between front samples' discs
+        img = zbuf[: g * g].reshape(g, g)
+        wnd = (cfg.disc_window, cfg.disc_window)
+        near = -jax.lax.reduce_window(-img, -jnp.inf, jax.lax.max, wnd, (1, 1), "SAME")
+        near = jnp.concatenate([near.reshape(-1), jnp.array([jnp.inf], zo.dtype)])
+        ok = ok & (zq <= near[flat] + cfg.tol_abs + cfg.disc_fill * spacing)
+    return ok
+
+
 def visible_under(points_cam, normals_cam, valid, mask_code, K, spacing, crop,
-                  cfg: VisibilityConfig = VisibilityConfig()):
-    """[N] bool: VISIBLE by the point z-buffer rule (the test inside masked ICP)."""
+                  cfg: VisibilityConfig = VisibilityConfig(), occluders=None):
+    """[N] bool: VISIBLE by the disc z-buffer rule (``self_visible_disc``) and the mask test: the test
+    inside masked ICP. ``occluders``: (occ_cam [M, 3], occ_normals [M, 3], occ_valid [M]) building the
+    z-buffer (default: the query points themselves); ``spacing`` is the occluders' sample spacing."""
     h, w = mask_code.shape
     u, v, z = project(points_cam, K)
     inside = in_image(u, v, z, w, h)
-    selfv = self_visible_splat(points_cam, normals_cam, valid & inside, K, spacing, crop, cfg)
+    if occluders is None:
+        occluders = (points_cam, normals_cam, valid & inside)
+    selfv = self_visible_disc(points_cam, normals_cam, valid & inside, *occluders, K, spacing, crop, cfg)
+    if cfg.icp_background_counts:
+        iu, iv = _nearest_pixel(u, v, w, h)
+        return selfv & inside & (mask_code[iv, iu] != OTHER)
     return selfv & in_mask(u, v, inside, mask_code)
 
 

@@ -36,7 +36,7 @@ import numpy as np
 from ..datasets.symmetry import Symmetry, declarations, padded
 from ..geometry.align import AlignConfig, pca_sigmas, scale_from_sigmas
 from ..geometry.chamfer import chamfer_single, tau_name
-from ..geometry.masked_align import MaskedAlignConfig, View, masked_align_single, symmetric_best
+from ..geometry.masked_align import MaskedAlignConfig, View, gt_visible_disc, masked_align_single, symmetric_best
 from ..geometry.visibility import (CLASS_NAMES, INVALID, OCCLUDED, OUTSIDE, SELF_OCCLUDED, VISIBLE,
                                    VisibilityConfig, classify, mask_code_from_bool, mask_crop)
 
@@ -174,7 +174,8 @@ def evaluate_object(inp: OcclusionInput, cfg: D4Config = D4Config(),
     rj, rnj = jnp.asarray(rec), jnp.asarray(inp.rec_normals, jnp.float32)
     gj = jnp.asarray(gt)
     ones_r, ones_g = jnp.ones(rec.shape[0], bool), jnp.ones(gt.shape[0], bool)
-    al, info = masked_align_single(rj, rnj, ones_r, gj, ones_g, jnp.asarray(gcls == VISIBLE), s, view, mcfg)
+    gvis_icp = gt_visible_disc(gj, jnp.asarray(inp.gt_normals, jnp.float32), ones_g, view, vcfg)
+    al, info = masked_align_single(rj, rnj, ones_r, gj, ones_g, gvis_icp, s, view, mcfg)
     rmse_masked = float(al.rmse)
     sym = inp.symmetry if inp.symmetry is not None else (symmetries or {}).get(inp.object_id)
     sym_idx, sym_rmse = 0, float("nan")
