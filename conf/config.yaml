@@ -8,6 +8,7 @@ defaults:
   - stability: default
   - occlusion: default
   - _self_
+  - profile: quick      # quick: a CPU demo in ~3 minutes | paper: the protocol's constants (use on a GPU)
 
 seed: 0                 # base seed: every sample's PRNG key derives from it and the sample's ids
 n_points: 10000         # surface samples per mesh (PROTOCOL.md 1)

@@ -97,7 +97,7 @@ def evaluate(cfg: DictConfig, run_dir: Path) -> dict:
             "icp_stages": [vars(s) for s in d1.align.stages], "icp_rel_tol": d1.align.rel_tol,
             "scale_from": d1.align.scale_from, "fscore_taus_m": list(d1.taus),
             "d1_threshold_m": d1.threshold, "cd_definition": "(acc + comp) / 2, unsquared Euclidean"},
-        "models": [s.name for s in sources], "versions": versions(), "git_revision": git_revision(),
+        "profile": plain.get("profile_name", "custom"), "models": [s.name for s in sources], "versions": versions(), "git_revision": git_revision(),
         "devices": [str(d) for d in jax.devices()], "argv": sys.argv[1:],
     }
     # the store first: a clash with the directory's earlier results must leave its protocol card alone
@@ -119,7 +119,9 @@ def evaluate(cfg: DictConfig, run_dir: Path) -> dict:
             log.info("figure %s", path)
     _, md = write_summary(df, run_dir, d1.threshold)
     if cfg.summary_print:
-        print(f"\njaxeval: {len(df)} rows -> {run_dir / 'results.parquet'}\n")
+        print(f"\njaxeval: {len(df)} rows -> {run_dir / 'results.parquet'}")
+        print(f"profile {card['profile']}: {d1.n_points} points, {d1.align.n_starts} ICP starts"
+              + (" (a CPU demo, not the paper's protocol: profile=paper)" if card["profile"] == "quick" else "") + "\n")
         print(md)
     return card
 

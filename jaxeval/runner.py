@@ -233,6 +233,7 @@ class Evaluator:
                  metrics: Sequence[Metric] = ()):
         self.dataset, self.sources, self.d1 = dataset, list(sources), d1
         self.metrics = list(metrics)
+        self.timings: dict[str, float] = {}  # seconds per stage (d1 and each metric), this process
         self.seed, self.batch_size, self.chunk_size = seed, batch_size, chunk_size
         self.buckets, self.progress, self.cfg_hash = tuple(buckets), progress, cfg_hash
         self._gt_cache: dict[str, trimesh.Trimesh | Exception] = {}
@@ -330,7 +331,9 @@ class Evaluator:
 
     def run_chunk_all(self, items: list[WorkItem]) -> tuple[list[dict], dict[str, list[dict]]]:
         """Object rows for one chunk in item order, and the extra tables of the scene metrics."""
+        t0 = time.perf_counter()
         results = self._d1_chunk(items)
+        self.timings["d1"] = self.timings.get("d1", 0.0) + time.perf_counter() - t0
         tables: dict[str, list[dict]] = {}
         if self.metrics:
             scenes: list[SceneResult] = []
@@ -338,6 +341,7 @@ class Evaluator:
                 group = list(group)
                 scenes.append(SceneResult(group[0].item.source, group[0].item.scene, group))
             for metric in self.metrics:
+                t0 = time.perf_counter()
                 try:
                     got = metric.evaluate(scenes)
                 except Exception as exc:  # a metric bug must not lose the chunk's D1 rows
@@ -345,6 +349,8 @@ class Evaluator:
                     for r in results:
                         r.row[f"{metric.name}_status"] = f"metric_error: {type(exc).__name__}: {exc}"
                     continue
+                finally:
+                    self.timings[metric.name] = self.timings.get(metric.name, 0.0) + time.perf_counter() - t0
                 for name, extra in got.items():
                     tables.setdefault(name, []).extend(extra)
         return [r.row for r in results], tables
@@ -430,5 +436,7 @@ class Evaluator:
             if on_chunk is not None:
                 on_chunk(c)
         bar.close()
+        if self.timings:
+            log.info("time per stage (s): %s", ", ".join(f"{k} {v:.1f}" for k, v in self.timings.items()))
         keys = {name: k for m in self.metrics for name, k in m.tables.items()}
         return store.merge(len(chunks), keys)

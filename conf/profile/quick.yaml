@@ -1,0 +1,9 @@
+# @package _global_
+# A CPU demo of every desideratum in minutes, NOT the paper's protocol: 2,000 surface samples and ICP
+# from 64 starts (conf/align/quick.yaml; D1 and D4's masked ICP). Sampling alone then puts an exact
+# reconstruction at cd ~ 1.5-2.5 mm (vs ~0.7-1.2 mm at 10,000 points), so D1 shares are pessimistic.
+# profile=paper restores the protocol constants; an explicit align=... still wins.
+defaults:
+  - override /align: quick
+profile_name: quick
+n_points: 2000
