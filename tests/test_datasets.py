@@ -78,7 +78,10 @@ def test_ycbv_matches_independent_read(ycbv: YCBVideo, ycbv_scenes: dict[str, Sc
         sc = ycbv_scenes[frame]
         meta, raw_depth, raw_label = _raw(frame)
         cls = meta["cls_indexes"].ravel().astype(int)
-        assert sc.dataset == "ycbv" and sc.image_size == (640, 480) and sc.up_cam is None
+        assert sc.dataset == "ycbv" and sc.image_size == (640, 480)
+        # YCB-Video has no gravity: up comes from the RANSAC table plane outside the object masks
+        assert sc.up_cam is not None and abs(np.linalg.norm(sc.up_cam) - 1) < 1e-6
+        assert sc.meta["table_plane"]["status"] == "ok" and sc.up_cam[1] < -0.5  # up is image-up-ish
         assert [o.object_id for o in sc.objects] == [YCBV_CLASSES[c - 1] for c in cls]
         np.testing.assert_array_equal(sc.K, meta["intrinsic_matrix"])
         assert sc.meta["factor_depth"] == float(meta["factor_depth"].ravel()[0]) == 10000.0

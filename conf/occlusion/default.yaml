@@ -17,3 +17,12 @@ visibility:
   depth_tol_mm: 0.5        # rendered-depth rule tolerance (plus the slope term)
   max_slope: 8.0           # cap on tan(normal, ray) in the slope terms
   use_normals: true        # back-face culling
+skip_unevaluable: true     # objects with < min_points samples in a class: flagged row, no masked ICP
+# masked-ICP schedule (jaxeval.geometry.masked_align.MaskedAlignConfig): every start ranked on
+# rank_source x rank_target points, the best `keep` refined (symmetric masked ICP) at full resolution
+rank_source: 1024
+rank_target: 2048
+rank_iters: 20
+keep: 8
+refine_iters: 50
+tie_tol: 0.05              # refined candidates within 5% of the best score: lowest full-surface RMSE wins

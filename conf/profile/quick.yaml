@@ -7,3 +7,9 @@ defaults:
   - override /align: quick
 profile_name: quick
 n_points: 2000
+occlusion:                 # a lighter masked-ICP schedule
+  rank_source: 256
+  rank_target: 512
+  rank_iters: 15
+  keep: 4
+  refine_iters: 25

@@ -54,6 +54,7 @@ class D4Config:
     taus: tuple[float, ...] = (0.005, 0.01)
     symmetry: bool = True
     masked: MaskedAlignConfig = MaskedAlignConfig()
+    skip_unevaluable: bool = True  # no masked ICP where a class has < min_points GT samples (row flagged)
 
     @property
     def visibility(self) -> VisibilityConfig:
@@ -160,6 +161,12 @@ def evaluate_object(inp: OcclusionInput, cfg: D4Config = D4Config(),
     if n_vis < cfg.masked.min_visible:
         return {**row, "status": "not_visible", "reason": f"{n_vis} visible ground-truth samples",
                 "flags": ["few_visible"], "d4_pass": None, "d4_evaluable": False}
+    if cfg.skip_unevaluable and (n_vis < cfg.min_points or n_occ < cfg.min_points):
+        # the verdict needs both classes: an object (almost) not hidden by others is flagged and kept,
+        # without spending a masked alignment on it
+        flags = (["few_visible"] if n_vis < cfg.min_points else []) + (["few_occluded"] if n_occ < cfg.min_points else [])
+        return {**row, "status": "ok", "reason": "too few points in a class for D4", "flags": flags,
+                "d4_pass": None, "d4_evaluable": False, "d4_ratio": float("nan"), "d4_increase": float("nan")}
     if inp.scale is not None:
         s = float(inp.scale)
     elif inp.rec_sigmas is not None and inp.gt_sigmas is not None:
@@ -262,6 +269,10 @@ def summarise(rows, threshold: float = 1.10):
     return pd.DataFrame(out)
 
 
+_MASKED_KEYS = {"rank_source": int, "rank_target": int, "rank_iters": int, "keep": int, "refine_iters": int,
+                "tie_tol": float}
+
+
 def config_from_dict(d: Mapping | None, align_cfg: AlignConfig | None = None) -> tuple[D4Config | None, dict]:
     """The ``occlusion`` Hydra group as a plain dict (+ the run's D1 ``AlignConfig``: starts, stages,
     tolerances, backend) -> (D4Config, or None when ``enabled`` is false; symmetry declarations
@@ -285,7 +296,9 @@ def config_from_dict(d: Mapping | None, align_cfg: AlignConfig | None = None) ->
                        symmetry=bool(d.get("symmetry", True)),
                        masked=MaskedAlignConfig(align=align_cfg or AlignConfig(), visibility=vcfg,
                                                 min_visible=int(d.get("min_visible", 8)),
-                                                min_visible_ratio=float(d.get("min_visible_ratio", 0.25))))
+                                                min_visible_ratio=float(d.get("min_visible_ratio", 0.25)),
+                                                **{k: kind(d[k]) for k, kind in _MASKED_KEYS.items() if k in d}),
+                       skip_unevaluable=bool(d.get("skip_unevaluable", True)))
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"invalid occlusion config: {exc}") from exc
     if cfg.threshold < 1.0:
