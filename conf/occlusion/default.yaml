@@ -25,4 +25,5 @@ rank_target: 2048
 rank_iters: 20
 keep: 8
 refine_iters: 50
-tie_tol: 0.05              # refined candidates within 5% of the best score: lowest full-surface RMSE wins
+tie_tol: 0.3               # refined candidates within 30% of the best masked score: lowest full-surface RMSE wins
+d1_candidate: true         # D1's unmasked winner joins the refined candidates (keeps it where it is right)

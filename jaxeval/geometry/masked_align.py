@@ -399,7 +399,7 @@ def _fps(points, mask, n: int):
 
 
 def masked_align_single(rec, rec_normals, rec_mask, gt, gt_mask, gt_visible, scale, view: View,
-                        cfg: MaskedAlignConfig = MaskedAlignConfig()):
+                        cfg: MaskedAlignConfig = MaskedAlignConfig(), init_rotation=None, init_translation=None):
     """Masked alignment of one object.
 
     rec, rec_normals [N, 3] reconstruction samples (own frame) with mask [N]; gt [M, 3] ground-truth
@@ -416,7 +416,11 @@ def masked_align_single(rec, rec_normals, rec_mask, gt, gt_mask, gt_visible, sca
     ``reverse_rmse``: with masks the forward RMSE alone rewards transforms that hide most of the
     reconstruction); (2) *refine*: the ``keep`` best (rotations closer than ``dedupe_deg`` count as
     one) by symmetric masked ICP (``refine_symmetric``) at full resolution; the lowest refined score
-    wins. Returns (Alignment with ``y = s R x + t`` into the ground-truth frame and the masked forward
+    wins. ``init_rotation [E, 3, 3]`` / ``init_translation [E, 3]`` (optional, ``y = scale R x + t``
+    into the ground-truth frame, e.g. D1's unmasked winner) join the refined candidates as they are
+    (start index -1): where the unmasked alignment is already right (complete reconstructions) the
+    masked refinement keeps it, where it is wrong (partial ones) the masked candidates win.
+    Returns (Alignment with ``y = s R x + t`` into the ground-truth frame and the masked forward
     RMSE, dict with ``visible_count`` [] reconstruction points visible under the winner and ``score``
     [] its selection score)."""
     a = cfg.align.resolved(traced=isinstance(rec, jax.core.Tracer))
@@ -444,6 +448,13 @@ def masked_align_single(rec, rec_normals, rec_mask, gt, gt_mask, gt_visible, sca
     score = selection_score(rmse, reverse_rmse(ps, r, t, vis, tgt[ti], tvis[ti], cfg))
     sel = select_candidates(score, r, cfg.keep, math.radians(a.dedupe_deg))
     r, t, start_ids, iters = r[sel], t[sel], sel.astype(jnp.int32), iters[sel]
+    if init_rotation is not None:
+        ri = jnp.asarray(init_rotation, dtype).reshape(-1, 3, 3)
+        ti = jnp.asarray(init_translation, dtype).reshape(-1, 3)
+        ti = ti + s * jnp.einsum("eij,j->ei", ri, c_rec, precision=HI) - c_gt  # into the centred frames
+        r, t = jnp.concatenate([r, ri]), jnp.concatenate([t, ti])
+        start_ids = jnp.concatenate([start_ids, jnp.full(ri.shape[0], -1, jnp.int32)])
+        iters = jnp.concatenate([iters, jnp.zeros(ri.shape[0], iters.dtype)])
     need = jnp.maximum(cfg.min_visible, cfg.min_visible_ratio * share * jnp.sum(rec_mask))
     r, t, score, rmse, it_ref, vis = refine_symmetric(src, rec_normals, rec_mask, tgt, tvis, r, t, view, need,
                                                       cfg.refine_iters, a.rel_tol, cfg)

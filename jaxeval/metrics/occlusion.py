@@ -91,6 +91,8 @@ class OcclusionInput:
     gt_sigmas: np.ndarray | None = None
     gt_depth: np.ndarray | None = None
     symmetry: Symmetry | None = None
+    init_R: np.ndarray | None = None  # [3, 3] D1's winning rotation (joins the refined candidates)
+    init_t: np.ndarray | None = None  # [3] D1's translation (with ``scale``: y = s R x + t)
 
 
 def _code(inp: OcclusionInput) -> np.ndarray:
@@ -182,7 +184,11 @@ def evaluate_object(inp: OcclusionInput, cfg: D4Config = D4Config(),
     gj = jnp.asarray(gt)
     ones_r, ones_g = jnp.ones(rec.shape[0], bool), jnp.ones(gt.shape[0], bool)
     gvis_icp = gt_visible_disc(gj, jnp.asarray(inp.gt_normals, jnp.float32), ones_g, view, vcfg)
-    al, info = masked_align_single(rj, rnj, ones_r, gj, ones_g, gvis_icp, s, view, mcfg)
+    init = {}
+    if inp.init_R is not None and inp.init_t is not None:
+        init = dict(init_rotation=jnp.asarray(np.reshape(inp.init_R, (1, 3, 3)), jnp.float32),
+                    init_translation=jnp.asarray(np.reshape(inp.init_t, (1, 3)), jnp.float32))
+    al, info = masked_align_single(rj, rnj, ones_r, gj, ones_g, gvis_icp, s, view, mcfg, **init)
     rmse_masked = float(al.rmse)
     sym = inp.symmetry if inp.symmetry is not None else (symmetries or {}).get(inp.object_id)
     sym_idx, sym_rmse = 0, float("nan")

@@ -71,8 +71,8 @@ class OcclusionMetric:
     name = "d4"
     tables: dict = {}
 
-    def __init__(self, cfg, symmetries):
-        self.cfg, self.symmetries = cfg, symmetries
+    def __init__(self, cfg, symmetries, use_d1: bool = True):
+        self.cfg, self.symmetries, self.use_d1 = cfg, symmetries, use_d1
         self._alone: dict[tuple, np.ndarray] = {}
 
     def _gt_depths(self, sr) -> np.ndarray:
@@ -114,7 +114,9 @@ class OcclusionMetric:
                     object_id=o.item.obj.object_id, rec_points=rp, rec_normals=rn, gt_points=gp, gt_normals=gn,
                     pose_cam=np.asarray(o.item.obj.pose_cam, np.float64), K=np.asarray(sc.K, np.float64),
                     gt_area=float(o.gt.area), mask_code=mask_code_from_labels(sc.labels, i, depths[i] > 0),
-                    rec_valid=bool(rv), scale=float(o.row["align_scale"]), gt_depth=depths[i]))
+                    rec_valid=bool(rv), scale=float(o.row["align_scale"]), gt_depth=depths[i],
+                    init_R=np.asarray(o.row["align_R"], np.float64).reshape(3, 3) if self.use_d1 else None,
+                    init_t=np.asarray(o.row["align_t"], np.float64) if self.use_d1 else None))
                 todo.append(o)
         if inputs:
             for o, got in zip(todo, occlusion.evaluate_objects(inputs, self.cfg, self.symmetries)):
@@ -243,5 +245,5 @@ def build_metrics(cfg: dict, seed: int = 0) -> list[Any]:
 
         d4, syms = occlusion.config_from_dict(cfg["occlusion"], d1_config(cfg).align)
         if d4 is not None:
-            out.append(OcclusionMetric(d4, syms))
+            out.append(OcclusionMetric(d4, syms, use_d1=bool(cfg["occlusion"].get("d1_candidate", True))))
     return out
