@@ -49,8 +49,7 @@ def main(argv=None) -> None:
     res = {"device": str(jax.devices()[0].device_kind), "jax": jax.__version__, "blocks": {}}
     exact = np.asarray(NN.nn_index(q, ref, mask, method="brute"))
     d_exact = np.linalg.norm(np.asarray(q) - np.asarray(ref)[exact], axis=1)
-    for bq, br, w, ns in [(64, 64, 4, 1), (128, 32, 4, 1), (32, 128, 4, 1), (128, 64, 8, 1), (64, 128, 4, 1),
-                          (128, 128, 8, 1)]:
+    for bq, br, w, ns in [(64, 64, 4, 1), (128, 32, 4, 1), (128, 64, 8, 1), (64, 128, 4, 1), (128, 128, 8, 1)]:
         try:
             c, cols = NP.prepare_ref(ref, mask, br)
             f1 = jax.jit(lambda a: NP.argmin_prepared(a, c, cols, block_q=bq, block_r=br, num_warps=w, num_stages=ns))
@@ -68,7 +67,7 @@ def main(argv=None) -> None:
             print(f"block {bq}x{br} warps {w} stages {ns}: failed {type(exc).__name__}: {str(exc)[:300]}", flush=True)
     fb = jax.jit(lambda a: NN.nn_index(a, ref, mask, method="brute"))
     res["xla_tiled_10k"] = _t(lambda: fb(q))
-    res["xla_tiled_icp_step"] = _t(lambda: fb(qs), 2)
+    res["xla_tiled_icp_step"] = _t(lambda: fb(qs), 1)
 
     @jax.jit
     def naive(a):
