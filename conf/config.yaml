@@ -14,7 +14,7 @@ seed: 0                 # base seed: every sample's PRNG key derives from it and
 n_points: 10000         # surface samples per mesh (PROTOCOL.md 1)
 sampling: area          # area | fps (farthest-point from fps_oversample x n_points area samples)
 fps_oversample: 4
-batch_size: 1           # samples per kernel launch (padded to this so shapes stay fixed; raise on GPUs)
+batch_size: 1           # samples per kernel launch (padded so shapes stay fixed); auto: from the device's free memory (GPUs)
 chunk_size: 16          # samples per checkpoint shard (the unit of resume)
 buckets: null           # mesh padding sizes (null = jaxeval.types.DEFAULT_BUCKETS)
 resume: true            # reuse finished shards in the run directory (false: start afresh)

@@ -19,6 +19,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from .batching import resolve_batch_size
 from .datasets.base import DatasetError
 from .metrics.plugins import build_metrics
 from .report.figures import OverlayMetric, write_scene_figures
@@ -83,6 +84,7 @@ def evaluate(cfg: DictConfig, run_dir: Path) -> dict:
     plain = OmegaConf.to_container(cfg, resolve=True)
     d1 = d1_config(plain)
     metrics = build_metrics(plain, seed=int(cfg.seed))
+    batch = resolve_batch_size(cfg.batch_size, d1, n_items=int(cfg.chunk_size))
     chash = config_hash(semantic_config(plain))
     try:
         dataset = instantiate(cfg.dataset, _convert_="all")
@@ -97,7 +99,7 @@ def evaluate(cfg: DictConfig, run_dir: Path) -> dict:
             "icp_stages": [vars(s) for s in d1.align.stages], "icp_rel_tol": d1.align.rel_tol,
             "scale_from": d1.align.scale_from, "fscore_taus_m": list(d1.taus),
             "d1_threshold_m": d1.threshold, "cd_definition": "(acc + comp) / 2, unsquared Euclidean"},
-        "profile": plain.get("profile_name", "custom"), "models": [s.name for s in sources], "versions": versions(), "git_revision": git_revision(),
+        "profile": plain.get("profile_name", "custom"), "batch_size": batch, "models": [s.name for s in sources], "versions": versions(), "git_revision": git_revision(),
         "devices": [str(d) for d in jax.devices()], "argv": sys.argv[1:],
     }
     # the store first: a clash with the directory's earlier results must leave its protocol card alone
@@ -109,7 +111,7 @@ def evaluate(cfg: DictConfig, run_dir: Path) -> dict:
                                      scale=float(fig_cfg.get("scale", 0.5)),
                                      placement=str((plain.get("collision") or {}).get("placement", "aligned"))))
     buckets = tuple(cfg.buckets) if cfg.buckets else DEFAULT_BUCKETS
-    ev = Evaluator(dataset, sources, d1, seed=int(cfg.seed), batch_size=int(cfg.batch_size),
+    ev = Evaluator(dataset, sources, d1, seed=int(cfg.seed), batch_size=batch,
                    chunk_size=int(cfg.chunk_size), buckets=buckets, progress=bool(cfg.progress), cfg_hash=chash,
                    metrics=metrics)
     df = ev.run(store)

@@ -94,7 +94,7 @@ def config_hash(cfg: dict) -> str:
 def d1_config(cfg: dict) -> accuracy.D1Config:
     """Validated static D1 config from the plain config dict; ConfigError on anything unworkable."""
     a, m = cfg["align"], cfg["metric"]
-    numeric = {"n_points": (cfg, int), "fps_oversample": (cfg, int), "batch_size": (cfg, int),
+    numeric = {"n_points": (cfg, int), "fps_oversample": (cfg, int),
                "chunk_size": (cfg, int), "seed": (cfg, int), "align.n_starts": (a, int),
                "align.rel_tol": (a, float), "align.dedupe_deg": (a, float), "align.tile": (a, int),
                "metric.d1_threshold_mm": (m, float)}
@@ -134,14 +134,17 @@ def d1_config(cfg: dict) -> accuracy.D1Config:
             problems.append(f"align.stages[{i}] = {s} has a negative size or keep < 1")
         if s.n_source > n_points or s.n_target > n_points:
             problems.append(f"align.stages[{i}] subset sizes exceed n_points={n_points}")
-    if a.get("nn_method", "auto") not in ("auto", "brute", "kdtree"):
-        problems.append("align.nn_method must be auto, brute or kdtree")
+    if a.get("nn_method", "auto") not in ("auto", "brute", "kdtree", "pallas"):
+        problems.append("align.nn_method must be auto, brute, kdtree or pallas")
     if a["scale_from"] not in ("vertices", "samples"):
         problems.append("align.scale_from must be 'vertices' or 'samples'")
     if float(m["d1_threshold_mm"]) <= 0:
         problems.append("metric.d1_threshold_mm must be > 0")
-    if int(cfg["batch_size"]) < 1 or int(cfg["chunk_size"]) < 1:
-        problems.append("batch_size and chunk_size must be >= 1")
+    bs = cfg["batch_size"]
+    if not (str(bs).strip().lower() == "auto" or (str(bs).lstrip("-").isdigit() and int(bs) >= 1)):
+        problems.append(f"batch_size={bs!r} must be an integer >= 1 or 'auto'")
+    if int(cfg["chunk_size"]) < 1:
+        problems.append("chunk_size must be >= 1")
     if problems:
         raise ConfigError("invalid config: " + "; ".join(problems))
     align_cfg = AlignConfig(n_starts=int(a["n_starts"]), stages=stages, rel_tol=float(a["rel_tol"]),
