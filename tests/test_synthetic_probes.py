@@ -123,7 +123,10 @@ def test_make_probe_validation():
         make_probe("oracle", sigma=0.1)
 
 
-@pytest.mark.parametrize("name", sorted(PROBES))
+SCENE_FREE = sorted(n for n, cls in PROBES.items() if not cls.needs_scene)  # scene probes: tests/test_scenes.py
+
+
+@pytest.mark.parametrize("name", SCENE_FREE)
 def test_probe_deterministic_and_framed(objects, name):
     for oid, gt in list(objects.items())[:4]:
         scene, obj = _scene(oid)
@@ -231,7 +234,7 @@ def test_probes_on_ycb(ycb_meshes):
     for name, gt in ycb_meshes.items():
         scene, obj = _scene(name, dataset="ycbv")
         outs = {}
-        for probe in PROBES:
+        for probe in SCENE_FREE:
             outs[probe] = make_probe(probe, seed=5).reconstruct(scene, obj, gt)
             again = make_probe(probe, seed=5).reconstruct(scene, obj, gt)
             assert outs[probe].vertices.tobytes() == again.vertices.tobytes(), (name, probe)
@@ -242,3 +245,11 @@ def test_probes_on_ycb(ycb_meshes):
         assert np.sqrt(np.mean(disp**2)) == pytest.approx(0.001, rel=0.05)
         assert not outs["flat_base_removed"].is_watertight
         assert len(outs["flat_base_removed"].faces) < len(gt.faces)
+
+
+def test_scene_probes_need_a_scene(objects):
+    """On object-only datasets a scene probe raises a clear error (the runner records recon_error)."""
+    oid, gt = next(iter(objects.items()))
+    scene, obj = _scene(oid)
+    with pytest.raises(ValueError, match="needs a scene"):
+        make_probe("visible_only").reconstruct(scene, obj, gt)

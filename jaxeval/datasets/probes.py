@@ -65,6 +65,7 @@ class Probe:
     name: str = ""
     units: str = dataclasses.field(default="m", init=False)
     kind = "identity"
+    needs_scene = False  # True: needs a camera and masks (raises ValueError on object-only datasets)
 
     def __post_init__(self) -> None:
         self.name = self.name or self.kind
@@ -236,6 +237,7 @@ class VisibleOnly(Probe):
 
     supersample: int = 2
     kind = "visible_only"
+    needs_scene = True
 
     def degrade_in_scene(self, gt, rng, scene, obj):
         keep = visible_faces(gt, scene, obj, self.supersample)

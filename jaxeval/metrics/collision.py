@@ -75,7 +75,8 @@ def config_from_dict(d: dict | None) -> D2Config:
 
     d = dict(d or {})
     known = {"enabled", "pair_distance_mm", "n_samples", "max_components", "winding_threshold", "volume",
-             "threads", "tile", "max_points_per_launch", "aabb_margin_mm", "seed", "name"}
+             "threads", "tile", "max_points_per_launch", "aabb_margin_mm", "seed", "name",
+             "placement"}  # placement: read by the runner (metrics/plugins.py)
     unknown = sorted(set(d) - known)
     problems = [f"unknown collision keys {unknown}"] if unknown else []
     base = D2Config()
