@@ -7,7 +7,7 @@ dedupe_deg: 10.0
 scale_from: vertices       # vertices (the paper) | samples
 estimate_scale: true
 tile: 1024                 # brute-force tile rows (memory O(tile x N))
-nn_method: auto            # auto (kdtree on CPU, fused Pallas kernel on GPU) | brute | kdtree | pallas
+nn_method: auto            # auto (kdtree on CPU, tiled brute force on GPU) | brute | kdtree | pallas (fused kernel)
 stages:
   - {n_source: 64, n_target: 512, max_iters: 30, keep: 32, restart: true}
   - {n_source: 512, n_target: 2048, max_iters: 50, keep: 8, restart: true}

@@ -14,8 +14,11 @@ both point sets (the index itself carries no gradient).
 """
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
+
 import numpy as np
 
 DEFAULT_TILE = 1024
@@ -27,20 +30,26 @@ HI = jax.lax.Precision.HIGHEST
 METHODS = ("auto", "brute", "kdtree", "pallas")
 
 
+# What "auto" picks on an accelerator. The fused Pallas kernel ("pallas") is tested through the
+# Pallas interpreter only; until its Triton build has been validated on a GPU, "auto" keeps the tiled
+# brute force that has been (JAXEVAL_AUTO_NN=pallas opts in).
+AUTO_ACCELERATOR = os.environ.get("JAXEVAL_AUTO_NN", "brute")
+
+
 def resolve_method(method: str) -> str:
-    """"auto" -> "kdtree" on a CPU, "pallas" on an accelerator; others are returned as given."""
+    """"auto" -> "kdtree" on a CPU, ``AUTO_ACCELERATOR`` on an accelerator; others as given."""
     if method == "auto":
-        return "kdtree" if jax.default_backend() == "cpu" else "pallas"
+        return "kdtree" if jax.default_backend() == "cpu" else AUTO_ACCELERATOR
     if method not in METHODS:
         raise ValueError(f"unknown nearest-neighbour method {method!r} (auto | brute | kdtree | pallas)")
     return method
 
 
 def traced_method(method: str) -> str:
-    """The method used under a caller's tracing: "auto" means no host callback (pallas on an
-    accelerator, the tiled brute force on a CPU)."""
+    """The method used under a caller's tracing: "auto" means no host callback (``AUTO_ACCELERATOR``
+    on an accelerator, the tiled brute force on a CPU)."""
     if method == "auto":
-        return "brute" if jax.default_backend() == "cpu" else "pallas"
+        return "brute" if jax.default_backend() == "cpu" else AUTO_ACCELERATOR
     return resolve_method(method)
 
 
