@@ -90,6 +90,29 @@ def test_classes_match_shadow_rays_on_rendered_scenes(scenes) -> None:
     assert pooled_s >= 0.95, pooled_s
 
 
+def test_classes_match_shadow_rays_on_embedded_scenes(tmp_path) -> None:
+    """The embedded synthetic scenes (their own rendered labels are the visible masks): the classes of
+    every object's samples agree with the shadow-ray reference on >= 99% of points."""
+    from jaxeval.datasets.scenes import SyntheticScenes
+
+    ds = SyntheticScenes(n_scenes=2, cache_dir=tmp_path)
+    agree, n_occ = [], 0
+    for sc in ds.scenes():
+        meshes = [ds.gt_mesh(o.object_id) for o in sc.objects]
+        poses = [o.pose_cam for o in sc.objects]
+        alone = V.render_alone(meshes, poses, sc.K, sc.image_size)
+        for i, (m, p) in enumerate(zip(meshes, poses)):
+            pts, fi = trimesh.sample.sample_surface(m, N, seed=i)
+            pc, nc = pts @ p[:3, :3].T + p[:3, 3], m.face_normals[fi] @ p[:3, :3].T
+            ref = shadow_ray_classes(meshes, poses, pc, i, sc.K, sc.image_size)
+            got = _classes(sc, V.mask_code_from_labels(sc.labels, i, alone[i] > 0), pc, nc, m.area, alone[i])
+            agree.append(got == ref)
+            n_occ += int(np.sum(ref == V.OCCLUDED))
+    pooled = np.mean(np.concatenate(agree))
+    print(f"embedded scenes: agreement with shadow rays {pooled:.4f}, {n_occ} points occluded by others")
+    assert n_occ > 500 and pooled >= 0.99, (n_occ, pooled)
+
+
 def test_visible_class_agrees_with_ycbv_label_masks(scenes) -> None:
     """With the frames' own label images as masks, the visible class of each ground-truth object agrees
     with the one from the rendered labels (real masks vs renderer), and its points cover its label mask."""
