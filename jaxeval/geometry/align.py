@@ -214,6 +214,21 @@ _fit_jit = jax.jit(_fit)
 _accept_jit = jax.jit(_accept, static_argnames=("rel_tol",))
 
 
+def host_nn_update(tgt, tgt_mask, n: int):
+    """Host ICP loops: a k-d tree over the target (built once) and ``update(moved [S, n, 3], idx [S, n],
+    active [S]) -> idx`` that re-queries the nearest neighbours of the running starts only."""
+    tree = HostKDTree(tgt, tgt_mask)
+
+    def update(moved, idx, active):
+        idx = np.array(idx)
+        act = np.flatnonzero(active)
+        if len(act):
+            idx[act] = tree.query(np.asarray(moved)[act].reshape(-1, 3)).reshape(len(act), n)
+        return jnp.asarray(idx)
+
+    return update
+
+
 def icp(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, tile: int = DEFAULT_TILE,
         nn_method: str = "auto", loop: str = "device"):
     """Point-to-point ICP from S starts at once (see module docstring for the exact procedure).
@@ -226,16 +241,8 @@ def icp(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, ti
     with a stack overflow after a few hundred iterations; eagerly the tree is called directly)."""
     s_ = r0.shape[0]
     if loop == "host":  # jitted arithmetic; one tree per stage, queried only for running starts
-        tree = HostKDTree(tgt, tgt_mask)
         n = src.shape[0]
-
-        def nn_host(moved, idx, active):
-            idx = np.array(idx)
-            act = np.flatnonzero(active)
-            if len(act):
-                idx[act] = tree.query(np.asarray(moved)[act].reshape(-1, 3)).reshape(len(act), n)
-            return jnp.asarray(idx)
-
+        nn_host = host_nn_update(tgt, tgt_mask, n)
         moved = _move_jit(src, r0, t0)
         idx = nn_host(moved, np.zeros((s_, n), np.int32), np.ones(s_, bool))
         state = _start_state(r0, t0, idx, _rmse_jit(moved, tgt, idx, src_mask))

@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .align import AlignConfig, Alignment, kabsch, select_candidates
+from .align import AlignConfig, Alignment, host_nn_update, kabsch, select_candidates
 from .nn import HostKDTree, nn_index, safe_sqrt
 from .rotations import quat_to_matrix, super_fibonacci
 from .sampling import farthest_point_sampling
@@ -194,15 +194,7 @@ def masked_icp(src, nrm, mask, tgt, tgt_mask, r0, t0, view: View, need, max_iter
     s_ = r0.shape[0]
     n = src.shape[0]
     if a.loop == "host":
-        tree = HostKDTree(tgt, tgt_mask)
-
-        def nn_host(moved, idx, active):
-            idx = np.array(idx)
-            act = np.flatnonzero(active)
-            if len(act):
-                idx[act] = tree.query(np.asarray(moved)[act].reshape(-1, 3)).reshape(len(act), n)
-            return jnp.asarray(idx)
-
+        nn_host = host_nn_update(tgt, tgt_mask, n)
         moved, vis = _see(src, nrm, mask, occ, r0, t0, view, vcfg)
         idx = nn_host(moved, np.zeros((s_, n), np.int32), np.ones(s_, bool))
         state = (jnp.int32(0), r0, t0, idx, vis, _masked_rmse_jit(moved, tgt, idx, vis),

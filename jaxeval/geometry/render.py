@@ -31,7 +31,7 @@ NEAR = 1e-3  # metres: triangles with a vertex closer than this to the camera pl
 WINDOWS = (16, 32, 64)  # beyond the largest, big triangles are split on the host instead
 
 
-def _project(points, K):
+def project(points, K):
     """points: [..., 3] camera frame -> (u [...], v [...], z [...]) pixels / metres."""
     z = points[..., 2]
     zs = jnp.where(jnp.abs(z) > 1e-12, z, 1e-12)
@@ -50,7 +50,7 @@ def _fragments(vertices, faces, face_mask, pose, object_id, K, width, height, wi
     overflow [] number of visible triangles larger than the window)."""
     cam = _to_camera(vertices, pose)
     tri = cam[faces]  # [F, 3, 3]
-    u, v, z = _project(tri, K)  # [F, 3]
+    u, v, z = project(tri, K)  # [F, 3]
     front = jnp.all(z > NEAR, axis=1) & face_mask
     u0 = jnp.ceil(jnp.min(u, axis=1)).astype(jnp.int32)
     v0 = jnp.ceil(jnp.min(v, axis=1)).astype(jnp.int32)

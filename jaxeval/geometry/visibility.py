@@ -52,8 +52,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .render import NEAR, project  # noqa: F401  (project: the pinhole projection shared with the renderer)
+
 HI = jax.lax.Precision.HIGHEST
-NEAR = 1e-3  # metres, as render.NEAR
 
 VISIBLE, OCCLUDED, SELF_OCCLUDED, OUTSIDE, INVALID = 0, 1, 2, 3, 4
 CLASS_NAMES = ("visible", "occluded_by_others", "self_occluded", "outside_image", "invalid")
@@ -90,14 +91,6 @@ def rotate(vectors, rotation):
     """vectors [..., N, 3], rotation [..., 3, 3] -> [..., N, 3]."""
     return jnp.einsum("...ij,...nj->...ni", rotation, vectors, precision=HI)
 
-
-def project(points_cam, K):
-    """points_cam [..., 3] -> (u [...], v [...], z [...]) pixels / metres (as render._project)."""
-    z = points_cam[..., 2]
-    zs = jnp.where(jnp.abs(z) > 1e-12, z, 1e-12)
-    u = (K[0, 0] * points_cam[..., 0] + K[0, 1] * points_cam[..., 1]) / zs + K[0, 2]
-    v = K[1, 1] * points_cam[..., 1] / zs + K[1, 2]
-    return u, v, z
 
 
 def in_image(u, v, z, width: int, height: int):
