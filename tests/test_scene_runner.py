@@ -34,7 +34,7 @@ def scene_run(scene_overrides, tmp_path_factory):
     # scale estimation (PCA) undoes most of a uniform offset, so the inflation is made large enough
     # to survive it on the thin parts
     evaluate(_cfg(scene_overrides + ["model.names=[oracle,inflated,visible_only]", "chunk_size=4",
-                                     "model.params.inflated.offset=0.012"]), run_dir)
+                                     "model.params.inflated.offset=0.012", "stability=off", "occlusion=off"]), run_dir)
     return run_dir
 
 
@@ -64,7 +64,8 @@ def test_inflated_collides_where_oracle_does_not(scene_run) -> None:
 
 
 def test_scene_kill_and_resume_keeps_all_tables(scene_overrides, tmp_path, monkeypatch) -> None:
-    overrides = scene_overrides + ["model.names=[oracle]", "dataset.n_scenes=2", "chunk_size=4", "figures.enabled=false"]
+    overrides = scene_overrides + ["model.names=[oracle]", "dataset.n_scenes=2", "chunk_size=4", "figures.enabled=false",
+                                   "stability=off", "occlusion=off"]
     ref_dir = tmp_path / "ref"
     evaluate(_cfg(overrides), ref_dir)
     orig_run = Evaluator.run
@@ -90,3 +91,22 @@ def test_scene_kill_and_resume_keeps_all_tables(scene_overrides, tmp_path, monke
         a = pd.read_parquet(ref_dir / f"{name}.parquet").sort_values(keys).reset_index(drop=True)
         b = pd.read_parquet(run_dir / f"{name}.parquet").sort_values(keys).reset_index(drop=True)
         pd.testing.assert_frame_equal(a, b, check_exact=False, rtol=1e-6)
+
+
+def test_scene_metrics_d3_d4_columns(scene_overrides, tmp_path) -> None:
+    """D3 and D4 through the runner on one scene (light settings): columns for model and control,
+    the ground truth stable, the rounded base less so, D4 rows flagged rather than dropped."""
+    over = scene_overrides + ["dataset.n_scenes=1", "model.names=[oracle,rounded_base]", "collision=off",
+                              "figures.enabled=false", "occlusion.rank_source=128", "occlusion.rank_target=256",
+                              "occlusion.keep=2", "occlusion.refine_iters=10", "occlusion.rank_iters=8"]
+    evaluate(_cfg(over), tmp_path / "run")
+    res = pd.read_parquet(tmp_path / "run" / "results.parquet")
+    assert (res["d3_status"] == "ok").all() and (res["gt_d3_status"] == "ok").all()
+    assert res["gt_d3_pass_5"].all() and not res["d3_excluded"].any()
+    assert res.loc[res.model == "oracle", "d3_pass_5"].all()
+    assert res.loc[res.model == "rounded_base", "d3_pass_5"].mean() <= res.loc[res.model == "oracle", "d3_pass_5"].mean()
+    assert res["d4_status"].notna().all() and "occlusion_fraction" in res
+    flagged = res["d4_evaluable"].fillna(False) == False  # noqa: E712
+    assert res.loc[flagged, "d4_pass"].isna().all()
+    md = (tmp_path / "run" / "summary.md").read_text()
+    assert "D3 stability" in md and "D4 occlusion" in md and "D3 @5 deg GT control" in md
