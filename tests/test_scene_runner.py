@@ -110,3 +110,21 @@ def test_scene_metrics_d3_d4_columns(scene_overrides, tmp_path) -> None:
     assert res.loc[flagged, "d4_pass"].isna().all()
     md = (tmp_path / "run" / "summary.md").read_text()
     assert "D3 stability" in md and "D4 occlusion" in md and "D3 @5 deg GT control" in md
+
+
+def test_real_ycbv_frames_through_every_scene_metric(tmp_path, shared_data) -> None:
+    """The two real YCB-Video frames end to end (D1, D2, D3; light settings): the annotated sugar box
+    and potted meat can interpenetrate (GT control collides in frame 000002), the SPAM can stacked on
+    the sugar box is excluded from D3, every other ground-truth object is stable at 5 degrees."""
+    over = ["n_points=1000", "align=exhaustive", "align.n_starts=16", "align.stages.0.max_iters=20",
+            "progress=false", "summary_print=false", "dataset=ycbv", f"dataset.root={shared_data / 'ycbv_frames'}",
+            f"dataset.models_root={shared_data / 'ycb_models'}", "model=oracle", "occlusion=off",
+            "figures.enabled=false"]
+    evaluate(_cfg(over), tmp_path / "run")
+    scenes = pd.read_parquet(tmp_path / "run" / "scenes.parquet").set_index("scene_id")
+    assert not scenes.loc["000001", "gt_collision"] and scenes.loc["000002", "gt_collision"]
+    res = pd.read_parquet(tmp_path / "run" / "results.parquet")
+    excluded = res[res["d3_excluded"]]
+    assert list(excluded["object_id"]) == ["010_potted_meat_can"], res[["object_id", "d3_table_reason"]]
+    assert excluded["d3_table_reason"].iloc[0] == "above_table"
+    assert res.loc[~res["d3_excluded"], "gt_d3_pass_5"].all()
