@@ -21,7 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from .batching import resolve_batch_size
 from .datasets.base import DatasetError
-from .metrics.plugins import build_metrics
+from .metrics.plugins import build_metrics, placement
 from .report.figures import OverlayMetric, write_scene_figures
 from .report.summary import write_summary
 from .runner import ConfigError, Evaluator, config_hash, d1_config
@@ -109,7 +109,7 @@ def evaluate(cfg: DictConfig, run_dir: Path) -> dict:
     if fig_cfg.get("enabled", False):
         metrics.append(OverlayMetric(run_dir / "figures", max_scenes=int(fig_cfg.get("max_scenes", 4)),
                                      scale=float(fig_cfg.get("scale", 0.5)),
-                                     placement=str((plain.get("collision") or {}).get("placement", "aligned"))))
+                                     placement=placement(plain)))
     buckets = tuple(cfg.buckets) if cfg.buckets else DEFAULT_BUCKETS
     ev = Evaluator(dataset, sources, d1, seed=int(cfg.seed), batch_size=batch,
                    chunk_size=int(cfg.chunk_size), buckets=buckets, progress=bool(cfg.progress), cfg_hash=chash,

@@ -214,17 +214,14 @@ def visible_faces(gt: trimesh.Trimesh, scene: Scene, obj: ObjectRecord, supersam
     """Face indices [k] of ``gt`` seen by the scene's camera: the object is rendered alone at
     ``supersample`` x the image resolution (self-occlusion), and a face counts where it wins a pixel
     that lies in the object's visible mask (occlusion by the other objects)."""
-    from ..geometry.render import render_scenes
+    from ..geometry.render import render_scenes, scale_intrinsics
 
     if scene.K is None or scene.labels is None or obj.pose_cam is None:
         raise ValueError("needs a scene with a camera (K), instance labels and the object's pose")
     index = next(i for i, o in enumerate(scene.objects) if o is obj)
     k = int(supersample)
-    K = np.array(scene.K, np.float64)
-    K[:2, :2] *= k
-    K[:2, 2] = K[:2, 2] * k + (k - 1) / 2  # pixel centres of the finer grid
     w, h = scene.image_size
-    _, labels, faces = render_scenes([[gt]], [[obj.pose_cam]], K, (w * k, h * k))
+    _, labels, faces = render_scenes([[gt]], [[obj.pose_cam]], scale_intrinsics(scene.K, k), (w * k, h * k))
     mask = np.repeat(np.repeat(scene.labels == index + 1, k, axis=0), k, axis=1)
     return np.unique(faces[0][(labels[0] == 1) & mask])
 

@@ -40,6 +40,14 @@ def project(points, K):
     return u, v, z
 
 
+def scale_intrinsics(K, factor: float) -> np.ndarray:
+    """K [3, 3] of the same camera at ``factor`` x the resolution (pixel centres at integers kept)."""
+    K = np.array(K, np.float64)
+    K[:2, :2] *= factor
+    K[:2, 2] = (K[:2, 2] + 0.5) * factor - 0.5
+    return K
+
+
 def _to_camera(vertices, pose):
     """vertices [V, 3] object frame, pose [4, 4] object-to-camera -> [V, 3] camera frame."""
     return jnp.einsum("ij,vj->vi", pose[:3, :3], vertices, precision=HI) + pose[:3, 3]

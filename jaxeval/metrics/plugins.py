@@ -149,7 +149,8 @@ class StabilityMetric:
 
     def __init__(self, cfg, placement: str = "aligned"):
         self.cfg, self.placement = cfg, placement
-        self._control: dict[tuple, dict] = {}
+        self._control: dict[tuple, dict] = {}  # gt_d3_* columns per ground-truth instance
+        self._table: dict[tuple, dict] = {}  # rests-on-table columns per ground-truth instance
 
     @staticmethod
     def _gt_key(o) -> tuple:
@@ -160,7 +161,7 @@ class StabilityMetric:
 
         from . import stability
 
-        meshes, ups, targets = [], [], []
+        meshes, ups = [], []
         new_gt: dict[tuple, int] = {}
         todo = []
         for sr in scenes:
@@ -175,19 +176,20 @@ class StabilityMetric:
                 pose = np.asarray(o.item.obj.pose_cam, np.float64)
                 up_obj = pose[:3, :3].T @ up_cam
                 if o.gt is not None:
-                    rest = stability.rests_on_table(
-                        np.asarray(o.gt.vertices), pose, up_cam, offset,
-                        com_obj=o.gt.center_mass if o.gt.is_watertight else None,
-                        contact_tol=self.cfg.table_contact_tol, support_band=self.cfg.table_support_band,
-                        max_penetration=self.cfg.table_max_penetration)
-                    o.row.update(d3_excluded=not rest["on_table"], d3_table_reason=rest["reason"],
-                                 d3_table_gap_m=float(rest["gap_m"]))
                     key = self._gt_key(o)
+                    if key not in self._table:  # a property of the GT instance: once for every model
+                        rest = stability.rests_on_table(
+                            np.asarray(o.gt.vertices), pose, up_cam, offset,
+                            com_obj=o.gt.center_mass if o.gt.is_watertight else None,
+                            contact_tol=self.cfg.table_contact_tol, support_band=self.cfg.table_support_band,
+                            max_penetration=self.cfg.table_max_penetration)
+                        self._table[key] = dict(d3_excluded=not rest["on_table"], d3_table_reason=rest["reason"],
+                                                d3_table_gap_m=float(rest["gap_m"]))
+                    o.row.update(self._table[key])
                     if key not in self._control and key not in new_gt:
                         new_gt[key] = len(meshes)
                         meshes.append(o.gt)
                         ups.append(up_obj)
-                        targets.append(None)
                 rec_pose = o.rec_pose_cam(self.placement) if (o.ok and o.rec is not None) else None
                 if rec_pose is None:
                     o.row["d3_status"] = "no_reconstruction"
@@ -197,7 +199,6 @@ class StabilityMetric:
                 v = np.asarray(o.rec.vertices, np.float64) @ M[:3, :3].T + M[:3, 3]
                 meshes.append(trimesh.Trimesh(v, np.asarray(o.rec.faces), process=False))
                 ups.append(up_obj)
-                targets.append(o)
                 todo.append((o, len(meshes) - 1))
         if not meshes:
             return {}
@@ -220,25 +221,30 @@ def _section(cfg: dict, name: str) -> dict | None:
     return {k: v for k, v in sec.items() if k not in ("enabled", "placement")}
 
 
-def build_metrics(cfg: dict, seed: int = 0) -> list[Any]:
-    """Metric adapters for every enabled scene-level group of the plain config dict."""
+def placement(cfg: dict) -> str:
+    """How reconstructions are placed in their scenes for D2, D3 and the figures
+    (``collision.placement``: ``aligned`` or ``model``); ConfigError otherwise."""
     from ..runner import ConfigError
 
+    value = (cfg.get("collision") or {}).get("placement", "aligned")
+    if value not in PLACEMENTS:
+        raise ConfigError(f"collision.placement={value!r} must be one of {PLACEMENTS}")
+    return str(value)
+
+
+def build_metrics(cfg: dict, seed: int = 0) -> list[Any]:
+    """Metric adapters for every enabled scene-level group of the plain config dict."""
     out: list[Any] = []
     sec = _section(cfg, "collision")
     if sec is not None:
         from . import collision
 
-        placement = cfg["collision"].get("placement", "aligned")
-        if placement not in PLACEMENTS:
-            raise ConfigError(f"collision.placement={placement!r} must be one of {PLACEMENTS}")
-        out.append(CollisionMetric(collision.config_from_dict({**sec, "seed": seed}), placement))
+        out.append(CollisionMetric(collision.config_from_dict({**sec, "seed": seed}), placement(cfg)))
     sec = cfg.get("stability") or {}
     if sec.get("enabled", False):
         from . import stability
 
-        placement = (cfg.get("collision") or {}).get("placement", "aligned")
-        out.append(StabilityMetric(stability.config_from_dict(dict(sec)), placement))
+        out.append(StabilityMetric(stability.config_from_dict(dict(sec)), placement(cfg)))
     if (cfg.get("occlusion") or {}).get("enabled", False):
         from ..runner import d1_config
         from . import occlusion

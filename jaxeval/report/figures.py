@@ -20,13 +20,6 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", str(name))
 
 
-def _scaled_K(K: np.ndarray, factor: float) -> np.ndarray:
-    K = np.array(K, np.float64)
-    K[:2, :2] *= factor
-    K[:2, 2] = (K[:2, 2] + 0.5) * factor - 0.5
-    return K
-
-
 class OverlayMetric:
     """Not a metric: renders reconstructions for the pictures (no columns, no tables)."""
 
@@ -48,7 +41,7 @@ class OverlayMetric:
         return True
 
     def evaluate(self, scenes) -> dict:
-        from ..geometry.render import render_scenes
+        from ..geometry.render import render_scenes, scale_intrinsics
 
         todo = [sr for sr in scenes if sr.scene.scene_id is not None and sr.scene.K is not None and self._wanted(sr.scene)]
         if not todo:
@@ -67,7 +60,7 @@ class OverlayMetric:
             if not keep:
                 continue
             _, labels, _ = render_scenes([[meshes[i] for i in keep]], [[poses[i] for i in keep]],
-                                         _scaled_K(sc.K, self.scale), (w, h), object_mask=[[mask[i] for i in keep]])
+                                         scale_intrinsics(sc.K, self.scale), (w, h), object_mask=[[mask[i] for i in keep]])
             remap = np.zeros(len(keep) + 1, np.int32)
             remap[1:] = np.asarray(keep) + 1
             np.savez_compressed(self.dir / f"{_safe(sc.dataset)}__{_safe(sc.scene_id)}__{_safe(sr.source.name)}.npz",

@@ -101,6 +101,11 @@ def verdict_frame(table: list[dict]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def _ci(low, high) -> list[str]:
+    """"[lo, hi]" percent strings of two columns of interval bounds (0-1)."""
+    return [f"[{a * 100:.0f}, {b * 100:.0f}]" for a, b in zip(low, high)]
+
+
 def _md_table(df: pd.DataFrame, cols: list[tuple[str, str, str]]) -> str:
     """Markdown of ``df`` with (column, header, format) triples; fmt "pct" (0-1 -> %), "mm", or a format spec."""
     lines = ["| " + " | ".join(h for _, h, _ in cols) + " |", "|" + "---|" * len(cols)]
@@ -127,8 +132,7 @@ def metric_sections(results: pd.DataFrame, scenes: pd.DataFrame | None) -> str:
         from ..metrics.collision import summarise as d2_summary
 
         s = pd.DataFrame(d2_summary(scenes.to_dict("records")))
-        s["d2_ci"] = [f"[{a * 100:.0f}, {b * 100:.0f}]" for a, b in zip(s["d2_ci_low"], s["d2_ci_high"])]
-        s["gt_ci"] = [f"[{a * 100:.0f}, {b * 100:.0f}]" for a, b in zip(s["gt_ci_low"], s["gt_ci_high"])]
+        s["d2_ci"], s["gt_ci"] = _ci(s["d2_ci_low"], s["d2_ci_high"]), _ci(s["gt_ci_low"], s["gt_ci_high"])
         out.append("## D2 collisions (scenes with a colliding reconstructed pair)\n\n" + _md_table(s, [
             ("model", "model", ""), ("n_scenes", "scenes", "d"), ("n_scenes_with_pairs", "with pairs", "d"),
             ("n_incomplete", "incomplete", "d"), ("d2_collide_share", "colliding", "pct"), ("d2_ci", "95% CI", ""),
@@ -140,7 +144,7 @@ def metric_sections(results: pd.DataFrame, scenes: pd.DataFrame | None) -> str:
         s = summarise_d3(results, [float(t) for t in thresholds])
         cols = [("model", "model", ""), ("d3_n", "objects on the table", "d"), ("d3_n_ok", "simulated", "d")]
         for t in thresholds:
-            s[f"ci_{t}"] = [f"[{a * 100:.0f}, {b * 100:.0f}]" for a, b in zip(s[f"d3_ci_low_{t}"], s[f"d3_ci_high_{t}"])]
+            s[f"ci_{t}"] = _ci(s[f"d3_ci_low_{t}"], s[f"d3_ci_high_{t}"])
             cols += [(f"d3_share_{t}", f"stable @{t} deg", "pct"), (f"ci_{t}", "95% CI", "")]
         out.append("## D3 stability (share of objects with a stable resting pose near the scene pose)\n\n"
                    + _md_table(s, cols))
@@ -151,7 +155,7 @@ def metric_sections(results: pd.DataFrame, scenes: pd.DataFrame | None) -> str:
         d = d.rename(columns={"d4_status": "status"})
         d = d.assign(d4_evaluable=d["d4_evaluable"].fillna(False).astype(bool))
         s = d4_summary(d)
-        s["ci"] = [f"[{a * 100:.0f}, {b * 100:.0f}]" for a, b in zip(s["d4_ci_low"], s["d4_ci_high"])]
+        s["ci"] = _ci(s["d4_ci_low"], s["d4_ci_high"])
         out.append("## D4 occlusion (occluded-part Chamfer relative to the visible part)\n\n" + _md_table(s, [
             ("model", "model", ""), ("n", "objects", "d"), ("n_evaluable", "evaluable", "d"),
             ("d4_increase_q25", "increase q25", "+.0%"), ("d4_increase_median", "median", "+.0%"),
