@@ -284,3 +284,66 @@ def test_config_from_dict():
                 {"n_sample": 10}, {"max_components": 0}):
         with pytest.raises(ConfigError, match="collision"):
             C.config_from_dict(bad)
+
+
+def test_fcl_process_pool_gives_the_in_process_verdicts(cases, evaluated):
+    """``processes=2``: BVH builds and FCL queries run in two spawned workers (python-fcl holds the
+    GIL); the pair rows equal the in-process ones, each mesh's BVH is built once (affinity routing),
+    a second call reuses the workers' BVHs, and a mesh FCL cannot take gives a failed row, no crash."""
+    from jaxeval.metrics import fcl_pool as FP
+
+    cfg = C.D2Config(pair_distance_m=0.05, processes=2)
+    scenes = [C.SceneMeshes({"model": "copy", "scene_id": k}, [a, b], [a, b], ["a", "b"]) for k, (a, b, _, _) in
+              cases.items()]
+    pool = FP.get_pool(2)
+    pool.clear()
+    b0 = pool.builds
+    pairs, srows = C.evaluate_scenes(scenes, cfg)
+    keys = ("collision", "intersects", "contains_ab", "contains_ba", "status", "gt_collision", "flags")
+    ref_pairs, ref_scenes = evaluated
+    for r in pairs:
+        want = ref_pairs[r["scene_id"]]
+        assert [r[k] for k in keys] == [want[k] for k in keys], r["scene_id"]
+        assert r["gt_distance_m"] == pytest.approx(want["gt_distance_m"], abs=1e-9)
+        assert r["penetration_depth_m"] == pytest.approx(want["penetration_depth_m"], abs=1e-9, nan_ok=True)
+    assert [s["d2_pass"] for s in srows] == [ref_scenes[s["scene_id"]]["d2_pass"] for s in srows]
+    distinct = {FP.mesh_key(np.asarray(m.vertices), np.asarray(m.faces)) for a, b, _, _ in cases.values() for m in (a, b)}
+    assert pool.builds - b0 == len(distinct)  # GT and copies share content keys: one build per mesh
+    b1 = pool.builds
+    C.evaluate_scenes(scenes, cfg)
+    assert pool.builds == b1  # held by the workers
+
+    # a task FCL cannot run: an FclError per task, then a failed pair row (not a verdict, not a crash)
+    a = cases["separated_2cm"][0]
+    good = FP.MeshRef(FP.mesh_key(a.vertices, a.faces), np.asarray(a.vertices, float), np.asarray(a.faces))
+    bad = FP.MeshRef("bad", np.zeros((3, 3)), np.array([[0, 1, 7]]))  # face indexes a missing vertex
+    eye = np.eye(4)
+    out = pool.run([FP.FclTask("collide", good, eye, bad, eye), FP.FclTask("distance", good, eye, good, eye),
+                    FP.FclTask("nonsense", good, eye, good, eye)])
+    assert isinstance(out[0], FP.FclError) and out[1] == 0.0 and isinstance(out[2], FP.FclError)
+
+
+def test_fcl_failure_gives_a_failed_pair_row(cases, monkeypatch):
+    """An FCL error on one model pair: that row is ``fcl_failed`` with the reason, the scene is
+    incomplete (counted as colliding by default), the other scene is untouched."""
+    from jaxeval.metrics import fcl_pool as FP
+
+    real = FP.query
+    calls = []
+
+    def flaky(op, ma, pa, mb, pb):  # collide calls: GT scene 0, GT scene 1, model scene 0, model scene 1
+        calls.append(op)
+        if calls.count("collide") == 3 and op == "collide":
+            raise RuntimeError("planted")
+        return real(op, ma, pa, mb, pb)
+    monkeypatch.setattr(FP, "query", flaky)
+    a, b, _, _ = cases["overlap_x_3mm"]
+    scenes = [C.SceneMeshes({"model": "m", "scene_id": s}, [a, b], [a, b], ["a", "b"]) for s in ("0", "1")]
+    pairs, srows = C.evaluate_scenes(scenes, C.D2Config())
+    assert calls.count("collide") == 4
+    assert [r["status"] for r in pairs] == ["fcl_failed", "ok"]
+    assert "planted" in pairs[0]["reason"] and pairs[0]["collision"] is None
+    assert pairs[0]["gt_collision"] is True and pairs[1]["collision"] is True
+    assert [s["status"] for s in srows] == ["incomplete", "ok"]
+    summ = C.summarise(srows, incomplete_as_collision=False)[0]
+    assert summ["n_incomplete"] == 1 and summ["n_scenes"] == 2

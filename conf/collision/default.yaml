@@ -6,7 +6,8 @@ n_samples: 2048              # surface samples per mesh for containment and pene
 max_components: 64           # one vertex per connected component (largest first) tested for containment
 winding_threshold: 0.5       # inside if |generalised winding number| > this
 volume: true                 # intersection volume (manifold3d) of colliding watertight pairs
-threads: 2                   # FCL / manifold3d thread pool across pairs
+threads: 2                   # manifold3d volume thread pool across pairs
+processes: 0                 # FCL (BVH builds + queries) in N worker processes (0: in-process; python-fcl holds the GIL)
 tile: 256                    # faces per kernel tile (memory O(points x tile))
 max_points_per_launch: 32768 # batch x padded points per kernel launch
 aabb_margin_mm: 1.0          # samples within the other mesh's box grown by this go to the kernel

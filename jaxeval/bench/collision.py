@@ -35,10 +35,11 @@ def _scenes(models_dir: Path, n_scenes: int, n_objects: int, n_models: int, seed
 
     from jaxeval.metrics.collision import SceneMeshes
 
-    paths = sorted(models_dir.glob("*/nontextured.ply"))
-    if not paths:
+    from jaxeval.bench.protocol import load_models
+
+    meshes = load_models(models_dir)  # a ycb_models folder or its .npz
+    if not meshes:
         raise SystemExit(f"no YCB meshes under {models_dir}")
-    meshes = {p.parent.name: trimesh.load(p, process=False) for p in paths}
     names = sorted(meshes)
     rng = np.random.default_rng(seed)
     out = []
@@ -125,10 +126,35 @@ def bench(args) -> dict:
         ref = _manager_loop(rec_pairs)
         times.setdefault("trimesh CollisionManager loop", []).append(time.perf_counter() - t)
     agree = float(np.mean([bool(r["intersects"]) == h for r, h in zip(pairs, ref)])) if ref else float("nan")
+    # FCL in worker processes (python-fcl holds the GIL, so threads run it serially)
+    from jaxeval.metrics import fcl_pool as FP
+
+    pool_start, same_rows = {}, {}
+    keys = ("object_a", "object_b", "collision", "intersects", "contains_ab", "contains_ba")
+    for n_proc in args.processes:
+        if n_proc <= 1:
+            continue
+        t = time.perf_counter()
+        pool = FP.get_pool(n_proc)
+        pool_start[n_proc] = time.perf_counter() - t
+        pcfg, pvo = dataclasses.replace(cfg, processes=n_proc), dataclasses.replace(verdict_only, processes=n_proc)
+        got, _ = C.evaluate_scenes(scenes, pcfg, C.D2Cache())
+        same_rows[n_proc] = bool([[r[k] for k in keys] for r in got] == [[r[k] for k in keys] for r in pairs])
+        for _ in range(args.repeat):
+            pool.clear()
+            t = time.perf_counter()
+            C.evaluate_scenes(scenes, pcfg, C.D2Cache())
+            times.setdefault(f"jaxeval D2 (cold, {n_proc} FCL processes)", []).append(time.perf_counter() - t)
+            pool.clear()
+            t = time.perf_counter()
+            C.evaluate_scenes(scenes, pvo, C.D2Cache())
+            times.setdefault(f"jaxeval D2 verdict only (cold, {n_proc} FCL processes)", []).append(
+                time.perf_counter() - t)
     dev = jax.devices()[0]
     return {"workload": "collision", "scenes": args.scenes, "objects": args.objects, "models": args.n_models,
             "pairs": n_pairs, "n_colliding": int(sum(bool(r["collision"]) for r in pairs)),
             "samples": args.samples, "threads": args.threads, "first_call_s": first,
+            "processes": args.processes, "pool_start_s": pool_start, "pooled_rows_equal": same_rows,
             "intersects_agreement_with_manager": agree, "unit": "pairs per second (model pairs)",
             "times_s": times, "pairs_per_s": {k: [n_pairs / t for t in v] for k, v in times.items()},
             "reference": "trimesh CollisionManager loop",
@@ -138,13 +164,14 @@ def bench(args) -> dict:
 
 def report(result: dict) -> str:
     ref = statistics.median(result["pairs_per_s"][result["reference"]])
-    lines = [f"D2 on {result['device']}: {result['pairs']} model pairs ({result['n_colliding']} colliding) in "
+    lines = [f"host CPUs {result['host_cpus']}. D2 on {result['device']}: {result['pairs']} model pairs ({result['n_colliding']} colliding) in "
              f"{result['scenes']} scenes x {result['models']} models; first call (compile) "
-             f"{result['first_call_s']:.2f} s; FCL agreement {result['intersects_agreement_with_manager']:.3f}",
-             f"{'method':36s} {'pairs/s':>10s} {'s total':>10s} {'x vs ref':>9s}"]
+             f"{result['first_call_s']:.2f} s; FCL agreement {result['intersects_agreement_with_manager']:.3f}; "
+             f"pooled rows equal {result['pooled_rows_equal']}; pool start {result['pool_start_s']}",
+             f"{'method':52s} {'pairs/s':>10s} {'s total':>10s} {'x vs ref':>9s}"]
     for k, v in result["pairs_per_s"].items():
         med = statistics.median(v)
-        lines.append(f"{k:36s} {med:10.2f} {statistics.median(result['times_s'][k]):10.3f} {med / ref:9.2f}")
+        lines.append(f"{k:52s} {med:10.2f} {statistics.median(result['times_s'][k]):10.3f} {med / ref:9.2f}")
     return "\n".join(lines)
 
 
@@ -155,7 +182,9 @@ def main(argv=None) -> None:
     ap.add_argument("--objects", type=int, default=4)
     ap.add_argument("--models-per-scene", dest="n_models", type=int, default=2)
     ap.add_argument("--samples", type=int, default=2048)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=2, help="manifold3d volume threads")
+    ap.add_argument("--processes", type=lambda s: [int(x) for x in s.split(",") if x], default=[2],
+                    help="comma-separated FCL worker-process counts to time (e.g. 2,4,8)")
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     default_models = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "ycb_models"

@@ -43,16 +43,18 @@ def build_workload(models: Path, n_objects: int, seed: int = 0):
     from jaxeval.metrics import stability as S
     from jaxeval.physics import rollout as RO
 
-    paths = sorted(models.glob("*/nontextured.ply"))
-    if not paths:
+    from jaxeval.bench.protocol import load_models
+
+    by_name = load_models(models)  # a ycb_models folder or its .npz (smaller to carry to a device)
+    if not by_name:
         raise SystemExit(f"no YCB meshes under {models}")
-    gts = [trimesh.load(p, process=False) for p in paths]
+    gts = list(by_name.values())
     names, meshes, ups = [], [], []
     cfg = S.D3Config()
     objs = S.prepare_objects(gts, cfg)
     cands = S.find_candidates(objs, np.tile([0.0, 0.0, 1.0], (len(objs), 1)), cfg)
     rng = np.random.default_rng(seed)
-    for p, m, c in zip(paths, gts, cands):
+    for obj_name, m, c in zip(by_name, gts, cands):
         score = c["margin"] / np.maximum(c["height"], 1e-9)
         order = np.argsort(-score)
         up = c["up"][order[0]]
@@ -66,7 +68,7 @@ def build_workload(models: Path, n_objects: int, seed: int = 0):
             e = up + side[0]
             poses["edge"] = e / np.linalg.norm(e)
         for k, u in poses.items():
-            names.append(f"{p.parent.name}:{k}")
+            names.append(f"{obj_name}:{k}")
             meshes.append(m)
             ups.append(u)
         for probe in (Noisy(sigma=0.001), FlatBaseRemoved()):
@@ -75,7 +77,7 @@ def build_workload(models: Path, n_objects: int, seed: int = 0):
             mm = trimesh.Trimesh(np.asarray(m.vertices) @ R.T, m.faces, process=False)
             d = probe.degrade(mm, rng)
             d = trimesh.Trimesh(np.asarray(d.vertices) @ R, d.faces, process=False)
-            names.append(f"{p.parent.name}:{probe.kind}")
+            names.append(f"{obj_name}:{probe.kind}")
             meshes.append(d)
             ups.append(up)
     return names[:n_objects], meshes[:n_objects], ups[:n_objects]

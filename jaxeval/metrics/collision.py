@@ -47,6 +47,7 @@ import trimesh
 
 from ..geometry import winding as W
 from ..types import bucket_size
+from . import fcl_pool as FP
 
 # ----------------------------------------------------------------------------- config
 
@@ -61,7 +62,8 @@ class D2Config:
     max_components: int = 64  # component vertices tested for containment (largest components first)
     winding_threshold: float = 0.5  # inside if |generalised winding number| > this
     volume: bool = True  # intersection volume (manifold3d) of colliding closed pairs
-    threads: int = 2  # thread pool for FCL and manifold3d across pairs (0/1: serial)
+    threads: int = 2  # thread pool for manifold3d volumes across pairs (0/1: serial)
+    processes: int = 0  # FCL (BVH builds, collide, distance) in this many worker processes (0/1: in-process)
     tile: int = W.DEFAULT_TILE  # faces per kernel tile (memory O(points x tile))
     max_points_per_launch: int = 32768  # batch x padded points per kernel launch
     aabb_margin_m: float = 1e-3  # samples within the other mesh's box grown by this go to the kernel
@@ -75,7 +77,7 @@ def config_from_dict(d: dict | None) -> D2Config:
 
     d = dict(d or {})
     known = {"enabled", "pair_distance_mm", "n_samples", "max_components", "winding_threshold", "volume",
-             "threads", "tile", "max_points_per_launch", "aabb_margin_mm", "seed", "name",
+             "threads", "processes", "tile", "max_points_per_launch", "aabb_margin_mm", "seed", "name",
              "placement"}  # placement: read by the runner (metrics/plugins.py)
     unknown = sorted(set(d) - known)
     problems = [f"unknown collision keys {unknown}"] if unknown else []
@@ -106,6 +108,7 @@ def config_from_dict(d: dict | None) -> D2Config:
         winding_threshold=num("winding_threshold", float, base.winding_threshold),
         volume=flag("volume", base.volume),
         threads=num("threads", int, base.threads),
+        processes=num("processes", int, base.processes),
         tile=num("tile", int, base.tile),
         max_points_per_launch=num("max_points_per_launch", int, base.max_points_per_launch),
         aabb_margin_m=num("aabb_margin_mm", float, base.aabb_margin_m * 1000) / 1000,
@@ -120,8 +123,9 @@ def config_from_dict(d: dict | None) -> D2Config:
             problems.append("collision.max_components must be >= 1")
         if not 0.0 < cfg.winding_threshold < 1.0:
             problems.append("collision.winding_threshold must lie in (0, 1)")
-        if cfg.threads < 0 or cfg.tile < 1 or cfg.max_points_per_launch < 64:
-            problems.append("collision.threads must be >= 0, tile >= 1, max_points_per_launch >= 64")
+        if cfg.threads < 0 or cfg.processes < 0 or cfg.tile < 1 or cfg.max_points_per_launch < 64:
+            problems.append("collision.threads and collision.processes must be >= 0, tile >= 1, "
+                            "max_points_per_launch >= 64")
         if not cfg.aabb_margin_m >= 0:
             problems.append("collision.aabb_margin_mm must be >= 0")
     if problems:
@@ -193,31 +197,23 @@ def _mesh_problem(mesh) -> str | None:
     return None
 
 
-def _bvh_model(vertices: np.ndarray, faces: np.ndarray):
-    import fcl
-
-    m = fcl.BVHModel()
-    m.beginModel(len(vertices), len(faces))
-    m.addSubModel(np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces, np.int32))
-    m.endModel()
-    return m
-
-
 def _bvh(vertices: np.ndarray, faces: np.ndarray):
     """An FCL collision object of a triangle mesh (identity transform)."""
     import fcl
 
-    return fcl.CollisionObject(_bvh_model(vertices, faces), fcl.Transform())
+    return fcl.CollisionObject(FP.bvh_model(vertices, faces), fcl.Transform())
 
 
 class _Geom:
     """Everything D2 needs of one mesh in its own frame, built once: FCL BVH, closedness, one vertex
-    per connected component, surface samples, padding sizes."""
+    per connected component, surface samples, padding sizes. With ``cfg.processes > 1`` the BVH is
+    built in the FCL worker that needs it (``fcl_pool``), not here."""
 
     def __init__(self, mesh: trimesh.Trimesh, seed: int, cfg: D2Config):
         self.vertices = np.asarray(mesh.vertices, np.float64)
         self.faces = np.asarray(mesh.faces, np.int64)
-        self.bvh = _bvh_model(self.vertices, self.faces)
+        self.bvh = FP.bvh_model(self.vertices, self.faces) if cfg.processes <= 1 else None
+        self.key = FP.mesh_key(self.vertices, self.faces)
         tm = trimesh.Trimesh(self.vertices, self.faces, process=False)
         closed = bool(tm.is_watertight and tm.is_winding_consistent)
         self.merged = tm
@@ -275,13 +271,10 @@ class _Prep:
     the scene centre subtracted before the float32 kernels."""
 
     def __init__(self, geom: _Geom, pose: np.ndarray | None, centre: np.ndarray):
-        import fcl
-
         self.geom = geom
         T = np.eye(4) if pose is None else np.asarray(pose, np.float64)
         R, t = T[:3, :3], T[:3, 3]
-        self.R, self.t = R, t
-        self.obj = fcl.CollisionObject(geom.bvh, fcl.Transform(R, t))
+        self.R, self.t, self.pose = R, t, T
         self.vertices = geom.vertices @ R.T + t
         self.lo, self.hi = self.vertices.min(0), self.vertices.max(0)
         self.samples = geom.samples @ R.T + t
@@ -374,19 +367,24 @@ def _box_gap(a: _Prep, b: _Prep) -> float:
     return float(np.linalg.norm(gap))
 
 
-def _fcl_distance(a: _Prep, b: _Prep) -> float:
-    import fcl
-
-    res = fcl.DistanceResult()
-    d = fcl.distance(a.obj, b.obj, fcl.DistanceRequest(), res)
-    return max(0.0, float(d))
-
-
-def _fcl_collide(a: _Prep, b: _Prep) -> bool:
-    import fcl
-
-    res = fcl.CollisionResult()
-    return fcl.collide(a.obj, b.obj, fcl.CollisionRequest(num_max_contacts=1, enable_contact=False), res) > 0
+def _fcl(op: str, pairs: Sequence[tuple[_Prep, _Prep]], cfg: D2Config) -> list:
+    """FCL ``op`` ("collide" -> bool, "distance" -> metres) of each placed pair, in this process or
+    in ``cfg.processes`` workers (python-fcl holds the GIL: threads would not help). A pair FCL
+    cannot run gives an ``FclError`` in its place."""
+    if cfg.processes > 1 and len(pairs) > 1:
+        ref = lambda g: FP.MeshRef(g.key, g.vertices, g.faces)  # noqa: E731
+        return FP.get_pool(cfg.processes).run([FP.FclTask(op, ref(a.geom), a.pose, ref(b.geom), b.pose)
+                                               for a, b in pairs])
+    out = []
+    for a, b in pairs:
+        try:
+            for g in (a.geom, b.geom):
+                if g.bvh is None:
+                    g.bvh = FP.bvh_model(g.vertices, g.faces)
+            out.append(FP.query(op, a.geom.bvh, a.pose, b.geom.bvh, b.pose))
+        except Exception as exc:  # a row, not a crash
+            out.append(FP.FclError(f"{type(exc).__name__}: {exc}"))
+    return out
 
 
 # ----------------------------------------------------------------------------- the batched kernels
@@ -440,14 +438,16 @@ VERDICT_COLUMNS = ("collision", "intersects", "contains_ab", "contains_ba", "pen
 
 def _verdicts(pairs: list[tuple["_Prep", "_Prep"]], cfg: D2Config) -> list[dict]:
     """The D2 verdict of each (a, b) pair of prepared meshes."""
-    intersects = _map(lambda ab: _fcl_collide(*ab), pairs, cfg.threads)
+    fcl_out = _fcl("collide", pairs, cfg)
+    failed = {k: r.message for k, r in enumerate(fcl_out) if isinstance(r, FP.FclError)}
+    intersects = [False if k in failed else bool(r) for k, r in enumerate(fcl_out)]
     # containment / depth: a's points against b (direction 0) and b's points against a (direction 1).
     # Intersecting pairs: component vertices + samples (depth). Disjoint surfaces: component vertices
     # first (a component is wholly inside or outside); samples only where one of them is inside.
     jobs, where, full = [], [], []
     for k, (a, b) in enumerate(pairs):
         for d, (src, dst) in enumerate(((a, b), (b, a))):
-            if dst.closed:
+            if dst.closed and k not in failed:
                 pts = src.query_points(dst, cfg.aabb_margin_m) if intersects[k] else src.reps
                 jobs.append((pts, dst))
                 where.append((k, d))
@@ -492,9 +492,13 @@ def _verdicts(pairs: list[tuple["_Prep", "_Prep"]], cfg: D2Config) -> list[dict]
                      "intersection_volume_m3": math.nan, "_flags": flags})
     # volumes: 0 without collision; manifold3d for colliding closed pairs
     need = []
+    for k, msg in failed.items():  # FCL could not judge the pair: no verdict, the reason kept
+        rows[k].update(collision=None, intersects=None, contains_ab=None, contains_ba=None,
+                       penetration_depth_m=math.nan, depth_a_in_b_m=math.nan, depth_b_in_a_m=math.nan,
+                       n_inside_a_in_b=None, n_inside_b_in_a=None, fcl_error=msg)
     for k, (a, b) in enumerate(pairs):
         r = rows[k]
-        if not cfg.volume:
+        if not cfg.volume or k in failed:
             continue
         if not r["collision"]:
             r["intersection_volume_m3"] = 0.0
@@ -544,9 +548,13 @@ def _gt_scene(sm: SceneMeshes, cfg: D2Config, cache: D2Cache) -> dict:
         geom = cache.geom(sm.gt[i], _seed(cfg, "gt", sm.object_ids[i]), cfg)
         preps[i] = _Prep(geom, poses[i], centre)
     cand = [(i, j) for i in ok for j in ok if i < j and _box_gap(preps[i], preps[j]) < cfg.pair_distance_m]
-    dists = _map(lambda ij: _fcl_distance(preps[ij[0]], preps[ij[1]]), cand, cfg.threads)
-    pairs = [(i, j, d) for (i, j), d in zip(cand, dists) if d < cfg.pair_distance_m]
+    dists = _fcl("distance", [(preps[i], preps[j]) for i, j in cand], cfg)
+    # a pair FCL cannot measure is kept (tested, not silently dropped) and flagged on the scene
+    pairs = [(i, j, math.nan if isinstance(d, FP.FclError) else d) for (i, j), d in zip(cand, dists)
+             if isinstance(d, FP.FclError) or d < cfg.pair_distance_m]
     bad = [f"bad_gt_{sm.object_ids[i]}" for i in range(n) if problems[i] is not None]
+    bad += [f"gt_distance_failed_{sm.object_ids[i]}_{sm.object_ids[j]}" for (i, j), d in zip(cand, dists)
+            if isinstance(d, FP.FclError)]
     return {"key": gkey, "preps": preps, "pairs": pairs, "centre": centre, "bad_gt": bad, "verdicts": None}
 
 
@@ -556,7 +564,7 @@ def evaluate_scenes(scenes: Sequence[SceneMeshes], cfg: D2Config, cache: D2Cache
     (model pairs and not yet judged GT pairs together). Returns (pair_rows, scene_rows).
 
     Pair rows: ``scene_key`` fields, ``object_a``/``object_b``, ``index_a``/``index_b``,
-    ``gt_distance_m`` (FCL distance of the GT pair, 0 if intersecting), ``status`` (ok |
+    ``gt_distance_m`` (FCL distance of the GT pair, 0 if intersecting), ``status`` (ok | fcl_failed |
     missing_recon | bad_recon), ``reason``, the model verdict (``VERDICT_COLUMNS`` and
     ``n_inside_a_in_b``/``n_inside_b_in_a``) and the control (``gt_`` + the same names).
     Scene rows: ``scene_key`` fields, ``status`` (ok | incomplete: a pair lacked a usable
@@ -632,9 +640,14 @@ def evaluate_scenes(scenes: Sequence[SceneMeshes], cfg: D2Config, cache: D2Cache
                            penetration_depth_m=math.nan, depth_a_in_b_m=math.nan, depth_b_in_a_m=math.nan,
                            n_inside_a_in_b=None, n_inside_b_in_a=None, intersection_volume_m3=math.nan, flags="")
             else:
-                row.update(status="ok", reason="")
+                v = dict(v)
+                err = v.pop("fcl_error", None)
+                row.update(status="ok" if err is None else "fcl_failed", reason="" if err is None else f"FCL: {err}")
                 row.update(v)
-            row.update({f"gt_{k}": val for k, val in g["verdicts"][(i, j)].items()})
+            gv = g["verdicts"][(i, j)]
+            row.update({f"gt_{k}": val for k, val in gv.items() if k != "fcl_error"})
+            if "fcl_error" in gv:
+                row["reason"] = "; ".join(x for x in (row["reason"], f"GT FCL: {gv['fcl_error']}") if x)
             rows.append(row)
         pair_rows.extend(rows)
         ok = [r for r in rows if r["status"] == "ok"]
