@@ -35,3 +35,17 @@ def ycb(shared_data):
         return cache[name]
 
     return load
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_memory_between_modules():
+    """Free compiled executables and dead arrays after each test module: an xdist worker runs many
+    modules in one process, and their jit caches (with captured constants) would otherwise pile up
+    (one worker reached 16 GB of the CI machine's 24 and was OOM-killed)."""
+    yield
+    import gc
+
+    import jax
+
+    jax.clear_caches()
+    gc.collect()

@@ -280,7 +280,9 @@ def test_config_from_dict():
     assert cfg == C.D2Config() and hash(cfg)
     assert C.config_from_dict(OmegaConf.to_container(OmegaConf.load(root / "off.yaml"))).enabled is False
     assert C.config_from_dict({"pair_distance_mm": 20, "seed": 3}).pair_distance_m == pytest.approx(0.02)
-    for bad in ({"pair_distance_mm": "x"}, {"winding_threshold": 1.5}, {"threads": -1}, {"volume": "yes"},
+    assert C.config_from_dict({"processes": 4}).processes == 4
+    for bad in ({"pair_distance_mm": "x"}, {"winding_threshold": 1.5}, {"threads": -1}, {"processes": -2},
+                {"volume": "yes"},
                 {"n_sample": 10}, {"max_components": 0}):
         with pytest.raises(ConfigError, match="collision"):
             C.config_from_dict(bad)
@@ -321,6 +323,8 @@ def test_fcl_process_pool_gives_the_in_process_verdicts(cases, evaluated):
     out = pool.run([FP.FclTask("collide", good, eye, bad, eye), FP.FclTask("distance", good, eye, good, eye),
                     FP.FclTask("nonsense", good, eye, good, eye)])
     assert isinstance(out[0], FP.FclError) and out[1] == 0.0 and isinstance(out[2], FP.FclError)
+    FP.close_pools()
+    assert not FP._POOLS
 
 
 def test_fcl_failure_gives_a_failed_pair_row(cases, monkeypatch):

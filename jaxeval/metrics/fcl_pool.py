@@ -238,7 +238,8 @@ def get_pool(processes: int) -> FclPool:
 
 
 @atexit.register
-def _shutdown() -> None:
+def close_pools() -> None:
+    """Shut every process-wide pool down (also run at exit)."""
     for p in _POOLS.values():
         p.close()
     _POOLS.clear()
