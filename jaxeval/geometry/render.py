@@ -221,8 +221,10 @@ def _render_padded(verts, faces, poses_cam, K, image_size, plane, object_mask, w
               else np.broadcast_to(np.asarray(plane, np.float32), (n_scenes, 4)))
     Ks = np.ascontiguousarray(Ks)
     planes = np.ascontiguousarray(planes)
-    # fixed groups of scenes (the last one padded with empty scenes): one compile per mesh bucket
-    g = min(group, n_scenes)
+    # fixed groups of scenes (the last one padded with empty scenes): one compile per mesh bucket.
+    # The kernel's memory grows as scenes x faces x window^2, so wider windows take fewer scenes per
+    # launch (the image does not depend on the grouping).
+    g = min(max(1, group * WINDOWS[0] ** 2 // window ** 2), n_scenes)
     pad = -n_scenes % g
     if pad:
         V, F, FM, P, Ks, planes = (np.concatenate([a, np.repeat(a[:1], pad, axis=0)]) for a in (V, F, FM, P, Ks, planes))
