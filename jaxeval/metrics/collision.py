@@ -213,7 +213,7 @@ class _Geom:
         self.vertices = np.asarray(mesh.vertices, np.float64)
         self.faces = np.asarray(mesh.faces, np.int64)
         self.bvh = FP.bvh_model(self.vertices, self.faces) if cfg.processes <= 1 else None
-        self.key = FP.mesh_key(self.vertices, self.faces)
+        self.key = FP.mesh_key(self.vertices, self.faces) if cfg.processes > 1 else None  # pool routing only
         tm = trimesh.Trimesh(self.vertices, self.faces, process=False)
         closed = bool(tm.is_watertight and tm.is_winding_consistent)
         self.merged = tm
