@@ -261,3 +261,44 @@ def test_fast_leaves_equal_put_model(ycb):
         assert len(slow) == len(fast)
         for a, b in zip(slow, fast):
             assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b, equal_nan=True)
+
+
+def test_corner_points_drop_edge_and_face_points():
+    """Points on hull edges and faces (what makes MJX's per-face qhull fail) are dropped, corners kept."""
+    box = trimesh.creation.box((0.1, 0.08, 0.06))
+    t = np.linspace(0.0, 1.0, 7)[1:-1, None]
+    a, b = box.vertices[0], box.vertices[1]  # an edge
+    on_edge = a + t * (b - a)
+    on_face = np.array([[0.05, 0.0, 0.01], [0.05, 0.02, -0.01]])  # on the +x face
+    inside = np.array([[0.0, 0.0, 0.0]])
+    got = MM.corner_points(np.concatenate([box.vertices, on_edge, on_face, inside]))
+    assert len(got) == 8
+    assert sorted(map(tuple, np.round(got, 9))) == sorted(map(tuple, np.round(box.vertices, 9)))
+
+
+def test_hull_fallback_keeps_mass_and_support(ycb, monkeypatch):
+    """When MJX's hull processing fails (qhull on a zero-area face, seen on an aligned synthetic wedge),
+    the object is rebuilt on its corner hull with MuJoCo's own mass properties, flagged; the collision
+    hull's planes are the same (support function unchanged)."""
+    mesh = ycb("003_cracker_box")
+    ref = MM.build_object(mesh, CFG)
+    real = MM.fast_leaves
+    calls = []
+
+    def failing_once(mj, cfg):
+        calls.append(1)
+        if len(calls) == 1:
+            raise ValueError("MJX hull has zero-area faces (non-finite face normals)")
+        return real(mj, cfg)
+
+    monkeypatch.setattr(MM, "fast_leaves", failing_once)
+    o = MM.build_object(mesh, CFG)
+    assert len(calls) == 2 and o.status == "ok" and "d3_hull_cleaned" in o.flags
+    assert o.mass == pytest.approx(ref.mass, rel=1e-9)
+    np.testing.assert_allclose(o.com, ref.com, atol=1e-9)
+    # same support in every reference facet direction (the hull without non-corner vertices)
+    np.testing.assert_allclose(np.max(o.hull_vertices @ ref.facet_normals.T, axis=0), ref.facet_offsets, atol=1e-6)
+    assert len(o.hull_vertices) <= len(ref.hull_vertices)
+    monkeypatch.setattr(MM, "fast_leaves", lambda mj, cfg: (_ for _ in ()).throw(ValueError("always")))
+    bad = MM.build_object(mesh, CFG)
+    assert bad.status == "mjx_failed" and "always" in bad.reason

@@ -19,6 +19,7 @@ import trimesh
 from .base import DatasetError, ObjectRecord, Scene, load_mesh
 
 SECTIONS = 48  # angular resolution of revolved objects
+MAX_EDGE = 0.04  # metres; every generated object is tessellated finer than this (longest seen: 2.3 cm)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -67,6 +68,12 @@ def _finalise(mesh: trimesh.Trimesh, kind: str) -> trimesh.Trimesh:
     mesh = trimesh.Trimesh(np.ascontiguousarray(mesh.vertices, np.float64), np.ascontiguousarray(mesh.faces, np.int64), process=False)
     if not (mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0 and mesh.body_count == 1):
         raise RuntimeError(f"synthetic {kind}: generated mesh is not a single watertight solid")
+    longest = float(mesh.edges_unique_length.max())
+    if longest > MAX_EDGE:
+        # seen with manifold3d 4.0, whose booleans merge coplanar faces into slivers as long as the
+        # object (the mug's walls): renders, smoothing probes and contacts all change with it
+        raise RuntimeError(f"synthetic {kind}: longest edge {longest * 100:.1f} cm exceeds {MAX_EDGE * 100:.0f} cm "
+                           "(an uneven tessellation; with the mug, check that manifold3d < 4 is installed)")
     return mesh
 
 

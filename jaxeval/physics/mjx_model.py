@@ -286,6 +286,12 @@ def _leaf_sources(cfg: SimConfig) -> tuple:
     return tuple(out)
 
 
+def _check_convex(convex) -> None:
+    """MJX normalises zero-area hull faces to NaN normals (a silent NaN in every contact): refuse them."""
+    if not (np.all(np.isfinite(np.asarray(convex.face_normal))) and np.all(np.isfinite(np.asarray(convex.edge_face_normal)))):
+        raise ValueError("MJX hull has zero-area faces (non-finite face normals)")
+
+
 def fast_leaves(mj, cfg: SimConfig) -> tuple[list[np.ndarray], object]:
     """``canonical_leaves`` without ``put_model``'s per-shape device transfers: every leaf read
     straight from the MjModel (what put_model copies) plus MJX's own hull processing
@@ -295,6 +301,7 @@ def fast_leaves(mj, cfg: SimConfig) -> tuple[list[np.ndarray], object]:
 
     convex = mjx_mesh.convex(mj, 0)
     convex = ConvexMesh(*[np.asarray(getattr(convex, f)) for f in ("vert", "face", "face_normal", "edge", "edge_face_normal")])
+    _check_convex(convex)
     padded = pad_convex(convex, cfg)
     leaves = []
     for keys, dtype, shape in _leaf_sources(cfg):
@@ -322,6 +329,7 @@ def canonical_leaves(mj, cfg: SimConfig) -> tuple[list[np.ndarray], object]:
     with _MJX_LOCK:  # put_model runs trimesh/numpy on the host; one at a time keeps memory flat
         mx = mjx.put_model(mj)
     convex = mx._impl.mesh_convex[0]
+    _check_convex(convex)
     mx = mx.replace(_impl=mx._impl.replace(mesh_convex=(pad_convex(convex, cfg),)))
     leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(mx)]
     _, shapes, _ = template(cfg)
@@ -348,6 +356,42 @@ def hull_planes(vert: np.ndarray, pos: np.ndarray, mat: np.ndarray) -> tuple[np.
     return v, n, d
 
 
+def corner_points(points: np.ndarray, rel_tol: float = 1e-7) -> np.ndarray:
+    """The hull vertices of ``points [n, 3]`` that are corners: vertices lying on a hull edge or face
+    (removing one leaves the hull volume within ``rel_tol``) are dropped one at a time. Meant for
+    MuJoCo's capped hull (<= maxhullvert points; O(n^2) qhull calls)."""
+    from scipy.spatial import ConvexHull
+
+    hull = ConvexHull(np.unique(np.asarray(points, np.float64), axis=0))
+    p, vol = hull.points[hull.vertices], hull.volume
+    i = 0
+    while i < len(p) and len(p) > 4:
+        q = np.delete(p, i, axis=0)
+        if ConvexHull(q).volume >= vol * (1.0 - rel_tol):
+            p = q  # not a corner: drop it and test the same index again
+        else:
+            i += 1
+    return p
+
+
+def _clean_hull_model(mesh: trimesh.Trimesh, mm: MassModel, mj, cfg: SimConfig):
+    """Fallback model with the same collision hull and mass: the mesh handed to MuJoCo is the hull
+    of MuJoCo's own hull vertices without the non-corner ones (``corner_points``, object frame), the
+    mass properties are explicit (those MuJoCo computed for the original mesh). Flag
+    ``d3_hull_cleaned``."""
+    pos, mat = np.asarray(mj.geom_pos[1], np.float64), _quat_to_mat(mj.geom_quat[1])
+    graph = mj.mesh_graph[mj.mesh_graphadr[0]:]
+    nv = int(graph[0])
+    hull_ids = graph[2 + nv:2 + 2 * nv]
+    pts = corner_points(np.asarray(mj.mesh_vert[mj.mesh_vertadr[0] + hull_ids], np.float64) @ mat.T + pos)
+    hull = trimesh.convex.convex_hull(pts)
+    R = _quat_to_mat(mj.body_iquat[1])  # principal axes of the body inertia, in the body (= object) frame
+    inertia = R @ np.diag(np.asarray(mj.body_inertia[1], np.float64)) @ R.T
+    mm2 = MassModel(hull, True, float(mj.body_mass[1]), np.asarray(mj.body_ipos[1], np.float64).copy(), inertia,
+                    mm.flags + ["d3_hull_cleaned"])
+    return mm2, build_mjmodel(mm2, cfg)
+
+
 def build_object(mesh: trimesh.Trimesh, cfg: SimConfig, fast: bool = True) -> ObjectModel:
     """Mesh in its object frame (metres) -> ``ObjectModel``; never raises (status says why).
     ``fast=False`` goes through ``mjx.put_model`` (slower: device transfers per new hull shape)."""
@@ -369,7 +413,13 @@ def build_object(mesh: trimesh.Trimesh, cfg: SimConfig, fast: bool = True) -> Ob
     try:
         leaves, convex = fast_leaves(mj, cfg) if fast else canonical_leaves(mj, cfg)
     except Exception as exc:  # noqa: BLE001
-        return ObjectModel("mjx_failed", f"{type(exc).__name__}: {exc}"[:300], mm.flags)
+        # MJX's hull processing (qhull on each merged face) fails on zero-area hull facets, e.g. a
+        # straight sharp edge whose many vertices MuJoCo's hull keeps: retry on the hull without them
+        try:
+            mm, mj = _clean_hull_model(mesh, mm, mj, cfg)
+            leaves, convex = fast_leaves(mj, cfg) if fast else canonical_leaves(mj, cfg)
+        except Exception:  # noqa: BLE001
+            return ObjectModel("mjx_failed", f"{type(exc).__name__}: {exc}"[:300], mm.flags)
     pos = np.asarray(mj.geom_pos[1], np.float64)
     mat = _quat_to_mat(mj.geom_quat[1])
     try:
