@@ -95,13 +95,18 @@ def _errors(rot, trans, scale, rec, truth, R):
 
 def test_oracle_recovers_known_transform_and_meets_d4(mug_case) -> None:
     """Probe oracle: the ground-truth mesh itself (other samples) under a known similarity, scale
-    given. Its handle is hidden, so the visible part is nearly symmetric about the mug axis: masked ICP
-    alone ties rotations about it; the full-surface tie-break picks the right one."""
+    given, with D1's unmasked winner among the candidates as the runner passes it (``d1_candidate``).
+    Its handle is hidden, so the visible part is nearly symmetric about the mug axis: masked ranking
+    alone can miss the true basin of a complete reconstruction (similarity seeds 4 and 5: 3 and 8-25
+    deg off); the refined D1 candidate wins on the full-surface tie-break."""
     sc, m, P, code, depth, (g, gn), (r, rn) = mug_case
     s, R, t = _similarity()
     rec, recn = (r - t) @ R / s, rn @ R
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    d1 = align_single(f32(rec), jnp.ones(len(rec), bool), f32(g), jnp.ones(len(g), bool), scale=s)
     inp = O.OcclusionInput(object_id="025_mug", rec_points=rec, rec_normals=recn, gt_points=g, gt_normals=gn,
-                           pose_cam=P, K=sc.K, gt_area=float(m.area), mask_code=code, scale=s, gt_depth=depth)
+                           pose_cam=P, K=sc.K, gt_area=float(m.area), mask_code=code, scale=s, gt_depth=depth,
+                           init_R=np.asarray(d1.rotation), init_t=np.asarray(d1.translation))
     row = O.evaluate_objects([inp])[0]
     assert row["status"] == "ok", row
     ang, err = _errors(row["align_R"], row["align_t"], row["align_scale"], rec, r, R)
@@ -111,16 +116,12 @@ def test_oracle_recovers_known_transform_and_meets_d4(mug_case) -> None:
     assert 0.15 < row["occlusion_fraction"] < 0.4
 
 
-# ranking on every reconstruction point and more refined candidates: what visible_only needs
-VISIBLE_ONLY_CFG = MA.MaskedAlignConfig(rank_source=2048, rank_iters=30, keep=12, refine_iters=100)
-
-
-def _visible_only(mug_case, cfg):
+def _visible_only(mug_case, cfg, seed=3):
     sc, m, P, code, depth, (g, gn), (r, rn) = mug_case
     gcls = _classes(sc, m, P, code, depth, g, gn)
     keep = _classes(sc, m, P, code, depth, r, rn) == V.VISIBLE
     assert 0.15 < np.sum(gcls == V.OCCLUDED) / np.sum(gcls <= V.OCCLUDED) < 0.4
-    s, R, t = _similarity()
+    s, R, t = _similarity(seed)
     rec, recn = (r[keep] - t) @ R / s, rn[keep] @ R
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     ones_r, ones_g = jnp.ones(len(rec), bool), jnp.ones(len(g), bool)
@@ -131,23 +132,28 @@ def _visible_only(mug_case, cfg):
     return _errors(al.rotation, al.translation, al.scale, rec, r[keep], R), (rec, r[keep], R, s, g)
 
 
-@pytest.mark.slow
+# The visible part of this mug (handle hidden) is nearly symmetric about its axis: started AT the
+# true transform, the masked objective's own optimum lies 1.6-1.9 deg away about the axis, and
+# rotations within about 3 deg score within 1% of each other. 3 deg is that resolution.
+MAX_DEG, MAX_ERR = 3.0, 0.002
+
+
 def test_masked_icp_recovers_visible_only_reconstruction(mug_case) -> None:
     """The reconstruction is only the visible part of the mug (probe visible_only), in a random
-    similarity frame, scale given: masked ICP recovers the pose, unmasked ICP does not (~2 min on 2 cores)."""
-    (ang, err), (rec, truth, R, s, g) = _visible_only(mug_case, VISIBLE_ONLY_CFG)
+    similarity frame, scale given, default MaskedAlignConfig: masked ICP recovers the pose."""
+    (ang, err), _ = _visible_only(mug_case, MA.MaskedAlignConfig())
+    print(f"masked: {ang:.2f} deg {err * 1000:.2f} mm")
+    assert ang < MAX_DEG and err < MAX_ERR, (ang, err)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [3, 4, 5, 6])
+def test_masked_icp_visible_only_other_frames_and_unmasked_fails(mug_case, seed) -> None:
+    """Other similarity frames; unmasked ICP (D1's alignment) on the same input ends far off (~2 min each on 2 cores)."""
+    (ang, err), (rec, truth, R, s, g) = _visible_only(mug_case, MA.MaskedAlignConfig(), seed)
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     al_u = align_single(f32(rec), jnp.ones(len(rec), bool), f32(g), jnp.ones(len(g), bool), scale=s)
     ang_u, err_u = _errors(al_u.rotation, al_u.translation, al_u.scale, rec, truth, R)
-    print(f"masked: {ang:.2f} deg {err * 1000:.2f} mm; unmasked: {ang_u:.2f} deg {err_u * 1000:.2f} mm")
-    assert ang < 2.0 and err < 0.002, (ang, err)
+    print(f"seed {seed}: masked {ang:.2f} deg {err * 1000:.2f} mm; unmasked {ang_u:.2f} deg {err_u * 1000:.2f} mm")
+    assert ang < MAX_DEG and err < MAX_ERR, (ang, err)
     assert ang_u > 10.0 and err_u > 0.01, (ang_u, err_u)
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="default MaskedAlignConfig (rank_source=1024, keep=8, refine_iters=50) "
-                   "on visible_only 025_mug: no refined candidate near the truth, ends 10.5 deg / 7.5 mm off "
-                   "(VISIBLE_ONLY_CFG reaches 1.6 deg / 1.1 mm)")
-def test_masked_icp_visible_only_default_config(mug_case) -> None:
-    (ang, err), _ = _visible_only(mug_case, MA.MaskedAlignConfig())
-    assert ang < 2.0 and err < 0.002, (ang, err)

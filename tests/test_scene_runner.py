@@ -112,6 +112,30 @@ def test_scene_metrics_d3_d4_columns(scene_overrides, tmp_path) -> None:
     assert "D3 stability" in md and "D4 occlusion" in md and "D3 @5 deg GT control" in md
 
 
+def test_d4_oracle_meets_and_visible_only_fails_on_default_scenes(scene_overrides, tmp_path) -> None:
+    """Issue 7's acceptance on the embedded default, as the paper reports D4 (median increase of the
+    occluded over the visible Chamfer across objects, PROTOCOL.md 6): the oracle probe meets it,
+    visible_only (the hidden surface left out) fails it by far. Object by object the oracle's ratio
+    is 1 up to sampling noise (2,000 samples: a few hundred per class, about +-5%), so single oracle
+    objects may land just above 1.10; visible_only's rows fail where its alignment is right."""
+    over = scene_overrides + ["model.names=[oracle,visible_only]", "collision=off", "stability=off",
+                              "figures.enabled=false"]
+    evaluate(_cfg(over), tmp_path / "run")
+    res = pd.read_parquet(tmp_path / "run" / "results.parquet")
+    ev = res[res["d4_evaluable"].fillna(False).astype(bool)]
+    by = {m: g.set_index(["scene_id", "object_id"]) for m, g in ev.groupby("model")}
+    both = by["oracle"].index.intersection(by["visible_only"].index)
+    assert len(both) >= 4, res[["model", "scene_id", "object_id", "d4_status", "occlusion_fraction", "d4_flags"]]
+    o, v = by["oracle"].loc[both], by["visible_only"].loc[both]
+    show = ["d4_ratio", "d4_cd_visible", "d4_cd_occluded", "d4_align_start"]
+    assert abs(o["d4_increase"].median()) <= 0.10 and (o["d4_ratio"] < 1.25).all(), o[show]
+    assert (o["d4_align_start"] == -1).all(), o[show]  # the complete reconstruction keeps D1's alignment
+    assert v["d4_increase"].median() > 0.5, v[show]
+    assert v["d4_pass"].astype(bool).mean() <= 0.25 < o["d4_pass"].astype(bool).mean(), (o[show], v[show])
+    md = (tmp_path / "run" / "summary.md").read_text()
+    assert "D4 occlusion" in md
+
+
 def test_real_ycbv_frames_through_every_scene_metric(tmp_path, shared_data) -> None:
     """The two real YCB-Video frames end to end (D1, D2, D3; light settings): the annotated sugar box
     and potted meat can interpenetrate (GT control collides in frame 000002), the SPAM can stacked on

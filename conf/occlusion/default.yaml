@@ -23,7 +23,9 @@ skip_unevaluable: true     # objects with < min_points samples in a class: flagg
 rank_source: 1024
 rank_target: 2048
 rank_iters: 20
-keep: 8
+keep: 8                    # distinct basins (starts closer than align.dedupe_deg count as one) ...
+keep_ranked: 4             # ... plus the next best starts as ranked, however close (a nearly symmetric visible part)
 refine_iters: 50
+forward_target: full       # refinement's forward term: visible reconstruction -> full | visible ground truth
 tie_tol: 0.3               # refined candidates within 30% of the best masked score: lowest full-surface RMSE wins
 d1_candidate: true         # D1's unmasked winner joins the refined candidates (keeps it where it is right)

@@ -12,4 +12,5 @@ occlusion:                 # a lighter masked-ICP schedule
   rank_target: 512
   rank_iters: 15
   keep: 4
+  keep_ranked: 2
   refine_iters: 25

@@ -19,9 +19,16 @@ step is kept while the RMSE over the old visible set does not grow (``_accept``)
 visible points than ``max(min_visible, min_visible_ratio x expected)`` scores ``inf``.
 
 Schedule (``masked_align_single``): rank all starts on ``rank_source`` points, refine the ``keep``
-best by symmetric masked ICP at full resolution, and break near-ties (``tie_tol``) by the full-surface
+best distinct basins plus the next ``keep_ranked`` starts as ranked (no basin dedupe: a nearly
+symmetric visible part puts the true basin within ``dedupe_deg`` of a better-ranked wrong one) by
+symmetric masked ICP at full resolution, and break near-ties (``tie_tol``) by the full-surface
 forward RMSE: a visible part can have a symmetry the object lacks (025_mug in YCB-Video frame 000001
 with its handle hidden: rotations about the mug axis all fit the visible part within 1-4%).
+The refinement's forward term (``forward_target="full"``) takes each visible reconstruction point to
+the nearest point of the WHOLE ground truth: a visible point must lie on the surface, not on the
+part the disc rule calls visible, so the two visible sets' boundaries do not bias the fit (on the
+visible-only mug the refined optimum moves from 10.5 to 2.5 deg off, the complete one keeps D1's
+0.2 deg); the reverse (coverage) term stays visible ground truth -> visible reconstruction.
 
 After the winner is found, ``symmetric_best`` tries the declared symmetric equivalents ``S o T`` of
 the ground truth (``datasets.symmetry``) and keeps the lowest full-surface RMSE (all reconstruction
@@ -62,10 +69,12 @@ class MaskedAlignConfig:
     rank_target: int = 2048  # ranking stage: FPS visible ground-truth points (0 = all)
     rank_iters: int = 20  # ranking stage: masked-ICP iterations from every start
     rank_tol: float | None = 1e-3  # ranking stage convergence tolerance (None: AlignConfig.rel_tol)
-    keep: int = 8  # candidates refined by symmetric masked ICP at full resolution
+    keep: int = 8  # candidates refined by symmetric masked ICP at full resolution (distinct basins) ...
+    keep_ranked: int = 4  # ... plus this many more of the best-ranked starts, without the basin dedupe
     refine_iters: int = 50
     tie_tol: float = 0.05  # refined candidates within (1 + tie_tol) x the best score are tied ...
     # ... and the tie goes to the lowest full-surface forward RMSE (module docstring)
+    forward_target: str = "full"  # refinement's forward term: visible source -> "full" | "visible" ground truth
 
 
 @jax.tree_util.register_dataclass
@@ -291,7 +300,7 @@ _sym_terms_jit = jax.jit(_sym_terms)
 
 
 def refine_symmetric(src, nrm, mask, tgt, tvis, r0, t0, view: View, need, max_iters: int, rel_tol: float,
-                     cfg: MaskedAlignConfig, occ=None, tau=jnp.inf):
+                     cfg: MaskedAlignConfig, occ=None, tau=jnp.inf, fwd_mask=None):
     """Symmetric masked ICP of S candidates at full resolution (the final refinement of the winners).
     Every iteration recomputes each candidate's visible set, finds both correspondence sets
     (visible source -> visible target, visible target -> visible moved source) and refits with
@@ -309,8 +318,9 @@ def refine_symmetric(src, nrm, mask, tgt, tvis, r0, t0, view: View, need, max_it
     s_, n = r0.shape[0], src.shape[0]
     host = a.loop == "host"
     method = a.nn_method if a.nn_method != "auto" else "brute"
+    fmask = tvis if fwd_mask is None else fwd_mask
     if host:
-        tree = HostKDTree(tgt, tvis)
+        tree = HostKDTree(tgt, fmask)
         tv_np = np.asarray(tvis)
 
         def fwd_nn(moved):
@@ -325,7 +335,7 @@ def refine_symmetric(src, nrm, mask, tgt, tvis, r0, t0, view: View, need, max_it
             return jnp.asarray(out)
     else:
         def fwd_nn(moved):
-            return nn_index(moved.reshape(s_ * n, 3), tgt, tvis, a.tile, method).reshape(s_, n)
+            return nn_index(moved.reshape(s_ * n, 3), tgt, fmask, a.tile, method).reshape(s_, n)
 
         def rev_nn(moved, vis):
             return jax.vmap(lambda m, v: nn_index(tgt, m, v, a.tile, method))(moved, vis)
@@ -439,6 +449,10 @@ def masked_align_single(rec, rec_normals, rec_mask, gt, gt_mask, gt_visible, sca
                                         a.rel_tol if cfg.rank_tol is None else cfg.rank_tol, cfg)
     score = selection_score(rmse, reverse_rmse(ps, r, t, vis, tgt[ti], tvis[ti], cfg))
     sel = select_candidates(score, r, cfg.keep, math.radians(a.dedupe_deg))
+    if cfg.keep_ranked > 0:  # plus the best starts as they rank, however close to a kept one
+        taken = jnp.zeros(score.shape[0], bool).at[sel].set(True)
+        extra = jnp.argsort(jnp.where(taken, jnp.inf, score))[:min(cfg.keep_ranked, score.shape[0] - sel.shape[0])]
+        sel = jnp.concatenate([sel, extra])
     r, t, start_ids, iters = r[sel], t[sel], sel.astype(jnp.int32), iters[sel]
     if init_rotation is not None:
         ri = jnp.asarray(init_rotation, dtype).reshape(-1, 3, 3)
@@ -449,7 +463,8 @@ def masked_align_single(rec, rec_normals, rec_mask, gt, gt_mask, gt_visible, sca
         iters = jnp.concatenate([iters, jnp.zeros(ri.shape[0], iters.dtype)])
     need = jnp.maximum(cfg.min_visible, cfg.min_visible_ratio * share * jnp.sum(rec_mask))
     r, t, score, rmse, it_ref, vis = refine_symmetric(src, rec_normals, rec_mask, tgt, tvis, r, t, view, need,
-                                                      cfg.refine_iters, a.rel_tol, cfg)
+                                                      cfg.refine_iters, a.rel_tol, cfg,
+                                                      fwd_mask=gt_mask if cfg.forward_target == "full" else None)
     iters = iters + it_ref
     full = full_forward_rmse(src, rec_mask, r, t, tgt, gt_mask, cfg)
     tied = score <= jnp.min(score) * (1.0 + cfg.tie_tol)

@@ -436,6 +436,12 @@ VERDICT_COLUMNS = ("collision", "intersects", "contains_ab", "contains_ba", "pen
                    "depth_a_in_b_m", "depth_b_in_a_m", "intersection_volume_m3", "flags")
 
 
+def _no_verdict() -> dict:
+    """The verdict fields of a pair nobody could judge (failed FCL, missing or bad reconstruction)."""
+    return dict(collision=None, intersects=None, contains_ab=None, contains_ba=None, penetration_depth_m=math.nan,
+                depth_a_in_b_m=math.nan, depth_b_in_a_m=math.nan, n_inside_a_in_b=None, n_inside_b_in_a=None)
+
+
 def _verdicts(pairs: list[tuple["_Prep", "_Prep"]], cfg: D2Config) -> list[dict]:
     """The D2 verdict of each (a, b) pair of prepared meshes."""
     fcl_out = _fcl("collide", pairs, cfg)
@@ -493,9 +499,7 @@ def _verdicts(pairs: list[tuple["_Prep", "_Prep"]], cfg: D2Config) -> list[dict]
     # volumes: 0 without collision; manifold3d for colliding closed pairs
     need = []
     for k, msg in failed.items():  # FCL could not judge the pair: no verdict, the reason kept
-        rows[k].update(collision=None, intersects=None, contains_ab=None, contains_ba=None,
-                       penetration_depth_m=math.nan, depth_a_in_b_m=math.nan, depth_b_in_a_m=math.nan,
-                       n_inside_a_in_b=None, n_inside_b_in_a=None, fcl_error=msg)
+        rows[k].update(_no_verdict(), fcl_error=msg)
     for k, (a, b) in enumerate(pairs):
         r = rows[k]
         if not cfg.volume or k in failed:
@@ -636,9 +640,7 @@ def evaluate_scenes(scenes: Sequence[SceneMeshes], cfg: D2Config, cache: D2Cache
                 status = "bad_recon" if all(r.split(": ", 1)[1].startswith("bad_recon") for r in reasons) \
                     else "missing_recon"
                 row.update(status=status, reason="; ".join(reasons))
-                row.update(collision=None, intersects=None, contains_ab=None, contains_ba=None,
-                           penetration_depth_m=math.nan, depth_a_in_b_m=math.nan, depth_b_in_a_m=math.nan,
-                           n_inside_a_in_b=None, n_inside_b_in_a=None, intersection_volume_m3=math.nan, flags="")
+                row.update(_no_verdict(), intersection_volume_m3=math.nan, flags="")
             else:
                 v = dict(v)
                 err = v.pop("fcl_error", None)

@@ -275,8 +275,8 @@ def summarise(rows, threshold: float = 1.10):
     return pd.DataFrame(out)
 
 
-_MASKED_KEYS = {"rank_source": int, "rank_target": int, "rank_iters": int, "keep": int, "refine_iters": int,
-                "tie_tol": float}
+_MASKED_KEYS = {"rank_source": int, "rank_target": int, "rank_iters": int, "keep": int, "keep_ranked": int,
+                "refine_iters": int, "tie_tol": float, "forward_target": str}
 
 
 def config_from_dict(d: Mapping | None, align_cfg: AlignConfig | None = None) -> tuple[D4Config | None, dict]:
@@ -315,6 +315,10 @@ def config_from_dict(d: Mapping | None, align_cfg: AlignConfig | None = None) ->
         problems.append(f"occlusion.targets={cfg.targets!r} must be 'full' or 'class'")
     if vcfg.grid < 4 or vcfg.splat <= 0 or vcfg.tol_abs < 0 or vcfg.depth_tol_abs < 0 or vcfg.max_slope <= 0:
         problems.append("occlusion.visibility: grid >= 4, splat > 0, tolerances >= 0, max_slope > 0")
+    if cfg.masked.forward_target not in ("full", "visible"):
+        problems.append(f"occlusion.forward_target={cfg.masked.forward_target!r} must be 'full' or 'visible'")
+    if cfg.masked.keep < 1 or cfg.masked.keep_ranked < 0:
+        problems.append("occlusion.keep must be >= 1 and occlusion.keep_ranked >= 0")
     if not 0.0 <= cfg.masked.min_visible_ratio <= 1.0:
         problems.append("occlusion.min_visible_ratio must be in [0, 1]")
     n_cont = int(d.get("n_continuous", 12))
