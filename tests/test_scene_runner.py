@@ -28,13 +28,18 @@ def scene_overrides(tmp_path_factory):
     return SMALL + [f"dataset.cache_dir={cache}", "dataset.n_scenes=3", "dataset.objects_per_scene=[3,4]"]
 
 
+# a light masked-ICP schedule: the oracle keeps D1's alignment (d1_candidate), visible_only fails anyway
+LIGHT_D4 = ["occlusion.rank_source=128", "occlusion.rank_target=256", "occlusion.rank_iters=8", "occlusion.keep=2",
+            "occlusion.keep_ranked=1", "occlusion.refine_iters=15"]
+
+
 @pytest.fixture(scope="module")
 def scene_run(scene_overrides, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("scene_run")
     # scale estimation (PCA) undoes most of a uniform offset, so the inflation is made large enough
     # to survive it on the thin parts
     evaluate(_cfg(scene_overrides + ["model.names=[oracle,inflated,visible_only]", "chunk_size=4",
-                                     "model.params.inflated.offset=0.012", "stability=off", "occlusion=off"]), run_dir)
+                                     "model.params.inflated.offset=0.012", "stability=off"] + LIGHT_D4), run_dir)
     return run_dir
 
 
@@ -112,16 +117,13 @@ def test_scene_metrics_d3_d4_columns(scene_overrides, tmp_path) -> None:
     assert "D3 stability" in md and "D4 occlusion" in md and "D3 @5 deg GT control" in md
 
 
-def test_d4_oracle_meets_and_visible_only_fails_on_default_scenes(scene_overrides, tmp_path) -> None:
+def test_d4_oracle_meets_and_visible_only_fails_on_default_scenes(scene_run) -> None:
     """Issue 7's acceptance on the embedded default, as the paper reports D4 (median increase of the
     occluded over the visible Chamfer across objects, PROTOCOL.md 6): the oracle probe meets it,
     visible_only (the hidden surface left out) fails it by far. Object by object the oracle's ratio
     is 1 up to sampling noise (2,000 samples: a few hundred per class, about +-5%), so single oracle
     objects may land just above 1.10; visible_only's rows fail where its alignment is right."""
-    over = scene_overrides + ["model.names=[oracle,visible_only]", "collision=off", "stability=off",
-                              "figures.enabled=false"]
-    evaluate(_cfg(over), tmp_path / "run")
-    res = pd.read_parquet(tmp_path / "run" / "results.parquet")
+    res = pd.read_parquet(scene_run / "results.parquet")
     ev = res[res["d4_evaluable"].fillna(False).astype(bool)]
     by = {m: g.set_index(["scene_id", "object_id"]) for m, g in ev.groupby("model")}
     both = by["oracle"].index.intersection(by["visible_only"].index)
@@ -132,8 +134,7 @@ def test_d4_oracle_meets_and_visible_only_fails_on_default_scenes(scene_override
     assert (o["d4_align_start"] == -1).all(), o[show]  # the complete reconstruction keeps D1's alignment
     assert v["d4_increase"].median() > 0.5, v[show]
     assert v["d4_pass"].astype(bool).mean() <= 0.25 < o["d4_pass"].astype(bool).mean(), (o[show], v[show])
-    md = (tmp_path / "run" / "summary.md").read_text()
-    assert "D4 occlusion" in md
+    assert "D4 occlusion" in (scene_run / "summary.md").read_text()
 
 
 def test_real_ycbv_frames_through_every_scene_metric(tmp_path, shared_data) -> None:
