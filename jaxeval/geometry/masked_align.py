@@ -26,9 +26,11 @@ forward RMSE: a visible part can have a symmetry the object lacks (025_mug in YC
 with its handle hidden: rotations about the mug axis all fit the visible part within 1-4%).
 The refinement's forward term (``forward_target="full"``) takes each visible reconstruction point to
 the nearest point of the WHOLE ground truth: a visible point must lie on the surface, not on the
-part the disc rule calls visible, so the two visible sets' boundaries do not bias the fit (on the
-visible-only mug the refined optimum moves from 10.5 to 2.5 deg off, the complete one keeps D1's
-0.2 deg); the reverse (coverage) term stays visible ground truth -> visible reconstruction.
+part the disc rule calls visible, so the two visible sets' boundaries bias the fit less (on the
+default scenes the oracle's refined D1 candidate no longer drifts off: full-surface Chamfer 3.2 vs
+9.0 mm on one mug); the reverse (coverage) term stays visible ground truth -> visible reconstruction.
+Together with ``keep_ranked`` the default recovers the visible-only mug to 1.9-2.5 deg (10.5 before);
+``forward_target`` alone does not (its pick stays 11 deg off: the true basin is never refined).
 
 After the winner is found, ``symmetric_best`` tries the declared symmetric equivalents ``S o T`` of
 the ground truth (``datasets.symmetry``) and keeps the lowest full-surface RMSE (all reconstruction

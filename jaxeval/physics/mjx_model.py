@@ -374,7 +374,7 @@ def corner_points(points: np.ndarray, rel_tol: float = 1e-7) -> np.ndarray:
     return p
 
 
-def _clean_hull_model(mesh: trimesh.Trimesh, mm: MassModel, mj, cfg: SimConfig):
+def _clean_hull_model(mm: MassModel, mj, cfg: SimConfig):
     """Fallback model with the same collision hull and mass: the mesh handed to MuJoCo is the hull
     of MuJoCo's own hull vertices without the non-corner ones (``corner_points``, object frame), the
     mass properties are explicit (those MuJoCo computed for the original mesh). Flag
@@ -410,14 +410,17 @@ def build_object(mesh: trimesh.Trimesh, cfg: SimConfig, fast: bool = True) -> Ob
         msg = str(exc).replace("\n", " ")
         status = "degenerate" if "convex hull" in msg or "coplanar" in msg else "mujoco_failed"
         return ObjectModel(status, msg[:300], mm.flags)
+    def leaves_of(model):
+        return fast_leaves(model, cfg) if fast else canonical_leaves(model, cfg)
+
     try:
-        leaves, convex = fast_leaves(mj, cfg) if fast else canonical_leaves(mj, cfg)
+        leaves, convex = leaves_of(mj)
     except Exception as exc:  # noqa: BLE001
         # MJX's hull processing (qhull on each merged face) fails on zero-area hull facets, e.g. a
         # straight sharp edge whose many vertices MuJoCo's hull keeps: retry on the hull without them
         try:
-            mm, mj = _clean_hull_model(mesh, mm, mj, cfg)
-            leaves, convex = fast_leaves(mj, cfg) if fast else canonical_leaves(mj, cfg)
+            mm, mj = _clean_hull_model(mm, mj, cfg)
+            leaves, convex = leaves_of(mj)
         except Exception:  # noqa: BLE001
             return ObjectModel("mjx_failed", f"{type(exc).__name__}: {exc}"[:300], mm.flags)
     pos = np.asarray(mj.geom_pos[1], np.float64)
