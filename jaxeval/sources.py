@@ -1,4 +1,5 @@
-"""Reconstruction sources from the ``model`` config group: probe models or folders of meshes."""
+"""Reconstruction sources from the ``model`` config group: probe models, folders of meshes, or a
+model run inline through an adapter (``kind: adapter`` / ``kind: baseline``, jaxeval.adapters)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -30,4 +31,8 @@ def build_sources(model_cfg: dict, dataset_cfg: dict) -> list[ReconSource]:
         if not models:
             raise DatasetError(f"no model folders under {recon_root}")
         return [FolderRecon(None, m, units=model_cfg.get("units", "m"), recon_root=recon_root) for m in models]
-    raise DatasetError(f"unknown model kind {kind!r} (probes | folder)")
+    if kind in ("adapter", "baseline"):  # a model run inline through the adapter harness (timed, D5)
+        from .adapters.source import sources_from_config
+
+        return sources_from_config(model_cfg)
+    raise DatasetError(f"unknown model kind {kind!r} (probes | folder | adapter | baseline)")
