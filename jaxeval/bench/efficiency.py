@@ -7,7 +7,9 @@ one warm-up call excluded, device synchronised, peak host RSS / device memory sa
 timed calls per frame. Beside it, in the same run, the baseline's stages are timed one by one, and
 its one numerical kernel, the per-ray exit depth from the completion hull (vectorised half-space
 clipping), is checked against a reference: trimesh ray casting (embree when installed) on the same
-hull, reporting the time ratio and the largest depth disagreement. Prints a table, writes JSON.
+hull, reporting the time ratio and the largest depth disagreement. A known allocation (``--probe-mib``
+on the host and on the JAX device, through the same harness) checks the memory columns. Prints a
+table, writes JSON.
 """
 from __future__ import annotations
 
@@ -91,11 +93,44 @@ def _ray_reference(b, view) -> list[dict]:
     return out
 
 
+def _memory_probe(mib: int) -> dict:
+    """A known allocation through the harness: host (numpy) and device (JAX, default device) arrays
+    of ``mib`` MiB held for 0.2 s; the measured peaks above the start should cover them."""
+    import jax
+    import jax.numpy as jnp
+
+    from ..adapters.protocol import View
+    from ..adapters.timing import Timer
+
+    n = mib * 2**20 // 4
+
+    def adapter(view):
+        host = np.ones(n, np.float32)
+        dev = jnp.ones(n, jnp.float32) + 1.0
+        dev.block_until_ready()
+        time.sleep(0.2)
+        out = float(host[-1] + dev[-1])
+        del host, dev
+        return out
+
+    view = View(None, None, None, np.eye(3), (1, 1), [], "probe", "probe")
+    timer = Timer("probe", warmup=1, interval=0.002)
+    timer.call(adapter, view)
+    r = timer.rows[-1]
+    dev = None if r["device_mem_peak_bytes"] is None else (r["device_mem_peak_bytes"] - (r["device_mem_start_bytes"] or 0)) / 2**20
+    return {"alloc_mib": mib, "host_peak_above_start_mib": (r["host_rss_peak_bytes"] - r["host_rss_start_bytes"]) / 2**20,
+            "device_peak_above_start_mib": dev, "device_mem_source": r["device_mem_source"],
+            "backend": jax.default_backend()}
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(Path(__file__).resolve().parents[2].parent / "shared" / "data"))
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--max-pixels", type=int, default=3000)
+    ap.add_argument("--probe-mib", type=int, default=512, help="known allocation for the memory check")
+    ap.add_argument("--models", default=None, help="models_root (default DATA/ycb_models)")
+    ap.add_argument("--frames", default=None, help="YCB-Video frames (default DATA/ycbv_frames)")
     ap.add_argument("--out", default="bench_efficiency.json")
     args = ap.parse_args(argv)
 
@@ -107,7 +142,7 @@ def main(argv=None) -> dict:
     from ..datasets.ycbv import YCBVideo
 
     data = Path(args.data)
-    ds = YCBVideo(data / "ycbv_frames", data / "ycb_models", visib_fract=False)
+    ds = YCBVideo(args.frames or data / "ycbv_frames", args.models or data / "ycb_models", visib_fract=False)
     b = DepthExtrusion(max_pixels=args.max_pixels)
     timer = Timer("baseline", warmup=1)
     scenes, stages, refs = [], [], []
@@ -127,6 +162,7 @@ def main(argv=None) -> dict:
                        "d5_met_2s": statistics.median(walls) < 2.0})
         stages.append({"scene_id": sc.scene_id, **_stages(b, view)})
         refs += [{"scene_id": sc.scene_id, **r} for r in _ray_reference(b, view)]
+    probe = _memory_probe(args.probe_mib)
     warm = [r["wall_s"] for r in timer.rows if r["warmup"]]
     meta = {"machine": platform.node(), "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
             "jax": jax.__version__, "repeat": args.repeat, "max_pixels": args.max_pixels, "warmup_s": warm}
@@ -142,7 +178,11 @@ def main(argv=None) -> dict:
     for r in refs:
         print(f"{r['object_id']:>22} {r['n_rays']:>5} {r['hull_facets']:>6} {r['ours_s']:>8.4f} {r['trimesh_s']:>9.4f} "
               f"{r['ratio']:>6.1f} {r['max_abs_dz_m']:>10.2e} {r['ray_engine']}")
-    result = {"meta": meta, "scenes": scenes, "stages": stages, "ray_exit_reference": refs}
+    print(f"memory check ({probe['backend']}): {probe['alloc_mib']} MiB allocated on host and device; measured peak "
+          f"above start: host {probe['host_peak_above_start_mib']:.0f} MiB, device "
+          f"{'n/a' if probe['device_peak_above_start_mib'] is None else format(probe['device_peak_above_start_mib'], '.0f')} MiB "
+          f"({probe['device_mem_source']})")
+    result = {"meta": meta, "scenes": scenes, "stages": stages, "ray_exit_reference": refs, "memory_probe": probe}
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=1, default=str))
     return result
