@@ -2,7 +2,7 @@
 defaults:
   - dataset: default
   - model: probes
-  - metric: d1_accuracy
+  - accuracy: default
   - align: coarse_to_fine
   - collision: default
   - stability: default
@@ -14,12 +14,14 @@ seed: 0                 # base seed: every sample's PRNG key derives from it and
 n_points: 10000         # surface samples per mesh (PROTOCOL.md 1)
 sampling: area          # area | fps (farthest-point from fps_oversample x n_points area samples)
 fps_oversample: 4
+placement: aligned       # how reconstructions are placed for D2-D4 and figures: aligned (D1 alignment carried by the GT pose) | model (the model's own poses)
 batch_size: 1           # samples per kernel launch (padded so shapes stay fixed); auto: from the device's free memory (GPUs)
-chunk_size: 16          # samples per checkpoint shard (the unit of resume)
+chunk_size: 16          # objects per checkpoint shard (whole scenes; resume is keyed by content per model x scene)
 buckets: null           # mesh padding sizes (null = jaxeval.types.DEFAULT_BUCKETS)
-resume: true            # reuse finished shards in the run directory (false: start afresh)
+resume: true            # reuse finished model x scene groups whose inputs and semantic config are unchanged (false: start afresh)
 progress: true
 summary_print: true
+profile_name: custom    # set by conf/profile/*.yaml
 figures:                # per-scene PNGs (depth, masks, placed reconstructions) under <run dir>/figures
   enabled: true
   max_scenes: 4

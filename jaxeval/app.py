@@ -20,13 +20,14 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from .batching import resolve_batch_size
-from .datasets.base import DatasetError
-from .metrics.plugins import build_metrics, placement
+from .errors import ConfigError, DatasetError, StoreError
+from .plugin import PLUGINS, RunContext, Tables, plugin_class
 from .report.figures import OverlayMetric, write_scene_figures
 from .report.summary import write_summary
-from .runner import ConfigError, Evaluator, config_hash, d1_config
+from .runner import Evaluator
+from .settings import load_settings
 from .sources import build_sources
-from .store import ResultStore, StoreError
+from .store import ResultStore, write_json
 from .types import DEFAULT_BUCKETS
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
@@ -45,8 +46,6 @@ def short_dirname(name: str, limit: int = 100) -> str:
 OmegaConf.register_new_resolver("jaxeval_dirname", short_dirname, replace=True)
 log = logging.getLogger("jaxeval")
 
-# Keys that do not change results (excluded from the config hash).
-NON_SEMANTIC = ("resume", "progress", "summary_print", "batch_size", "chunk_size", "figures")
 VERSIONED = ("jax", "jaxlib", "numpy", "scipy", "trimesh", "pandas", "pyarrow", "hydra-core",
              "mujoco", "mujoco-mjx", "optax", "orbax-checkpoint", "jaxeval")
 
@@ -73,57 +72,95 @@ def versions() -> dict[str, str]:
     return got
 
 
-def semantic_config(cfg: dict) -> dict:
-    return {k: v for k, v in cfg.items() if k not in NON_SEMANTIC and k != "hydra"}
+def _skipped(settings, tables: Tables, plugins) -> dict[str, str]:
+    """Desiderata this run did not evaluate, and why (listed in summary.md; never counted as passes)."""
+    out = {}
+    for name in PLUGINS:
+        if name in settings.groups and not getattr(settings.groups[name], "enabled", True):
+            out[name] = f"switched off ({name}=off or {name}.enabled=false)"
+    for p in plugins:
+        cells = type(p).verdict(tables, settings.groups[p.name])
+        if cells and all(not c.get("n") for m in cells.values() for c in m.values()):
+            na = sorted({str(v) for col in tables.objects.columns if col.endswith("_status") and
+                         col.startswith(("d2", "d3", "d4", p.name)) for v in tables.objects[col].dropna().unique()
+                         if str(v) != "ok"})
+            out[p.name] = "nothing evaluable" + (f" ({', '.join(na)})" if na else "")
+        elif not cells and p.name != "accuracy":
+            out[p.name] = "nothing evaluable in this dataset (no scenes, camera or pairs)"
+    return out
 
 
-def evaluate(cfg: DictConfig, run_dir: Path) -> dict:
-    """Run one configured evaluation into run_dir; returns the protocol card."""
+def folder_default_model(plain: dict, task_overrides: list[str] | None) -> dict:
+    """``dataset=folder`` without an explicit ``model=...`` scores every model under ROOT/recon when that
+    folder exists (the probes otherwise): what a user of the folder layout means."""
+    chose_model = any(o.lstrip("+~").split("=", 1)[0] == "model" for o in (task_overrides or []))
+    ds = plain.get("dataset") or {}
+    if chose_model or ds.get("name") != "folder" or not ds.get("root"):
+        return plain
+    recon = Path(ds["root"]) / "recon"
+    if recon.is_dir():
+        plain = dict(plain)
+        plain["model"] = {"kind": "folder", "recon_root": None, "models": None,
+                          "units": (plain.get("model") or {}).get("units", "m")}
+        log.info("dataset=folder: scoring every model under %s (model=probes for the built-in probes)", recon)
+    return plain
+
+
+def evaluate(cfg: DictConfig, run_dir: Path, task_overrides: list[str] | None = None) -> dict:
+    """Run one configured evaluation into run_dir; returns the protocol card. ``task_overrides``: the
+    command line's overrides (they decide defaults that depend on what the user chose)."""
     import jax
 
-    plain = OmegaConf.to_container(cfg, resolve=True)
-    d1 = d1_config(plain)
-    metrics = build_metrics(plain, seed=int(cfg.seed))
-    batch = resolve_batch_size(cfg.batch_size, d1, n_items=int(cfg.chunk_size))
-    chash = config_hash(semantic_config(plain))
+    plain = folder_default_model(OmegaConf.to_container(cfg, resolve=True), task_overrides)
+    settings = load_settings(plain)
+    run = settings.run
+    d1 = settings.d1
+    batch = resolve_batch_size(run.batch_size, d1, n_items=run.chunk_size)
+    chash = settings.hash()
     try:
         dataset = instantiate(cfg.dataset, _convert_="all")
     except Exception as exc:  # Hydra wraps constructor errors
         cause = exc.__cause__ or exc
         raise DatasetError(f"cannot open dataset {cfg.dataset.get('name')!r}: {cause}") from exc
-    sources = build_sources(plain["model"], plain["dataset"])
+    sources = build_sources(settings.model, settings.dataset)
     run_dir.mkdir(parents=True, exist_ok=True)
+    ctx = RunContext(seed=run.seed, d1=d1, placement=run.placement, run_dir=run_dir)
+    plugins = [plugin_class(n)(settings.groups[n], ctx) for n in PLUGINS if n in settings.enabled()]
     card = {
-        "config": semantic_config(plain), "config_hash": chash, "protocol": {
+        "config": settings.as_dict(), "config_hash": chash, "protocol": {
             "n_points": d1.n_points, "sampling": d1.sampling, "n_starts": d1.align.n_starts,
             "icp_stages": [vars(s) for s in d1.align.stages], "icp_rel_tol": d1.align.rel_tol,
             "scale_from": d1.align.scale_from, "fscore_taus_m": list(d1.taus),
-            "d1_threshold_m": d1.threshold, "cd_definition": "(acc + comp) / 2, unsquared Euclidean"},
-        "profile": plain.get("profile_name", "custom"), "batch_size": batch, "models": [s.name for s in sources], "versions": versions(), "git_revision": git_revision(),
+            "d1_threshold_m": d1.threshold, "cd_definition": "(acc + comp) / 2, unsquared Euclidean",
+            "placement": run.placement},
+        "plugins": [p.name for p in plugins], "profile": run.profile_name, "batch_size": batch,
+        "models": [s.name for s in sources], "versions": versions(), "git_revision": git_revision(),
         "devices": [str(d) for d in jax.devices()], "argv": sys.argv[1:],
     }
-    # the store first: a clash with the directory's earlier results must leave its protocol card alone
-    store = ResultStore(run_dir, chash, resume=bool(cfg.resume), chunk_size=int(cfg.chunk_size))
-    (run_dir / "protocol.json").write_text(json.dumps(card, indent=2, default=str))
-    fig_cfg = plain.get("figures") or {}
-    if fig_cfg.get("enabled", False):
-        metrics.append(OverlayMetric(run_dir / "figures", max_scenes=int(fig_cfg.get("max_scenes", 4)),
-                                     scale=float(fig_cfg.get("scale", 0.5)),
-                                     placement=placement(plain)))
-    buckets = tuple(cfg.buckets) if cfg.buckets else DEFAULT_BUCKETS
-    ev = Evaluator(dataset, sources, d1, seed=int(cfg.seed), batch_size=batch,
-                   chunk_size=int(cfg.chunk_size), buckets=buckets, progress=bool(cfg.progress), cfg_hash=chash,
-                   metrics=metrics)
-    df = ev.run(store)
-    if fig_cfg.get("enabled", False):
-        for path in write_scene_figures(run_dir, dataset.scenes(), [s.name for s in sources],
-                                        scale=float(fig_cfg.get("scale", 0.5))):
+    store = ResultStore(run_dir, resume=run.resume)
+    write_json(run_dir / "protocol.json", card)
+    hooks = []
+    if run.figures.enabled:
+        hooks.append(OverlayMetric(run_dir / "figures", max_scenes=run.figures.max_scenes, scale=run.figures.scale,
+                                   placement=run.placement))
+    buckets = tuple(run.buckets) if run.buckets else DEFAULT_BUCKETS
+    ev = Evaluator(dataset, sources, d1, plugins=plugins + hooks, seed=run.seed, batch_size=batch,
+                   chunk_size=run.chunk_size, buckets=buckets, progress=run.progress, config_hash=chash)
+    ev.run(store)
+    card["resume"] = ev.report
+    write_json(run_dir / "protocol.json", card)
+    if run.figures.enabled:
+        for path in write_scene_figures(run_dir, dataset.scenes(), [s.name for s in sources], scale=run.figures.scale):
             log.info("figure %s", path)
-    _, md = write_summary(df, run_dir, d1.threshold)
-    if cfg.summary_print:
-        print(f"\njaxeval: {len(df)} rows -> {run_dir / 'results.parquet'}")
-        print(f"profile {card['profile']}: {d1.n_points} points, {d1.align.n_starts} ICP starts"
-              + (" (a CPU demo, not the paper's protocol: profile=paper)" if card["profile"] == "quick" else "") + "\n")
+    tables = Tables.read(run_dir)
+    md = write_summary(tables, run_dir, [(type(p), settings.groups[p.name]) for p in plugins],
+                       skipped=_skipped(settings, tables, plugins))
+    if run.summary_print:
+        r = ev.report
+        print(f"\njaxeval: {len(tables.objects)} rows -> {run_dir / 'results.parquet'} "
+              f"({r['computed']} scene groups computed, {r['reused']} reused, {r['dropped']} dropped (not in this run))")
+        print(f"profile {run.profile_name}: {d1.n_points} points, {d1.align.n_starts} ICP starts"
+              + (" (a CPU demo, not the paper's protocol: profile=paper)" if run.profile_name == "quick" else "") + "\n")
         print(md)
     return card
 
@@ -132,15 +169,34 @@ def evaluate(cfg: DictConfig, run_dir: Path) -> dict:
 def _hydra_main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
-        evaluate(cfg, run_dir)
+        evaluate(cfg, run_dir, list(HydraConfig.get().overrides.task))
     except (ConfigError, DatasetError, StoreError) as exc:
         log.error("%s", exc)
         print(f"jaxeval: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
 
 
+SUBCOMMANDS = {"report": "jaxeval.report.cli:main", "reconstruct": "jaxeval.reconstruct:main"}
+
+
 def main() -> None:
-    """Console script entry point."""
+    """Console script entry point: ``jaxeval [overrides]`` (Hydra), or ``jaxeval report|reconstruct ...``."""
+    if len(sys.argv) > 1 and sys.argv[1] in SUBCOMMANDS:
+        import importlib
+
+        module, _, fn = SUBCOMMANDS[sys.argv[1]].partition(":")
+        try:
+            entry = getattr(importlib.import_module(module), fn)
+        except ImportError as exc:
+            print(f"jaxeval: error: {sys.argv[1]} is not available: {exc}", file=sys.stderr)
+            raise SystemExit(2) from None
+        raise SystemExit(entry(sys.argv[2:]) or 0)
+    try:
+        from .logs import quiet_third_party
+    except ImportError:
+        pass
+    else:
+        quiet_third_party()
     _hydra_main()
 
 

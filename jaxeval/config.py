@@ -34,11 +34,13 @@ IGNORED_KEYS = frozenset({"defaults", "name", "_target_"})
 
 def field(default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING, doc: str = "",
           semantic: bool = True, choices: tuple | None = None, ge: float | None = None, gt: float | None = None,
-          le: float | None = None, lt: float | None = None, unit: str = "", flatten: bool = False) -> Any:
+          le: float | None = None, lt: float | None = None, unit: str = "", flatten: bool = False,
+          internal: bool = False) -> Any:
     """A config field: ``doc`` (one line, with the unit), ``semantic=False`` for keys that do not change
-    results (threads, chunk sizes, progress), bounds and choices checked by :func:`load`."""
+    results (threads, chunk sizes, progress), bounds and choices checked by :func:`load`; ``internal``
+    fields are set by the code (e.g. from the run's seed), never from a config file."""
     md = dict(doc=doc, semantic=semantic, choices=None if choices is None else tuple(choices), ge=ge, gt=gt,
-              le=le, lt=lt, unit=unit, flatten=flatten)
+              le=le, lt=lt, unit=unit, flatten=flatten, internal=internal)
     if default_factory is not dataclasses.MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=md)
     return dataclasses.field(default=default, metadata=md)
@@ -95,7 +97,7 @@ def _convert(value: Any, tp: Any, path: str) -> Any:
             return tuple(_convert(v, args[0], f"{path}[{i}]") for i, v in enumerate(value))
         if args and len(args) != len(value):
             raise ConfigError(f"{path}={list(value)!r} must have {len(args)} entries")
-        return tuple(_convert(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(args, value))) if args \
+        return tuple(_convert(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args))) if args \
             else tuple(value)
     if origin in (dict, Mapping) or tp in (dict, Mapping):
         if not isinstance(value, Mapping):
@@ -146,6 +148,8 @@ def allowed_keys(cls) -> list[str]:
     out = []
     hints = _hints(cls)
     for f in dataclasses.fields(cls):
+        if f.metadata.get("internal"):
+            continue
         if f.metadata.get("flatten"):
             out += allowed_keys(_is_optional(hints[f.name])[1])
         else:
@@ -171,7 +175,7 @@ def load(cls, data: Mapping | None, path: str = ""):
             sub = _is_optional(tp)[1]
             kwargs[f.name] = load(sub, {k: data[k] for k in allowed_keys(sub) if k in data}, path)
             continue
-        if f.name not in data:
+        if f.name not in data or f.metadata.get("internal"):
             continue
         value = _convert(data[f.name], tp, prefix + f.name)
         _check(value, f, prefix + f.name)

@@ -77,6 +77,7 @@ class ObjectResult:
     rec_samples: tuple | None = None
     gt_samples: tuple | None = None
     model_pose_cam: np.ndarray | None = None
+    d1: dict | None = None  # the D1 kernel's outputs for this item (numpy), set by jaxeval.prepare
 
     @property
     def ok(self) -> bool:

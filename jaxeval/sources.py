@@ -3,7 +3,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .datasets.base import DatasetError, ReconSource
+from .datasets.base import ReconSource
+from .errors import DatasetError
 from .datasets.folder import FolderRecon, list_models
 from .datasets.probes import make_probe
 

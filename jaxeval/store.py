@@ -1,87 +1,105 @@
-"""Checkpointed results: one atomic parquet shard per finished chunk of samples, merged at the end.
+"""Checkpointed results keyed by content: one atomic parquet shard per finished chunk, merged at the end.
 
-A shard is written to a temporary name and renamed into place (atomic on POSIX), so a run killed at
-any point leaves only whole shards; a restart with the same config skips every chunk whose shard
-exists and recomputes nothing else. The run directory records the config hash it belongs to; a
-different config in the same directory fails fast instead of mixing results.
+Every row carries its ``group_key`` (``jaxeval.keys.group_key``: the semantic config, the package
+version, the scene record and the content of its input files). A shard is written to a temporary name
+and renamed into place (atomic on POSIX), extra tables first and the object shard last, so a run
+killed at any point leaves only whole chunks. A rerun computes exactly the groups whose key is not in
+a shard yet, and the merged tables hold exactly the groups of the current plan: rows of inputs that
+changed or no longer exist are left out (and counted), never reported as current.
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
 import os
 from pathlib import Path
 
 import pandas as pd
 
+from .errors import StoreError
+
 KEY_COLUMNS = ("model", "dataset", "scene_id", "object_id")
+GROUP = "group_key"
+log = logging.getLogger("jaxeval")
 
-
-class StoreError(RuntimeError):
-    pass
+__all__ = ["ResultStore", "StoreError", "KEY_COLUMNS", "GROUP"]
 
 
 class ResultStore:
-    """Results of one run directory. ``shard(i)`` is the parquet file of work chunk i."""
+    """Results of one run directory (``shards/``). ``resume=False`` discards every shard first."""
 
-    def __init__(self, run_dir: str | Path, config_hash: str, resume: bool = True, chunk_size: int | None = None):
+    def __init__(self, run_dir: str | Path, resume: bool = True):
         self.dir = Path(run_dir)
         self.shard_dir = self.dir / "shards"
-        self.config_hash = config_hash
         self.shard_dir.mkdir(parents=True, exist_ok=True)
-        stamp = self.dir / "store.json"
-        if stamp.exists():
-            prev = json.loads(stamp.read_text())
-            old, old_chunk = prev.get("config_hash"), prev.get("chunk_size")
-            if not resume:
-                for p in self.shard_dir.glob("*.parquet"):
-                    p.unlink()
-            elif old != config_hash:
-                raise StoreError(
-                    f"{self.dir} holds results of another config (hash {old}, this run {config_hash}); "
-                    "use another run directory or resume=false to discard them")
-            elif (chunk_size is not None and old_chunk is not None and old_chunk != chunk_size
-                  and any(self.shard_dir.glob("*.parquet"))):
-                # shards are numbered by chunk: another chunking would skip or repeat samples
-                raise StoreError(
-                    f"{self.dir} holds shards of chunk_size={old_chunk} (this run chunk_size={chunk_size}); "
-                    f"resume with chunk_size={old_chunk}, or use resume=false to discard them")
-        _atomic_write_text(stamp, json.dumps({"config_hash": config_hash, "chunk_size": chunk_size}))
+        if not resume:
+            for p in self.shard_dir.glob("*.parquet"):
+                p.unlink()
+        self._done: set[str] | None = None
 
-    def shard(self, chunk: int) -> Path:
-        return self.shard_dir / f"chunk-{chunk:06d}.parquet"
+    def _object_shards(self) -> list[Path]:
+        return sorted(self.shard_dir.glob("objects-*.parquet"))
 
-    def done(self, chunk: int) -> bool:
-        return self.shard(chunk).exists()
+    def done_keys(self) -> set[str]:
+        """Group keys with finished rows in some shard."""
+        if self._done is None:
+            done: set[str] = set()
+            for p in self._object_shards():
+                try:
+                    done.update(pd.read_parquet(p, columns=[GROUP])[GROUP].astype(str))
+                except Exception as exc:  # a foreign or damaged file: its groups are recomputed
+                    log.warning("ignoring unreadable shard %s: %s", p.name, exc)
+            self._done = done
+        return self._done
 
-    def table_shard(self, table: str, chunk: int) -> Path:
-        return self.shard_dir / f"{table}-chunk-{chunk:06d}.parquet"
+    @staticmethod
+    def chunk_id(group_keys: list[str]) -> str:
+        return hashlib.sha1("|".join(group_keys).encode()).hexdigest()[:16]
 
-    def write(self, chunk: int, rows: list[dict], tables: dict[str, list[dict]] | None = None) -> None:
-        """Chunk ``chunk``'s object rows, plus rows of extra tables (e.g. ``pairs``, ``scenes``).
-        Extra tables are written first and the object shard last: it marks the chunk done."""
+    def write(self, group_keys: list[str], rows: list[dict], tables: dict[str, list[dict]] | None = None) -> None:
+        """One finished chunk: its object rows and the rows of extra tables (each row has ``group_key``)."""
+        cid = self.chunk_id(group_keys)
         for name, extra in (tables or {}).items():
             if extra:
-                _atomic_parquet(pd.DataFrame(extra), self.table_shard(name, chunk))
-        _atomic_parquet(pd.DataFrame(rows), self.shard(chunk))
+                _atomic_parquet(pd.DataFrame(extra), self.shard_dir / f"{name}-{cid}.parquet")
+        _atomic_parquet(pd.DataFrame(rows), self.shard_dir / f"objects-{cid}.parquet")
+        if self._done is not None:
+            self._done.update(group_keys)
 
-    def read(self, chunk: int) -> pd.DataFrame:
-        return pd.read_parquet(self.shard(chunk))
-
-    def merge(self, n_chunks: int, table_keys: dict[str, tuple[str, ...]] | None = None) -> pd.DataFrame:
-        """All shards 0..n_chunks-1 in order -> results.parquet (atomically), and each extra table
-        -> ``<table>.parquet``. Checks that no key repeats. Returns the object table."""
-        frames = [self.read(i) for i in range(n_chunks) if self.done(i)]
-        df = _merge(frames, KEY_COLUMNS, self.dir / "results.parquet")
+    def merge(self, plan: list[str], table_keys: dict[str, tuple[str, ...]] | None = None) -> tuple[pd.DataFrame, dict]:
+        """The groups of ``plan`` (in plan order) -> results.parquet and ``<table>.parquet`` (atomic).
+        Returns (object table, {"stale_groups": n}): groups in the shards but not in the plan are left out."""
+        order = {k: i for i, k in enumerate(plan)}
+        frames, cids = [], []
+        for p in self._object_shards():
+            df = pd.read_parquet(p)
+            if GROUP not in df:
+                continue
+            frames.append(df)
+            cids.append(p.stem.split("-", 1)[1])
+        seen_groups = set()
+        for df in frames:
+            seen_groups.update(df[GROUP].astype(str))
+        stale = len(seen_groups - set(order))
+        objects = _select(frames, order, KEY_COLUMNS, self.dir / "results.parquet")
         for name, keys in (table_keys or {}).items():
-            parts = [pd.read_parquet(self.table_shard(name, i)) for i in range(n_chunks)
-                     if self.done(i) and self.table_shard(name, i).exists()]
-            _merge(parts, keys, self.dir / f"{name}.parquet")
-        return df
+            parts = [pd.read_parquet(self.shard_dir / f"{name}-{c}.parquet") for c in cids
+                     if (self.shard_dir / f"{name}-{c}.parquet").exists()]
+            _select(parts, order, keys, self.dir / f"{name}.parquet")
+        return objects, {"stale_groups": stale}
 
 
-def _merge(frames: list[pd.DataFrame], keys: tuple[str, ...], out: Path) -> pd.DataFrame:
-    df = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=list(keys))
-    # a canonical column order, whatever mix of failed and scored rows each shard holds
+def _select(frames: list[pd.DataFrame], order: dict[str, int], keys: tuple[str, ...], out: Path) -> pd.DataFrame:
+    frames = [f[f[GROUP].astype(str).isin(order)] for f in frames if GROUP in f]
+    frames = [f for f in frames if len(f)]
+    df = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=[*keys, GROUP])
+    if len(df):
+        # one copy per group (a group is computed once; a copy can only come from an older shard)
+        first_shard = df.groupby(GROUP, sort=False).ngroup()
+        df = df.assign(_o=df[GROUP].astype(str).map(order), _g=first_shard)
+        df = df.drop_duplicates(subset=[k for k in keys if k in df.columns], keep="first")
+        df = df.sort_values(["_o"], kind="stable").drop(columns=["_o", "_g"]).reset_index(drop=True)
     first = [c for c in (*keys, "status", "reason", "flags") if c in df.columns]
     df = df[first + sorted(c for c in df.columns if c not in first)]
     dup = df.duplicated(subset=[k for k in keys if k in df.columns], keep=False) if len(df) else None
@@ -99,7 +117,11 @@ def _atomic_parquet(df: pd.DataFrame, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
+def atomic_write_text(path: Path, text: str) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def write_json(path: Path, obj) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, default=str))

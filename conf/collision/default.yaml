@@ -11,4 +11,3 @@ processes: 0                 # FCL (BVH builds + queries) in N worker processes 
 tile: 256                    # faces per kernel tile (memory O(points x tile))
 max_points_per_launch: 32768 # batch x padded points per kernel launch
 aabb_margin_mm: 1.0          # samples within the other mesh's box grown by this go to the kernel
-placement: aligned           # aligned: D1 alignment carried by the GT pose | model: the model's own poses where given

@@ -20,8 +20,7 @@ import trimesh
 UNIT_SCALE = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 
 
-class DatasetError(ValueError):
-    """A dataset or config that cannot work (missing root, unknown format); raised early and clearly."""
+from ..errors import DatasetError  # noqa: E402,F401  (re-exported: loaders raise it)
 
 
 @dataclasses.dataclass

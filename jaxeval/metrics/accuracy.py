@@ -16,6 +16,7 @@ import numpy as np
 from ..geometry.align import AlignConfig, align_single, pca_sigmas, scale_from_sigmas
 from ..geometry.chamfer import chamfer_single
 from ..geometry.sampling import farthest_point_sampling, sample_surface_single
+from ..config import field
 from ..types import MeshBatch
 
 
@@ -134,16 +135,146 @@ def d1(gt_keys, rec_keys, gt: MeshBatch, rec: MeshBatch, cfg: D1Config):
     return score(*r, *g, cfg=cfg)
 
 
-def columns(out: dict[str, np.ndarray], i: int, cfg: D1Config) -> dict:
-    """Row fields of batch item i (host numpy)."""
+def columns(out: dict[str, np.ndarray], i: int | None, cfg: D1Config) -> dict:
+    """Row fields of batch item i (host numpy; ``i=None``: ``out`` holds one item)."""
     row = {}
     for k, v in out.items():
         if k == "sample_ok":
             continue
-        x = v[i]
+        x = v if i is None else v[i]
         if np.ndim(x) == 0:
             row[k] = int(x) if k in ("align_start", "align_iters") else float(x)
         else:
             row[k] = [float(e) for e in np.ravel(x)]
     row["d1_pass"] = bool(row["cd"] <= cfg.threshold) if math.isfinite(row["cd"]) else False
     return row
+
+
+# ----------------------------------------------------------------------------- the plugin
+
+
+@dataclasses.dataclass(frozen=True)
+class AccuracyConfig:
+    """The ``accuracy`` group (D1, PROTOCOL.md 2-3); sampling and alignment are shared inputs (the
+    top-level ``n_points``/``sampling`` keys and the ``align`` group)."""
+
+    threshold_mm: float = field(5.0, doc="D1 met if cd <= this (mm)", gt=0, unit="mm")
+    fscore_taus_mm: tuple[float, ...] = field((5.0, 10.0), doc="F-score thresholds (mm)", gt=0, unit="mm")
+    normal_consistency: bool = field(True, doc="report normal consistency")
+
+
+def _five(x, prefix: str) -> dict:
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    if len(x) == 0:
+        return {f"{prefix}_{k}": np.nan for k in ("min", "q25", "median", "q75", "max")}
+    q = np.quantile(x, [0.0, 0.25, 0.5, 0.75, 1.0])
+    return dict(zip([f"{prefix}_{k}" for k in ("min", "q25", "median", "q75", "max")], q))
+
+
+def summarise(df, threshold_m: float):
+    """One row per model: counts, five-number summaries of cd and cd_max (metres), and the share meeting
+    D1 (cd <= threshold) with its 95% Wilson interval. Rows whose status is not ``ok`` (missing or broken
+    reconstructions) count as not meeting D1: such a mesh cannot be dropped into a simulator."""
+    import pandas as pd
+
+    from ..stats import share
+
+    rows = []
+    for model, g in df.groupby("model", sort=True):
+        ok = g[g["status"] == "ok"]
+        k = int((ok["cd"] <= threshold_m).sum()) if len(ok) and "cd" in ok else 0
+        cell = share(k, len(g))
+        row = {"model": model, "n": len(g), "n_ok": len(ok), "n_failed": len(g) - len(ok)}
+        row.update(_five(ok["cd"] if "cd" in ok else [], "cd"))
+        row.update(_five(ok["cd_max"] if "cd_max" in ok else [], "cd_max"))
+        row.update({"d1_share": cell["share"], "d1_ci_low": cell["ci_low"], "d1_ci_high": cell["ci_high"]})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def to_markdown(summary, threshold_m: float) -> str:
+    """Human table: lengths in millimetres, shares in percent."""
+    head = ("| model | n | ok | cd min | cd q25 | cd median | cd q75 | cd max | cd_max median | "
+            f"D1 (cd <= {threshold_m * 1000:g} mm) [95% CI] |")
+    lines = [head, "|" + "---|" * 10]
+    mm = lambda v: "n/a" if not np.isfinite(v) else f"{v * 1000:.2f}"  # noqa: E731
+    for r in summary.itertuples():
+        share_s = "n/a" if not np.isfinite(r.d1_share) else \
+            f"{r.d1_share * 100:.0f}% [{r.d1_ci_low * 100:.0f}, {r.d1_ci_high * 100:.0f}]"
+        lines.append(f"| {r.model} | {r.n} | {r.n_ok} | {mm(r.cd_min)} | {mm(r.cd_q25)} | {mm(r.cd_median)} | "
+                     f"{mm(r.cd_q75)} | {mm(r.cd_max)} | {mm(r.cd_max_median)} | {share_s} |")
+    return "\n".join(lines) + "\n\nLengths in millimetres. Failed rows (status != ok) count as not meeting D1.\n"
+
+
+class AccuracyPlugin:
+    """D1: the Chamfer family after scale estimation and ICP from every start (computed by the shared
+    preparation, ``jaxeval.prepare``, because every other desideratum stands on its alignment)."""
+
+    name = "accuracy"
+    Config = AccuracyConfig
+    tables: dict = {}
+
+    def __init__(self, cfg: AccuracyConfig, ctx):
+        self.cfg, self.ctx = cfg, ctx
+        self.d1 = dataclasses.replace(ctx.d1, threshold=cfg.threshold_mm / 1000.0) if ctx.d1 is not None \
+            else D1Config(threshold=cfg.threshold_mm / 1000.0)
+
+    @staticmethod
+    def check(cfg: AccuracyConfig, settings) -> None:
+        """Cross-group checks: alignment stages within ``n_points``, known backends."""
+        from ..errors import ConfigError
+
+        a, n = settings.align, settings.run.n_points
+        problems = []
+        if a.n_starts < 1:
+            problems.append("align.n_starts must be >= 1")
+        if not a.stages:
+            problems.append("align.stages is empty")
+        for i, s in enumerate(a.stages):
+            if s.keep < 1 or s.max_iters < 0 or s.n_source < 0 or s.n_target < 0:
+                problems.append(f"align.stages[{i}] has a negative size or keep < 1")
+            if s.n_source > n or s.n_target > n:
+                problems.append(f"align.stages[{i}] subset sizes exceed n_points={n}")
+        if a.nn_method not in ("auto", "brute", "kdtree", "pallas"):
+            problems.append(f"align.nn_method={a.nn_method!r} must be one of auto, brute, kdtree, pallas")
+        if a.scale_from not in ("vertices", "samples"):
+            problems.append(f"align.scale_from={a.scale_from!r} must be 'vertices' or 'samples'")
+        if problems:
+            raise ConfigError("invalid config: " + "; ".join(problems))
+
+    def evaluate(self, scenes) -> dict:
+        for sr in scenes:
+            for o in sr.objects:
+                if o.d1 is None or o.row.get("status") != "ok":
+                    continue
+                metrics = columns(o.d1, None, self.d1)
+                finite = all(np.isfinite(v).all() for v in metrics.values() if not isinstance(v, bool))
+                o.row.update(metrics)
+                if not finite:
+                    o.row.update(status="numerical_error", reason="non-finite metric values")
+                    o.similarity = None
+        return {}
+
+    @staticmethod
+    def summary(t, cfg: AccuracyConfig) -> str:
+        if not len(t.objects):
+            return ""
+        return "## D1 accuracy\n\n" + to_markdown(summarise(t.objects, cfg.threshold_mm / 1000.0), cfg.threshold_mm / 1000.0)
+
+    @staticmethod
+    def verdict(t, cfg: AccuracyConfig) -> dict:
+        from ..stats import share
+
+        out = {}
+        thr = cfg.threshold_mm / 1000.0
+        for model, g in t.objects.groupby("model", sort=True):
+            cd = g["cd"] if "cd" in g else pd_nan(g)
+            out[model] = {"D1": share(int(((g["status"] == "ok") & (cd <= thr)).sum()), len(g))}
+        return out
+
+
+def pd_nan(g):
+    import pandas as pd
+
+    return pd.Series(np.nan, g.index)

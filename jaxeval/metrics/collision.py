@@ -47,6 +47,7 @@ import trimesh
 
 from ..geometry import winding as W
 from ..types import bucket_size
+from ..config import field
 from . import fcl_pool as FP
 
 # ----------------------------------------------------------------------------- config
@@ -54,83 +55,32 @@ from . import fcl_pool as FP
 
 @dataclasses.dataclass(frozen=True)
 class D2Config:
-    """Static D2 settings (metres). Hashable."""
+    """The ``collision`` group (D2, PROTOCOL.md 4): lengths in millimetres as in the yaml
+    (``pair_distance_m``/``aabb_margin_m`` give metres). Hashable."""
 
-    enabled: bool = True
-    pair_distance_m: float = 0.01  # GT pairs closer than this are tested
-    n_samples: int = 2048  # uniform surface samples per mesh for containment and depth
-    max_components: int = 64  # component vertices tested for containment (largest components first)
-    winding_threshold: float = 0.5  # inside if |generalised winding number| > this
-    volume: bool = True  # intersection volume (manifold3d) of colliding closed pairs
-    threads: int = 2  # thread pool for manifold3d volumes across pairs (0/1: serial)
-    processes: int = 0  # FCL (BVH builds, collide, distance) in this many worker processes (0/1: in-process)
-    tile: int = W.DEFAULT_TILE  # faces per kernel tile (memory O(points x tile))
-    max_points_per_launch: int = 32768  # batch x padded points per kernel launch
-    aabb_margin_m: float = 1e-3  # samples within the other mesh's box grown by this go to the kernel
-    seed: int = 0
+    enabled: bool = field(True, doc="run D2")
+    pair_distance_mm: float = field(10.0, doc="pairs: GT meshes at their scene poses closer than this", ge=0,
+                                    unit="mm")
+    n_samples: int = field(2048, doc="surface samples per mesh for containment and penetration depth", ge=0)
+    max_components: int = field(64, doc="one vertex per component (largest first) tested for containment", ge=1)
+    winding_threshold: float = field(0.5, doc="inside if |generalised winding number| > this", gt=0, lt=1)
+    volume: bool = field(True, doc="intersection volume (manifold3d) of colliding watertight pairs")
+    threads: int = field(2, doc="manifold3d volume thread pool across pairs", ge=0, semantic=False)
+    processes: int = field(0, doc="FCL in N worker processes (0: in-process; python-fcl holds the GIL)", ge=0,
+                           semantic=False)
+    tile: int = field(W.DEFAULT_TILE, doc="faces per kernel tile (memory O(points x tile))", ge=1, semantic=False)
+    max_points_per_launch: int = field(32768, doc="batch x padded points per kernel launch", ge=64, semantic=False)
+    aabb_margin_mm: float = field(1.0, doc="samples within the other mesh's box grown by this go to the kernel",
+                                  ge=0, unit="mm")
+    seed: int = field(0, doc="set from the run's seed", internal=True)
 
+    @property
+    def pair_distance_m(self) -> float:
+        return self.pair_distance_mm / 1000.0
 
-def config_from_dict(d: dict | None) -> D2Config:
-    """D2Config from the ``collision`` config group (lengths in millimetres there); ConfigError
-    (``jaxeval.runner.ConfigError``) on invalid values."""
-    from ..runner import ConfigError  # lazy: the runner imports this module
-
-    d = dict(d or {})
-    known = {"enabled", "pair_distance_mm", "n_samples", "max_components", "winding_threshold", "volume",
-             "threads", "processes", "tile", "max_points_per_launch", "aabb_margin_mm", "seed", "name",
-             "placement"}  # placement: read by the runner (metrics/plugins.py)
-    unknown = sorted(set(d) - known)
-    problems = [f"unknown collision keys {unknown}"] if unknown else []
-    base = D2Config()
-
-    def num(key, kind, default):
-        v = d.get(key, default)
-        try:
-            if isinstance(v, bool) or v is None:
-                raise TypeError
-            return kind(v)
-        except (TypeError, ValueError):
-            problems.append(f"collision.{key}={v!r} is not {'an integer' if kind is int else 'a number'}")
-            return default
-
-    def flag(key, default):
-        v = d.get(key, default)
-        if not isinstance(v, bool):
-            problems.append(f"collision.{key}={v!r} must be true or false")
-            return default
-        return v
-
-    cfg = D2Config(
-        enabled=flag("enabled", base.enabled),
-        pair_distance_m=num("pair_distance_mm", float, base.pair_distance_m * 1000) / 1000,
-        n_samples=num("n_samples", int, base.n_samples),
-        max_components=num("max_components", int, base.max_components),
-        winding_threshold=num("winding_threshold", float, base.winding_threshold),
-        volume=flag("volume", base.volume),
-        threads=num("threads", int, base.threads),
-        processes=num("processes", int, base.processes),
-        tile=num("tile", int, base.tile),
-        max_points_per_launch=num("max_points_per_launch", int, base.max_points_per_launch),
-        aabb_margin_m=num("aabb_margin_mm", float, base.aabb_margin_m * 1000) / 1000,
-        seed=num("seed", int, base.seed),
-    )
-    if not problems:
-        if not (cfg.pair_distance_m >= 0 and math.isfinite(cfg.pair_distance_m)):
-            problems.append("collision.pair_distance_mm must be a finite number >= 0")
-        if cfg.n_samples < 0:
-            problems.append("collision.n_samples must be >= 0")
-        if cfg.max_components < 1:
-            problems.append("collision.max_components must be >= 1")
-        if not 0.0 < cfg.winding_threshold < 1.0:
-            problems.append("collision.winding_threshold must lie in (0, 1)")
-        if cfg.threads < 0 or cfg.processes < 0 or cfg.tile < 1 or cfg.max_points_per_launch < 64:
-            problems.append("collision.threads and collision.processes must be >= 0, tile >= 1, "
-                            "max_points_per_launch >= 64")
-        if not cfg.aabb_margin_m >= 0:
-            problems.append("collision.aabb_margin_mm must be >= 0")
-    if problems:
-        raise ConfigError("invalid collision config: " + "; ".join(problems))
-    return cfg
+    @property
+    def aabb_margin_m(self) -> float:
+        return self.aabb_margin_mm / 1000.0
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -664,7 +614,8 @@ def evaluate_scenes(scenes: Sequence[SceneMeshes], cfg: D2Config, cache: D2Cache
                     gt_collision=any(r["gt_collision"] for r in rows),
                     gt_n_colliding_pairs=sum(bool(r["gt_collision"]) for r in rows),
                     gt_max_penetration_depth_m=max(gdepth) if gdepth else (0.0 if not rows else math.nan),
-                    d2_pass=status == "ok" and not collision, flags=",".join(g["bad_gt"]))
+                    d2_pass=(status == "ok" and not collision) if rows else None,
+                    d2_na_reason="" if rows else "no_pairs", flags=",".join(g["bad_gt"]))
         scene_rows.append(srow)
     return pair_rows, scene_rows
 
@@ -679,7 +630,7 @@ def summarise(scene_rows: Iterable[dict], group_by: str = "model", incomplete_as
     Scenes with a failed pair (``status`` incomplete) count as colliding when
     ``incomplete_as_collision`` (a scene that cannot be assembled cannot be simulated), else they are
     left out of the model's share (``n_incomplete`` says how many either way)."""
-    from ..report.summary import wilson_interval
+    from ..stats import wilson_interval
 
     groups: dict[Any, list[dict]] = collections.defaultdict(list)
     for r in scene_rows:
@@ -687,6 +638,8 @@ def summarise(scene_rows: Iterable[dict], group_by: str = "model", incomplete_as
     out = []
     for name in sorted(groups, key=str):
         rows = groups[name]
+        n_all = len(rows)
+        rows = [r for r in rows if r["n_pairs"] > 0]  # no pairs: no D2 verdict (n/a, counted apart)
         inc = [r for r in rows if r["status"] != "ok"]
         if incomplete_as_collision:
             n, k = len(rows), sum(bool(r["collision"]) or r["status"] != "ok" for r in rows)
@@ -695,9 +648,92 @@ def summarise(scene_rows: Iterable[dict], group_by: str = "model", incomplete_as
         gk = sum(bool(r["gt_collision"]) for r in rows)
         lo, hi = wilson_interval(k, n, confidence)
         glo, ghi = wilson_interval(gk, len(rows), confidence)
-        out.append({group_by: name, "n_scenes": len(rows), "n_incomplete": len(inc),
-                    "n_scenes_with_pairs": sum(r["n_pairs"] > 0 for r in rows),
+        out.append({group_by: name, "n_scenes": n_all, "n_incomplete": len(inc),
+                    "n_scenes_with_pairs": len(rows), "n_scenes_no_pairs": n_all - len(rows),
                     "d2_collide_share": k / n if n else math.nan, "d2_ci_low": lo, "d2_ci_high": hi,
                     "d2_pass_share": 1 - k / n if n else math.nan,
                     "gt_collide_share": gk / len(rows) if rows else math.nan, "gt_ci_low": glo, "gt_ci_high": ghi})
     return out
+
+
+# ----------------------------------------------------------------------------- the plugin
+
+
+def _ci(low, high) -> list[str]:
+    return [f"[{a * 100:.0f}, {b * 100:.0f}]" if math.isfinite(a) else "n/a" for a, b in zip(low, high)]
+
+
+class CollisionPlugin:
+    """D2: pairs of ground-truth neighbours, model verdicts and the ground-truth control.
+    Tables ``pairs`` (one row per pair and model) and ``scenes`` (one row per scene and model).
+    A scene without pairs has no D2 verdict (``d2_pass`` null, ``d2_na_reason`` no_pairs)."""
+
+    name = "collision"
+    Config = D2Config
+    tables = {"pairs": ("model", "dataset", "scene_id", "index_a", "index_b"),
+              "scenes": ("model", "dataset", "scene_id")}
+
+    def __init__(self, cfg: D2Config, ctx):
+        self.cfg = dataclasses.replace(cfg, seed=int(ctx.seed))
+        self.placement = ctx.placement
+        self.cache = D2Cache()
+
+    def evaluate(self, scenes) -> dict[str, list[dict]]:
+        inputs = []
+        for sr in scenes:
+            if sr.scene.scene_id is None or any(o.item.obj.pose_cam is None for o in sr.objects):
+                for o in sr.objects:
+                    o.row["d2_status"] = "no_scene"  # object-only datasets have no neighbours
+                continue
+            recs, status = [], []
+            for o in sr.objects:
+                pose = o.rec_pose_cam(self.placement) if o.rec is not None else None
+                recs.append(None if pose is None else place(o.rec, pose))
+                status.append(None if pose is not None else (o.row.get("status") or "unaligned"))
+            inputs.append(SceneMeshes(
+                scene_key=sr.key, gt=[o.gt for o in sr.objects], rec=recs,
+                object_ids=[o.item.obj.object_id for o in sr.objects],
+                gt_poses=[np.asarray(o.item.obj.pose_cam, np.float64) for o in sr.objects],
+                rec_status=status))
+        if not inputs:
+            return {}
+        pairs, scene_rows = evaluate_scenes(inputs, self.cfg, self.cache)
+        for r in pairs + scene_rows:
+            r["placement"] = self.placement
+        return {"pairs": pairs, "scenes": scene_rows}
+
+    @staticmethod
+    def summary(t, cfg: D2Config) -> str:
+        import pandas as pd
+
+        from ..report.tables import md_table
+
+        scenes = t.get("scenes")
+        if scenes is None or "d2_pass" not in scenes.columns:
+            return ""
+        s = pd.DataFrame(summarise(scenes.to_dict("records")))
+        s["d2_ci"], s["gt_ci"] = _ci(s["d2_ci_low"], s["d2_ci_high"]), _ci(s["gt_ci_low"], s["gt_ci_high"])
+        return ("## D2 collisions (scenes with a colliding reconstructed pair)\n\n" + md_table(s, [
+            ("model", "model", ""), ("n_scenes", "scenes", "d"), ("n_scenes_with_pairs", "with pairs", "d"),
+            ("n_scenes_no_pairs", "no pairs (n/a)", "d"), ("n_incomplete", "incomplete", "d"),
+            ("d2_collide_share", "colliding", "pct"), ("d2_ci", "95% CI", ""),
+            ("gt_collide_share", "GT control colliding", "pct"), ("gt_ci", "95% CI", "")])
+            + "\nShares over scenes with at least one GT pair closer than "
+              f"{cfg.pair_distance_mm:g} mm; scenes without pairs have no D2 verdict (n/a).\n")
+
+    @staticmethod
+    def verdict(t, cfg: D2Config) -> dict:
+        from ..stats import share
+
+        scenes = t.get("scenes")
+        if scenes is None or "d2_pass" not in scenes.columns:
+            return {}
+        out = {}
+        for model, s in scenes.groupby("model", sort=True):
+            has = s["n_pairs"] > 0
+            n_na = int((~has).sum())
+            passed = s.loc[has, "d2_pass"].fillna(False).astype(bool)
+            gt_ok = ~s.loc[has, "gt_collision"].fillna(False).astype(bool)
+            out[model] = {"D2": share(int(passed.sum()), int(has.sum()), n_na=n_na),
+                          "D2 GT control": share(int(gt_ok.sum()), int(has.sum()), n_na=n_na)}
+        return out

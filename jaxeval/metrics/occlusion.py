@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..config import field
 from ..datasets.symmetry import Symmetry, declarations, padded
 from ..geometry.align import AlignConfig, pca_sigmas, scale_from_sigmas
 from ..geometry.chamfer import chamfer_single, tau_name
@@ -255,7 +256,7 @@ def summarise(rows, threshold: float = 1.10):
     share of evaluable objects meeting D4 with its 95% Wilson interval."""
     import pandas as pd
 
-    from ..report.summary import wilson_interval
+    from ..stats import wilson_interval
 
     df = pd.DataFrame(rows) if not isinstance(rows, pd.DataFrame) else rows
     if "model" not in df:
@@ -275,59 +276,173 @@ def summarise(rows, threshold: float = 1.10):
     return pd.DataFrame(out)
 
 
-_MASKED_KEYS = {"rank_source": int, "rank_target": int, "rank_iters": int, "keep": int, "keep_ranked": int,
-                "refine_iters": int, "tie_tol": float, "forward_target": str}
+@dataclasses.dataclass(frozen=True)
+class VisibilityYaml:
+    """``occlusion.visibility`` (lengths in mm as in the yaml; ``build`` gives the kernel's metres)."""
+
+    grid: int = field(64, doc="point z-buffer cells per side", ge=4)
+    splat: float = field(1.5, doc="z-buffer cell = splat x mean sample spacing (pixels)", gt=0)
+    tol_mm: float = field(2.0, doc="point z-buffer depth tolerance (plus the slope term)", ge=0, unit="mm")
+    depth_tol_mm: float = field(0.5, doc="rendered-depth rule tolerance (plus the slope term)", ge=0, unit="mm")
+    max_slope: float = field(8.0, doc="cap on tan(normal, ray) in the slope terms", gt=0)
+    use_normals: bool = field(True, doc="back-face culling")
+
+    def build(self) -> VisibilityConfig:
+        return VisibilityConfig(grid=self.grid, splat=self.splat, tol_abs=self.tol_mm * 1e-3,
+                                depth_tol_abs=self.depth_tol_mm * 1e-3, max_slope=self.max_slope,
+                                use_normals=self.use_normals)
+
+
+@dataclasses.dataclass(frozen=True)
+class OcclusionConfig:
+    """The ``occlusion`` group (D4, PROTOCOL.md 6). ``build(align)`` gives the kernel's ``D4Config``
+    (with the run's D1 alignment: starts, tolerances, backend) and the symmetry declarations."""
+
+    enabled: bool = field(True, doc="run D4")
+    threshold: float = field(1.10, doc="D4 met if cd_occluded <= threshold x cd_visible", ge=1.0)
+    min_points: int = field(50, doc="ground-truth samples needed in a class (else flagged, d4_pass null)", ge=1)
+    targets: str = field("full", doc="full: class points vs the whole other surface | class: class vs class",
+                         choices=("full", "class"))
+    fscore_taus_mm: tuple[float, ...] = field((5.0, 10.0), doc="F-score thresholds", gt=0, unit="mm")
+    symmetry: bool = field(True, doc="try declared symmetric equivalents after masked ICP")
+    symmetry_defaults: str = field("ycbv", doc="ycbv (BOP ycbv models_info kinds) | none", choices=("ycbv", "none"))
+    n_continuous: int = field(12, doc="rotations tried about a continuous symmetry axis", ge=1)
+    symmetries: dict = field(default_factory=dict, doc="overrides {object_id: {discrete: [...], continuous: {...}}}")
+    min_visible: int = field(8, doc="masked ICP: a start needs this many visible reconstruction points", ge=1)
+    min_visible_ratio: float = field(0.25, doc="... and this share of the expected visible count", ge=0, le=1)
+    visibility: VisibilityYaml = field(default_factory=VisibilityYaml)
+    skip_unevaluable: bool = field(True, doc="objects with < min_points samples in a class: flagged, no masked ICP")
+    rank_source: int = field(1024, doc="ranking: FPS reconstruction points per start (0 = all)", ge=0)
+    rank_target: int = field(2048, doc="ranking: FPS visible ground-truth points (0 = all)", ge=0)
+    rank_iters: int = field(20, doc="ranking: masked-ICP iterations from every start", ge=1)
+    keep: int = field(8, doc="distinct basins refined at full resolution", ge=1)
+    keep_ranked: int = field(4, doc="plus the next best starts as ranked", ge=0)
+    refine_iters: int = field(50, doc="refinement iterations", ge=1)
+    forward_target: str = field("full", doc="refinement's forward term: visible reconstruction -> full | visible GT",
+                                choices=("full", "visible"))
+    tie_tol: float = field(0.3, doc="refined candidates within this of the best masked score: lowest full-surface "
+                           "RMSE wins", ge=0)
+    d1_candidate: bool = field(True, doc="D1's unmasked winner joins the refined candidates")
+
+    def build(self, align_cfg: AlignConfig | None = None) -> tuple[D4Config, dict]:
+        masked = MaskedAlignConfig(
+            align=align_cfg or AlignConfig(), visibility=self.visibility.build(), min_visible=self.min_visible,
+            min_visible_ratio=self.min_visible_ratio, rank_source=self.rank_source, rank_target=self.rank_target,
+            rank_iters=self.rank_iters, keep=self.keep, keep_ranked=self.keep_ranked, refine_iters=self.refine_iters,
+            tie_tol=self.tie_tol, forward_target=self.forward_target)
+        cfg = D4Config(threshold=self.threshold, min_points=self.min_points, targets=self.targets,
+                       taus=tuple(t * 1e-3 for t in self.fscore_taus_mm), symmetry=self.symmetry, masked=masked,
+                       skip_unevaluable=self.skip_unevaluable)
+        try:
+            syms = declarations(self.symmetries, self.symmetry_defaults, self.n_continuous)
+        except (ValueError, KeyError, TypeError) as exc:
+            from ..errors import ConfigError
+
+            raise ConfigError(f"invalid occlusion.symmetries: {exc}") from exc
+        return cfg, syms
 
 
 def config_from_dict(d: Mapping | None, align_cfg: AlignConfig | None = None) -> tuple[D4Config | None, dict]:
-    """The ``occlusion`` Hydra group as a plain dict (+ the run's D1 ``AlignConfig``: starts, stages,
-    tolerances, backend) -> (D4Config, or None when ``enabled`` is false; symmetry declarations
-    {object_id: Symmetry}). Lengths in the yaml are millimetres (``_mm`` keys).
-    Raises ``jaxeval.runner.ConfigError`` on anything unworkable."""
-    from ..runner import ConfigError
+    """(D4Config or None when disabled, symmetry declarations) from a plain ``occlusion`` group dict."""
+    from ..config import load
 
-    d = dict(d or {})
-    if not d.get("enabled", True):
+    y = load(OcclusionConfig, d or {}, "occlusion")
+    if not y.enabled:
         return None, {}
-    problems = []
-    vis = dict(d.get("visibility") or {})
-    try:
-        vcfg = VisibilityConfig(grid=int(vis.get("grid", 64)), splat=float(vis.get("splat", 1.5)),
-                                tol_abs=float(vis.get("tol_mm", 2.0)) * 1e-3,
-                                depth_tol_abs=float(vis.get("depth_tol_mm", 0.5)) * 1e-3,
-                                max_slope=float(vis.get("max_slope", 8.0)), use_normals=bool(vis.get("use_normals", True)))
-        cfg = D4Config(threshold=float(d.get("threshold", 1.10)), min_points=int(d.get("min_points", 50)),
-                       targets=str(d.get("targets", "full")),
-                       taus=tuple(float(t) * 1e-3 for t in d.get("fscore_taus_mm", (5.0, 10.0))),
-                       symmetry=bool(d.get("symmetry", True)),
-                       masked=MaskedAlignConfig(align=align_cfg or AlignConfig(), visibility=vcfg,
-                                                min_visible=int(d.get("min_visible", 8)),
-                                                min_visible_ratio=float(d.get("min_visible_ratio", 0.25)),
-                                                **{k: kind(d[k]) for k, kind in _MASKED_KEYS.items() if k in d}),
-                       skip_unevaluable=bool(d.get("skip_unevaluable", True)))
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"invalid occlusion config: {exc}") from exc
-    if cfg.threshold < 1.0:
-        problems.append(f"occlusion.threshold={cfg.threshold} must be >= 1 (a ratio cd_occluded / cd_visible)")
-    if cfg.min_points < 1:
-        problems.append("occlusion.min_points must be >= 1")
-    if cfg.targets not in ("full", "class"):
-        problems.append(f"occlusion.targets={cfg.targets!r} must be 'full' or 'class'")
-    if vcfg.grid < 4 or vcfg.splat <= 0 or vcfg.tol_abs < 0 or vcfg.depth_tol_abs < 0 or vcfg.max_slope <= 0:
-        problems.append("occlusion.visibility: grid >= 4, splat > 0, tolerances >= 0, max_slope > 0")
-    if cfg.masked.forward_target not in ("full", "visible"):
-        problems.append(f"occlusion.forward_target={cfg.masked.forward_target!r} must be 'full' or 'visible'")
-    if cfg.masked.keep < 1 or cfg.masked.keep_ranked < 0:
-        problems.append("occlusion.keep must be >= 1 and occlusion.keep_ranked >= 0")
-    if not 0.0 <= cfg.masked.min_visible_ratio <= 1.0:
-        problems.append("occlusion.min_visible_ratio must be in [0, 1]")
-    n_cont = int(d.get("n_continuous", 12))
-    if n_cont < 1:
-        problems.append("occlusion.n_continuous must be >= 1")
-    if problems:
-        raise ConfigError("invalid config: " + "; ".join(problems))
-    try:
-        syms = declarations(d.get("symmetries"), d.get("symmetry_defaults", "ycbv"), n_cont)
-    except (ValueError, KeyError, TypeError) as exc:
-        raise ConfigError(f"invalid occlusion.symmetries: {exc}") from exc
-    return cfg, syms
+    return y.build(align_cfg)
+
+
+class OcclusionPlugin:
+    """D4: visibility under the true camera, masked ICP, occluded vs visible Chamfer. Adds ``d4_*``
+    columns (and ``occlusion_fraction``) to every object row of scenes with a camera and masks; an
+    object that cannot be evaluated gets ``d4_status`` (no_camera, no_reconstruction, ...) and a null
+    ``d4_pass``: counted as n/a, never as a pass."""
+
+    name = "occlusion"
+    Config = OcclusionConfig
+    tables: dict = {}
+
+    def __init__(self, cfg: OcclusionConfig, ctx):
+        self.cfg, self.symmetries = cfg.build(ctx.d1.align if ctx.d1 is not None else None)
+        self.use_d1 = cfg.d1_candidate
+        self._alone: dict[tuple, np.ndarray] = {}
+
+    def _gt_depths(self, sr) -> np.ndarray:
+        """Each ground-truth object rendered alone [O, H, W] (shared by every model of the scene)."""
+        from ..geometry.visibility import render_alone
+
+        key = (sr.scene.dataset, sr.scene.scene_id)
+        if key not in self._alone:
+            sc = sr.scene
+            present = [i for i, o in enumerate(sr.objects) if o.gt is not None]
+            w, h = sc.image_size
+            depth = np.zeros((len(sr.objects), h, w), np.float32)
+            if present:
+                got = render_alone([sr.objects[i].gt for i in present],
+                                   [np.asarray(sr.objects[i].item.obj.pose_cam) for i in present], sc.K, sc.image_size)
+                depth[present] = got
+            self._alone = {key: depth}  # one scene at a time: models of a scene are consecutive
+        return self._alone[key]
+
+    def evaluate(self, scenes) -> dict:
+        from ..geometry.visibility import mask_code_from_labels
+        from ..plugin import prefixed
+
+        todo, inputs = [], []
+        for sr in scenes:
+            sc = sr.scene
+            if sc.K is None or sc.labels is None or any(o.item.obj.pose_cam is None for o in sr.objects):
+                for o in sr.objects:
+                    o.row["d4_status"] = "no_camera"
+                continue
+            depths = self._gt_depths(sr)
+            for i, o in enumerate(sr.objects):
+                if not o.ok or o.rec_samples is None or o.gt_samples is None:
+                    o.row["d4_status"] = "no_reconstruction"
+                    continue
+                rp, rn, rv, _ = o.rec_samples
+                gp, gn, _, _ = o.gt_samples
+                inputs.append(OcclusionInput(
+                    object_id=o.item.obj.object_id, rec_points=rp, rec_normals=rn, gt_points=gp, gt_normals=gn,
+                    pose_cam=np.asarray(o.item.obj.pose_cam, np.float64), K=np.asarray(sc.K, np.float64),
+                    gt_area=float(o.gt.area), mask_code=mask_code_from_labels(sc.labels, i, depths[i] > 0),
+                    rec_valid=bool(rv), scale=float(o.row["align_scale"]), gt_depth=depths[i],
+                    init_R=np.asarray(o.row["align_R"], np.float64).reshape(3, 3) if self.use_d1 else None,
+                    init_t=np.asarray(o.row["align_t"], np.float64) if self.use_d1 else None))
+                todo.append(o)
+        if inputs:
+            for o, got in zip(todo, evaluate_objects(inputs, self.cfg, self.symmetries)):
+                o.row.update(prefixed(got, "d4_", keep=("occlusion_fraction",)))
+        return {}
+
+    @staticmethod
+    def summary(t, cfg: OcclusionConfig) -> str:
+        from ..report.tables import ci_strings, md_table
+
+        r = t.objects
+        if "d4_pass" not in r.columns:
+            return ""
+        d = r[[c for c in ("model", "d4_status", "d4_evaluable", "d4_increase", "d4_pass") if c in r]]
+        d = d.rename(columns={"d4_status": "status"})
+        d = d.assign(d4_evaluable=d["d4_evaluable"].fillna(False).astype(bool))
+        s = summarise(d, cfg.threshold)
+        s["ci"] = ci_strings(s["d4_ci_low"], s["d4_ci_high"])
+        return "## D4 occlusion (occluded-part Chamfer relative to the visible part)\n\n" + md_table(s, [
+            ("model", "model", ""), ("n", "objects", "d"), ("n_evaluable", "evaluable", "d"),
+            ("d4_increase_q25", "increase q25", "+.0%"), ("d4_increase_median", "median", "+.0%"),
+            ("d4_increase_q75", "q75", "+.0%"), ("d4_share", "meeting D4", "pct"), ("ci", "95% CI", "")]) \
+            + "\nObjects without enough visible or occluded samples, or without a camera, are not evaluable (n/a).\n"
+
+    @staticmethod
+    def verdict(t, cfg: OcclusionConfig) -> dict:
+        from ..stats import share
+
+        r = t.objects
+        if "d4_pass" not in r.columns:
+            return {}
+        out = {}
+        for model, g in r.groupby("model", sort=True):
+            col = g["d4_pass"]
+            ev = col.notna()
+            out[model] = {"D4": share(int(col[ev].astype(bool).sum()), int(ev.sum()), n_na=int((~ev).sum()))}
+        return out

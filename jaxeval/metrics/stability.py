@@ -35,6 +35,7 @@ from typing import Sequence
 import numpy as np
 import trimesh
 
+from ..config import field
 from ..physics import hull as H
 from ..physics import mjx_model as MM
 from ..physics import rollout as RO
@@ -42,22 +43,35 @@ from ..physics import rollout as RO
 
 @dataclasses.dataclass(frozen=True)
 class D3Config:
-    """Static D3 settings (hashable). Angles in degrees, lengths in metres."""
+    """The ``stability`` group (D3, PROTOCOL.md 5; hashable). Angles in degrees, lengths in metres.
+    ``thresholds_deg`` may be one number (so ``-m stability.thresholds_deg=5,20`` sweeps) or a list;
+    it is kept sorted and unique. The simulation keys (``sim``) sit flat in the yaml."""
 
-    enabled: bool = True
-    thresholds_deg: tuple[float, ...] = (5.0, 20.0)  # candidate tilt thresholds (5: D3, 20: sensitivity)
-    perturb_deg: float = 5.0
-    n_perturb: int = 8  # azimuths 0, 45, ..., 315 degrees
-    return_tol_deg: float = 2.0  # final tilt below this counts as a return to the candidate
-    rest_lin_vel: float = 0.02  # m/s: nearly at rest
-    rest_ang_vel: float = 0.3  # rad/s
-    merge_deg: float = 1.0  # facets with normals closer than this are one facet
-    chunk: int = 256  # rollouts per kernel launch (fixed shape; raise on GPUs)
-    sim: MM.SimConfig = MM.SimConfig()
-    table_contact_tol: float = 0.01  # rests_on_table: lowest point within this of the table plane
-    table_support_band: float = 0.005  # rests_on_table: points this close to the lowest form the support
-    table_max_penetration: float = 0.03  # rests_on_table: deeper below the plane = plane or pose is wrong
-    cache_size: int = 256  # prepared objects kept in memory (keyed by mesh content and sim config)
+    enabled: bool = field(True, doc="run D3")
+    thresholds_deg: tuple[float, ...] = field((5.0, 20.0), doc="keep candidates within each tilt of the scene "
+                                              "pose (5: D3, 20: sensitivity)", gt=0, le=90, unit="deg")
+    perturb_deg: float = field(5.0, doc="each kept candidate is tilted by this", gt=0, le=45, unit="deg")
+    n_perturb: int = field(8, doc="... about horizontal axes at 360 / n_perturb degree steps", ge=1, le=64)
+    return_tol_deg: float = field(2.0, doc="a rollout returns if its final yaw-invariant tilt is below this",
+                                  gt=0, le=90, unit="deg")
+    rest_lin_vel: float = field(0.02, doc="nearly at rest: linear speed below (m/s)", gt=0)
+    rest_ang_vel: float = field(0.3, doc="nearly at rest: angular speed below (rad/s)", gt=0)
+    merge_deg: float = field(1.0, doc="hull facets with normals closer than this are one facet", ge=0, le=10)
+    chunk: int = field(256, doc="rollouts per kernel launch (fixed shape, multiple of 8)", ge=8, semantic=False)
+    sim: MM.SimConfig = field(default_factory=MM.SimConfig, flatten=True)
+    table_contact_tol: float = field(0.01, doc="rests on the table: lowest point at most this far above it (m)",
+                                     gt=0)
+    table_support_band: float = field(0.005, doc="points this close to the lowest form the footprint (m)", gt=0)
+    table_max_penetration: float = field(0.03, doc="deeper below the plane: the plane or the pose is wrong (m)",
+                                         ge=0)
+    cache_size: int = field(256, doc="prepared objects kept in memory", ge=0, semantic=False)
+
+    def __post_init__(self):
+        if not self.thresholds_deg:
+            raise ValueError("thresholds_deg must not be empty")
+        object.__setattr__(self, "thresholds_deg", tuple(sorted(set(float(t) for t in self.thresholds_deg))))
+        if self.chunk % 8:
+            raise ValueError(f"chunk={self.chunk} must be a multiple of 8")
 
     @property
     def max_threshold(self) -> float:
@@ -65,100 +79,16 @@ class D3Config:
 
 
 def threshold_tag(t: float) -> str:
-    """Column suffix of a threshold: 5.0 -> '5', 2.5 -> '2p5'."""
+    """Column suffix of a threshold: 5.0 -> '5', 2.5 -> '2p5' (``tag_value`` inverts it)."""
     return f"{t:g}".replace(".", "p").replace("-", "m")
 
 
-def config_from_dict(d: dict) -> D3Config:
-    """D3Config from the plain ``stability`` config group dict (see conf/stability/default.yaml).
-    Raises ``jaxeval.runner.ConfigError`` on unworkable values. ``thresholds_deg`` may be one number
-    (so ``jaxeval -m stability.thresholds_deg=5,20`` sweeps) or a list."""
-    from ..runner import ConfigError
+def tag_value(tag: str) -> float:
+    """The threshold of a column suffix: '2p5' -> 2.5."""
+    return float(tag.replace("p", ".").replace("m", "-"))
 
-    d = dict(d or {})
-    sim_keys = {f.name for f in dataclasses.fields(MM.SimConfig)}
-    top_keys = {f.name for f in dataclasses.fields(D3Config)} - {"sim"}
-    unknown = sorted(set(d) - sim_keys - top_keys - {"name", "defaults"})
-    if unknown:
-        raise ConfigError(f"stability: unknown key(s) {unknown}")
-    errors = []
 
-    def num(key, typ, lo=None, hi=None, strict_lo=False, src=d, default=None):
-        v = src.get(key, default)
-        try:
-            if typ is bool:
-                if not isinstance(v, (bool, np.bool_)):
-                    raise TypeError
-                return bool(v)
-            x = typ(v)
-        except (TypeError, ValueError):
-            errors.append(f"{key}={v!r} is not a {typ.__name__}")
-            return default
-        if isinstance(x, float) and not math.isfinite(x):
-            errors.append(f"{key}={v!r} is not finite")
-            return default
-        if lo is not None and (x <= lo if strict_lo else x < lo):
-            errors.append(f"{key}={v!r} must be {'>' if strict_lo else '>='} {lo}")
-        if hi is not None and x > hi:
-            errors.append(f"{key}={v!r} must be <= {hi}")
-        return x
-
-    dd, ds = D3Config(), MM.SimConfig()
-    th = d.get("thresholds_deg", dd.thresholds_deg)
-    if isinstance(th, (int, float)) and not isinstance(th, bool):
-        th = [th]
-    try:
-        th = tuple(float(t) for t in th)
-        if not th or any(not (0 < t <= 90) for t in th):
-            raise ValueError
-        th = tuple(sorted(set(th)))
-    except (TypeError, ValueError):
-        errors.append(f"thresholds_deg={d.get('thresholds_deg')!r} must be numbers in (0, 90]")
-        th = dd.thresholds_deg
-    fr = d.get("friction", ds.friction)
-    try:
-        fr = tuple(float(x) for x in (fr if isinstance(fr, (list, tuple)) else [fr]))
-        fr = (fr + ds.friction[len(fr):])[:3]
-        if fr[0] <= 0 or min(fr) < 0:
-            raise ValueError
-    except (TypeError, ValueError):
-        errors.append(f"friction={d.get('friction')!r} must be [sliding > 0, torsional >= 0, rolling >= 0]")
-        fr = ds.friction
-    solver = str(d.get("solver", ds.solver)).lower()
-    if solver not in MM.SOLVERS:
-        errors.append(f"solver={solver!r} must be one of {MM.SOLVERS}")
-    fill = str(d.get("mass_fill", ds.mass_fill)).lower()
-    if fill not in MM.MASS_FILLS:
-        errors.append(f"mass_fill={fill!r} must be one of {MM.MASS_FILLS}")
-    iters = num("iterations", int, 2, default=ds.iterations)  # 1 is unstable with warmstart (MJX_NOTES)
-    sim = MM.SimConfig(
-        timestep=num("timestep", float, 0, 0.05, True, default=ds.timestep),
-        duration=num("duration", float, 0, 60, True, default=ds.duration),
-        solver=solver, iterations=iters, ls_iterations=num("ls_iterations", int, 1, default=ds.ls_iterations),
-        friction=fr, condim=num("condim", int, 1, 6, default=ds.condim),
-        density=num("density", float, 0, None, True, default=ds.density),
-        maxhullvert=num("maxhullvert", int, 8, 512, default=ds.maxhullvert), mass_fill=fill,
-        voxel_resolution=num("voxel_resolution", int, 8, 512, default=ds.voxel_resolution))
-    if sim.condim not in (1, 3, 4, 6):
-        errors.append(f"condim={sim.condim} must be 1, 3, 4 or 6")
-    cfg = D3Config(
-        enabled=num("enabled", bool, default=dd.enabled), thresholds_deg=th,
-        perturb_deg=num("perturb_deg", float, 0, 45, True, default=dd.perturb_deg),
-        n_perturb=num("n_perturb", int, 1, 64, default=dd.n_perturb),
-        return_tol_deg=num("return_tol_deg", float, 0, 90, True, default=dd.return_tol_deg),
-        rest_lin_vel=num("rest_lin_vel", float, 0, None, True, default=dd.rest_lin_vel),
-        rest_ang_vel=num("rest_ang_vel", float, 0, None, True, default=dd.rest_ang_vel),
-        merge_deg=num("merge_deg", float, 0, 10, default=dd.merge_deg),
-        chunk=num("chunk", int, 8, default=dd.chunk), sim=sim,
-        table_contact_tol=num("table_contact_tol", float, 0, None, True, default=dd.table_contact_tol),
-        table_support_band=num("table_support_band", float, 0, None, True, default=dd.table_support_band),
-        table_max_penetration=num("table_max_penetration", float, 0, None, default=dd.table_max_penetration),
-        cache_size=num("cache_size", int, 0, default=dd.cache_size))
-    if cfg.chunk % 8:
-        errors.append(f"chunk={cfg.chunk} must be a multiple of 8")
-    if errors:
-        raise ConfigError("stability: " + "; ".join(errors))
-    return cfg
+TAG_PATTERN = r"(\d+(?:p\d+)?)"  # a threshold_tag in column names (d3_pass_<tag>)
 
 
 # -- prepared-object cache (ground-truth meshes recur across scenes) --------------------------------
@@ -452,12 +382,12 @@ def rests_on_table(vertices_obj: np.ndarray, pose: np.ndarray, up: np.ndarray, t
 def summarise_d3(df, thresholds_deg: Sequence[float], model_col: str = "model", exclude_col: str | None = "d3_excluded"):
     """Per model: eligible rows (those not excluded by ``exclude_col`` True, e.g. objects not resting
     on the table), and at each threshold the share meeting D3 with its 95% Wilson interval
-    (``jaxeval.report.summary.wilson_interval``). Rows whose ``d3_status`` is not ``ok`` count as not
+    (``jaxeval.stats.wilson_interval``). Rows whose ``d3_status`` is not ``ok`` count as not
     meeting D3 (a mesh that cannot be simulated is not stable). Returns a pandas DataFrame with
     ``d3_n``, ``d3_n_ok`` and per threshold ``d3_share_{t}``, ``d3_ci_low_{t}``, ``d3_ci_high_{t}``."""
     import pandas as pd
 
-    from ..report.summary import wilson_interval
+    from ..stats import wilson_interval
 
     rows = []
     for model, g in df.groupby(model_col, sort=True):
@@ -477,3 +407,146 @@ def summarise_d3(df, thresholds_deg: Sequence[float], model_col: str = "model", 
                         f"d3_ci_high_{tag}": hi})
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+# ----------------------------------------------------------------------------- the plugin
+
+
+def table_offset(scene) -> float | None:
+    """The table plane as ``up_cam . x = offset`` (camera frame, metres), from whichever the dataset
+    has: the synthetic scenes' exact plane, or the loaders' RANSAC fit; None if unknown."""
+    plane = scene.meta.get("table_plane_cam")
+    if plane is not None and scene.up_cam is not None:
+        n = np.asarray(plane[:3], np.float64)
+        return float(-plane[3] / np.linalg.norm(n))
+    fit = scene.meta.get("table_plane") or {}
+    if fit.get("status", "ok") == "ok" and fit.get("offset") is not None:
+        return float(fit["offset"])
+    return None
+
+
+def d3_tags(columns) -> list[str]:
+    """Threshold tags of the ``d3_pass_<tag>`` columns, in numeric order."""
+    import re
+
+    got = [m.group(1) for c in columns if (m := re.fullmatch(r"d3_pass_" + TAG_PATTERN, c))]
+    return sorted(got, key=tag_value)
+
+
+class StabilityPlugin:
+    """D3: resting-pose candidates within the tilt thresholds, perturbed MJX rollouts. Adds ``d3_*``
+    columns for the reconstruction (placed by the D1 alignment in the ground truth's object frame,
+    or by the model's own pose) and ``gt_d3_*`` for the ground truth at its pose (the control, computed
+    once per ground-truth instance). Objects that do not rest on the table at their ground-truth
+    pose (stacked, leaning) are simulated but flagged ``d3_excluded`` (PROTOCOL.md 5)."""
+
+    name = "stability"
+    Config = D3Config
+    tables: dict = {}
+
+    def __init__(self, cfg: D3Config, ctx):
+        self.cfg, self.placement = cfg, ctx.placement
+        self._control: dict[tuple, dict] = {}  # gt_d3_* columns per ground-truth instance
+        self._table: dict[tuple, dict] = {}  # rests-on-table columns per ground-truth instance
+
+    @staticmethod
+    def _gt_key(o) -> tuple:
+        return o.item.scene.dataset, o.item.scene.scene_id, o.item.obj.object_id, id(o.item.scene)
+
+    def evaluate(self, scenes) -> dict:
+        from ..plugin import prefixed
+
+        meshes, ups = [], []
+        new_gt: dict[tuple, int] = {}
+        todo = []
+        for sr in scenes:
+            sc = sr.scene
+            if sc.up_cam is None or any(o.item.obj.pose_cam is None for o in sr.objects):
+                for o in sr.objects:
+                    o.row["d3_status"] = "no_up"
+                continue
+            up_cam = np.asarray(sc.up_cam, np.float64)
+            offset = table_offset(sc)
+            for o in sr.objects:
+                pose = np.asarray(o.item.obj.pose_cam, np.float64)
+                up_obj = pose[:3, :3].T @ up_cam
+                o.row["d3_placement"] = self.placement
+                if o.gt is not None:
+                    key = self._gt_key(o)
+                    if key not in self._table:  # a property of the GT instance: once for every model
+                        rest = rests_on_table(
+                            np.asarray(o.gt.vertices), pose, up_cam, offset,
+                            com_obj=o.gt.center_mass if o.gt.is_watertight else None,
+                            contact_tol=self.cfg.table_contact_tol, support_band=self.cfg.table_support_band,
+                            max_penetration=self.cfg.table_max_penetration)
+                        self._table[key] = dict(d3_excluded=not rest["on_table"], d3_table_reason=rest["reason"],
+                                                d3_table_gap_m=float(rest["gap_m"]))
+                    o.row.update(self._table[key])
+                    if key not in self._control and key not in new_gt:
+                        new_gt[key] = len(meshes)
+                        meshes.append(o.gt)
+                        ups.append(up_obj)
+                rec_pose = o.rec_pose_cam(self.placement) if (o.ok and o.rec is not None) else None
+                if rec_pose is None:
+                    o.row["d3_status"] = "no_reconstruction"
+                    todo.append((o, None))
+                    continue
+                M = np.linalg.solve(pose, rec_pose)  # reconstruction frame -> ground-truth object frame
+                v = np.asarray(o.rec.vertices, np.float64) @ M[:3, :3].T + M[:3, 3]
+                meshes.append(trimesh.Trimesh(v, np.asarray(o.rec.faces), process=False))
+                ups.append(up_obj)
+                todo.append((o, len(meshes) - 1))
+        if not meshes:
+            return {}
+        rows = evaluate_objects(meshes, ups, self.cfg)
+        for key, i in new_gt.items():
+            self._control[key] = {"gt_" + k: v for k, v in prefixed(rows[i], "d3_").items()}
+        for o, i in todo:
+            if i is not None:
+                o.row.update(prefixed(rows[i], "d3_"))
+            ctl = self._control.get(self._gt_key(o))
+            if ctl is not None:
+                o.row.update(ctl)
+        return {}
+
+    @staticmethod
+    def summary(t, cfg: D3Config) -> str:
+        from ..report.tables import ci_strings, md_table
+
+        tags = d3_tags(t.objects.columns)
+        if not tags:
+            return ""
+        s = summarise_d3(t.objects, [tag_value(g) for g in tags])
+        cols = [("model", "model", ""), ("d3_n", "objects on the table", "d"), ("d3_n_ok", "simulated", "d")]
+        for g in tags:
+            s[f"ci_{g}"] = ci_strings(s[f"d3_ci_low_{g}"], s[f"d3_ci_high_{g}"])
+            cols += [(f"d3_share_{g}", f"stable @{tag_value(g):g} deg", "pct"), (f"ci_{g}", "95% CI", "")]
+        return "## D3 stability (share of objects with a stable resting pose near the scene pose)\n\n" + md_table(s, cols)
+
+    @staticmethod
+    def verdict(t, cfg: D3Config) -> dict:
+        import pandas as pd
+
+        from ..stats import share
+
+        g_all = t.objects
+        tags = d3_tags(g_all.columns)
+        out: dict = {}
+        for model, g in g_all.groupby("model", sort=True):
+            # objects resting on the table at their GT pose; a reconstruction that could not be
+            # simulated (missing, failed) counts as not stable
+            on_table = ~g["d3_excluded"].fillna(False).astype(bool) if "d3_excluded" in g else pd.Series(True, g.index)
+            if "d3_status" in g:
+                on_table &= ~g["d3_status"].fillna("").isin(["disabled", "no_up"])
+            n_na = int((~on_table).sum())
+            cells = {}
+            for tag in tags:
+                deg = f"{tag_value(tag):g}"
+                passed = g[f"d3_pass_{tag}"].fillna(False).astype(bool) & on_table
+                cells[f"D3 @{deg} deg"] = share(int(passed.sum()), int(on_table.sum()), n_na=n_na)
+                gcol = f"gt_d3_pass_{tag}"
+                if gcol in g.columns:
+                    gpass = g[gcol].fillna(False).astype(bool) & on_table
+                    cells[f"D3 @{deg} deg GT control"] = share(int(gpass.sum()), int(on_table.sum()), n_na=n_na)
+            out[model] = cells
+        return out

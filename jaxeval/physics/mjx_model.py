@@ -71,6 +71,33 @@ class SimConfig:
     mass_fill: str = "voxel"  # voxel | hull, for meshes that are not watertight
     voxel_resolution: int = 64  # voxels along the largest extent for mass_fill=voxel
 
+    def __post_init__(self):
+        problems = []
+        if not 0 < self.timestep <= 0.05:
+            problems.append(f"timestep={self.timestep} must be in (0, 0.05] s")
+        if not 0 < self.duration <= 60:
+            problems.append(f"duration={self.duration} must be in (0, 60] s")
+        if self.solver not in SOLVERS:
+            problems.append(f"solver={self.solver!r} must be one of {SOLVERS}")
+        if self.iterations < 2:
+            problems.append(f"iterations={self.iterations} must be >= 2 (1 is unstable with warmstart)")
+        if self.ls_iterations < 1:
+            problems.append("ls_iterations must be >= 1")
+        if len(self.friction) != 3 or self.friction[0] <= 0 or min(self.friction) < 0:
+            problems.append(f"friction={list(self.friction)} must be [sliding > 0, torsional >= 0, rolling >= 0]")
+        if self.condim not in (1, 3, 4, 6):
+            problems.append(f"condim={self.condim} must be 1, 3, 4 or 6")
+        if not self.density > 0:
+            problems.append("density must be > 0")
+        if not 8 <= self.maxhullvert <= 512:
+            problems.append("maxhullvert must be in [8, 512]")
+        if self.mass_fill not in MASS_FILLS:
+            problems.append(f"mass_fill={self.mass_fill!r} must be one of {MASS_FILLS}")
+        if not 8 <= self.voxel_resolution <= 512:
+            problems.append("voxel_resolution must be in [8, 512]")
+        if problems:
+            raise ValueError("; ".join(problems))
+
     @property
     def n_steps(self) -> int:
         return int(round(self.duration / self.timestep))

@@ -1,4 +1,4 @@
-"""Summaries, proportions with Wilson intervals, verdict tables."""
-from .summary import summarise, wilson_interval, write_summary
+"""After the run: summaries, the verdict table, figures (reads tables; computes no metric)."""
+from .summary import write_summary
 
-__all__ = ["summarise", "wilson_interval", "write_summary"]
+__all__ = ["write_summary"]
