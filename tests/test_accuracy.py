@@ -12,7 +12,7 @@ from jaxeval.datasets.base import ObjectRecord, Scene, load_mesh
 from jaxeval.datasets.probes import make_probe
 from jaxeval.geometry.align import AlignConfig
 from jaxeval.metrics import accuracy
-from jaxeval.runner import mesh_flags, mesh_problem
+from jaxeval.validate import mesh_flags, mesh_problem
 from reference import chamfer_ref
 
 SCENE = Scene("ycb", None, [])

@@ -156,7 +156,7 @@ def test_pair_selection_and_model_vs_control(cases, ycb):
     assert summary["bad"]["d2_collide_share"] == 1.0 and summary["good"]["d2_collide_share"] == 0.0
     assert summary["lost"]["n_incomplete"] == 1 and summary["lost"]["d2_collide_share"] == 1.0
     lo, hi = summary["good"]["d2_ci_low"], summary["good"]["d2_ci_high"]
-    from jaxeval.report.summary import wilson_interval
+    from jaxeval.stats import wilson_interval
 
     assert (lo, hi) == wilson_interval(0, 2) and lo == 0.0 < hi
     assert summary["good"]["gt_collide_share"] == 0.0
@@ -270,22 +270,22 @@ OBSERVED: dict = {("000002", "004_sugar_box", "010_potted_meat_can"): (True, 0.0
 OBSERVED_SCENES: list = [False, True]
 
 
-def test_config_from_dict():
+def test_collision_group_loads_and_validates():
     from omegaconf import OmegaConf
 
-    from jaxeval.runner import ConfigError
+    from jaxeval.config import load
+    from jaxeval.errors import ConfigError
 
     root = Path(__file__).resolve().parents[1] / "conf" / "collision"
-    cfg = C.config_from_dict(OmegaConf.to_container(OmegaConf.load(root / "default.yaml")))
+    cfg = load(C.D2Config, OmegaConf.to_container(OmegaConf.load(root / "default.yaml")), "collision")
     assert cfg == C.D2Config() and hash(cfg)
-    assert C.config_from_dict(OmegaConf.to_container(OmegaConf.load(root / "off.yaml"))).enabled is False
-    assert C.config_from_dict({"pair_distance_mm": 20, "seed": 3}).pair_distance_m == pytest.approx(0.02)
-    assert C.config_from_dict({"processes": 4}).processes == 4
+    assert load(C.D2Config, OmegaConf.to_container(OmegaConf.load(root / "off.yaml"))).enabled is False
+    assert load(C.D2Config, {"pair_distance_mm": 20}).pair_distance_m == pytest.approx(0.02)
+    assert load(C.D2Config, {"processes": 4}).processes == 4
     for bad in ({"pair_distance_mm": "x"}, {"winding_threshold": 1.5}, {"threads": -1}, {"processes": -2},
-                {"volume": "yes"},
-                {"n_sample": 10}, {"max_components": 0}):
+                {"volume": "yes"}, {"n_sample": 10}, {"max_components": 0}, {"seed": 3}):
         with pytest.raises(ConfigError, match="collision"):
-            C.config_from_dict(bad)
+            load(C.D2Config, bad, "collision")
 
 
 def test_fcl_process_pool_gives_the_in_process_verdicts(cases, evaluated):

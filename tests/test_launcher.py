@@ -31,7 +31,7 @@ def test_joblib_launcher_runs_a_sweep_in_parallel_workers(tmp_path):
     exe = [str(JAXEVAL)] if JAXEVAL.exists() else [sys.executable, "-m", "jaxeval.app"]
     sweep = tmp_path / "sweep"
     res = subprocess.run(exe + ["-m", "hydra/launcher=local", "hydra.launcher.n_jobs=2",
-                                "metric.d1_threshold_mm=1,5", f"dataset={_objects_dataset()}", *TINY, f"hydra.sweep.dir={sweep}"],
+                                "accuracy.threshold_mm=1,5", f"dataset={_objects_dataset()}", *TINY, f"hydra.sweep.dir={sweep}"],
                          cwd=tmp_path, capture_output=True, text=True, timeout=400,
                          env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert res.returncode == 0, res.stderr[-3000:]

@@ -46,7 +46,7 @@ def test_symmetry_config_and_d4_config() -> None:
     cfg, syms = O.config_from_dict({"threshold": 1.2, "symmetries": {"024_bowl": {}}})
     assert cfg.threshold == 1.2 and syms["024_bowl"].is_trivial and "061_foam_brick" in syms
     assert O.config_from_dict({"enabled": False})[0] is None
-    from jaxeval.runner import ConfigError
+    from jaxeval.errors import ConfigError
 
     for bad in ({"threshold": 0.5}, {"targets": "nope"}, {"threshold": "x"}, {"symmetries": {"a": {"units": "km"}}}):
         with pytest.raises(ConfigError):

@@ -25,12 +25,14 @@ from omegaconf import OmegaConf
 from scipy.spatial import cKDTree
 from scipy.stats import norm
 
-from jaxeval.app import evaluate, semantic_config
-from jaxeval.datasets.base import DatasetError
+from jaxeval.app import evaluate
 from jaxeval.datasets.probes import random_similarity
-from jaxeval.report.summary import summarise, wilson_interval
-from jaxeval.runner import ConfigError, Evaluator, config_hash
-from jaxeval.store import KEY_COLUMNS, StoreError
+from jaxeval.errors import ConfigError, DatasetError
+from jaxeval.metrics.accuracy import summarise
+from jaxeval.runner import Evaluator
+from jaxeval.settings import load_settings
+from jaxeval.stats import wilson_interval
+from jaxeval.store import KEY_COLUMNS
 
 REPO = Path(__file__).resolve().parents[1]
 CONF = REPO / "conf"
@@ -58,7 +60,7 @@ def _cfg(overrides: list[str]):
 
 
 def _run(overrides: list[str], run_dir: Path) -> pd.DataFrame:
-    evaluate(_cfg(overrides), run_dir)
+    evaluate(_cfg(overrides), run_dir, list(overrides))
     return pd.read_parquet(run_dir / "results.parquet")
 
 
@@ -67,7 +69,8 @@ def _sorted(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def _shards(run_dir: Path) -> list[Path]:
-    return sorted((run_dir / "shards").glob("*.parquet"))
+    """The object shards (one per finished chunk)."""
+    return sorted((run_dir / "shards").glob("objects-*.parquet"))
 
 
 def _cli(args: list[str], cwd: Path, timeout: float = 240) -> subprocess.CompletedProcess:
@@ -142,9 +145,10 @@ def _sampling_floor(mesh: trimesh.Trimesh, n: int, seeds=(11, 12, 13)) -> float:
 
 def test_folder_dataset_end_to_end(folder_root, tmp_path):
     root, scales = folder_root
-    overrides = SMALL + ["dataset=folder", f"dataset.root={root}", "model=folder"]
+    # no model=...: dataset=folder scores every model under ROOT/recon
+    overrides = SMALL + ["dataset=folder", f"dataset.root={root}"]
     run_dir = tmp_path / "run"
-    card = evaluate(_cfg(overrides), run_dir)
+    card = evaluate(_cfg(overrides), run_dir, overrides)
     df = pd.read_parquet(run_dir / "results.parquet")
 
     # exactly one row per (model, object)
@@ -179,7 +183,7 @@ def test_folder_dataset_end_to_end(folder_root, tmp_path):
         assert good.loc[oid, "cd_max"] >= cd
 
     # outputs and the protocol card
-    for name in ("summary.csv", "summary.md", "protocol.json", "store.json"):
+    for name in ("summary.csv", "summary.md", "protocol.json"):
         assert (run_dir / name).is_file(), name
     summary = pd.read_csv(run_dir / "summary.csv").set_index("model")
     assert summary.loc["good", ["n", "n_ok", "n_failed"]].tolist() == [5, 5, 0]
@@ -192,7 +196,7 @@ def test_folder_dataset_end_to_end(folder_root, tmp_path):
     proto = json.loads((run_dir / "protocol.json").read_text())
     assert proto == json.loads(json.dumps(card, default=str))
     plain = OmegaConf.to_container(_cfg(overrides), resolve=True)
-    assert proto["config_hash"] == config_hash(semantic_config(plain))
+    assert proto["config_hash"] == load_settings(plain).hash()
     assert (df["config_hash"] == proto["config_hash"]).all()
     assert sorted(proto["models"]) == ["bad", "good"]
     for pkg in ("jax", "jaxlib", "numpy", "trimesh", "pandas", "jaxeval", "python"):
@@ -238,19 +242,19 @@ def test_kill_and_resume_is_identical(resume_setup, tmp_path, monkeypatch):
     overrides, ref = resume_setup
     run_dir = tmp_path / "run"
     calls: list[list[tuple]] = []
-    orig_chunk, orig_run = Evaluator.run_chunk_all, Evaluator.run
+    orig_chunk, orig_run = Evaluator.run_chunk, Evaluator.run
 
-    def counting(self, items):
-        calls.append([tuple(it.key[k] for k in KEYS) for it in items])
-        return orig_chunk(self, items)
+    def counting(self, chunk, on_stage=None):
+        calls.append([tuple(it.key[k] for k in KEYS) for _, items in chunk for it in items])
+        return orig_chunk(self, chunk, on_stage)
 
-    monkeypatch.setattr(Evaluator, "run_chunk_all", counting)
+    monkeypatch.setattr(Evaluator, "run_chunk", counting)
     monkeypatch.setattr(Evaluator, "run", _killing_run(orig_run))
     with pytest.raises(_Killed):
         evaluate(_cfg(overrides), run_dir)
     assert len(calls) == 1 and len(calls[0]) == 2
     shards = _shards(run_dir)
-    assert [p.name for p in shards] == ["chunk-000000.parquet"]
+    assert len(shards) == 1
     assert not (run_dir / "results.parquet").exists()
     first = shards[0]
     stamp = (first.stat().st_mtime_ns, first.read_bytes())
@@ -279,8 +283,8 @@ def test_kill_and_resume_is_identical(resume_setup, tmp_path, monkeypatch):
 
 
 def test_resume_with_other_chunk_size_is_safe(resume_setup, tmp_path, monkeypatch):
-    """Shards are numbered by chunk, so a resume that chunks the work differently must either produce
-    the same complete table or refuse; it must never skip or duplicate samples silently."""
+    """Rows are keyed by content per model x scene, not by chunk number, so a resume that chunks the
+    remaining work differently produces the same complete table; it never skips or duplicates."""
     overrides, ref = resume_setup
     run_dir = tmp_path / "run"
     monkeypatch.setattr(Evaluator, "run", _killing_run(Evaluator.run))
@@ -288,11 +292,7 @@ def test_resume_with_other_chunk_size_is_safe(resume_setup, tmp_path, monkeypatc
         evaluate(_cfg(overrides), run_dir)  # chunk 0 = samples 0, 1 done
     monkeypatch.undo()
     other = [o for o in overrides if not o.startswith("chunk_size=")] + ["chunk_size=3"]
-    try:
-        got = _run(other, run_dir)
-    except StoreError as exc:
-        assert "chunk_size" in str(exc)
-        return
+    got = _run(other, run_dir)
     assert len(got) == len(ref) and not got.duplicated(KEYS).any()
     pd.testing.assert_frame_equal(_sorted(got), _sorted(ref))
 
@@ -307,10 +307,9 @@ def test_console_script_killed_and_resumed(resume_setup, tmp_path):
     exe = [str(JAXEVAL)] if JAXEVAL.exists() else [sys.executable, "-m", "jaxeval.app"]
     proc = subprocess.Popen(exe + args, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             env={**os.environ, "JAX_PLATFORMS": "cpu"})
-    first = run_dir / "shards" / "chunk-000000.parquet"
     deadline = time.monotonic() + 180
     try:
-        while not first.exists():
+        while not _shards(run_dir):
             assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
             assert time.monotonic() < deadline, "no shard appeared"
             time.sleep(0.02)
@@ -340,54 +339,55 @@ def test_console_script_killed_and_resumed(resume_setup, tmp_path):
 # 3. a different config in the same run directory
 
 
-def test_other_config_in_same_dir_fails_fast_and_resume_false_discards(synth, tmp_path, monkeypatch):
+def test_other_config_in_same_dir_recomputes_and_resume_false_discards(synth, tmp_path, monkeypatch):
+    """A semantic change (the seed) recomputes every group and the tables hold only the new rows; the
+    old config's shards stay as a cache (going back computes nothing); resume=false discards all."""
     overrides = synth + ["model=oracle", "dataset.n=3", "chunk_size=1"]
     run_dir = tmp_path / "run"
+    calls = []
+    orig_chunk = Evaluator.run_chunk
+
+    def counting(self, chunk, on_stage=None):
+        calls.append(sum(len(items) for _, items in chunk))
+        return orig_chunk(self, chunk, on_stage)
+
+    monkeypatch.setattr(Evaluator, "run_chunk", counting)
     old = _run(overrides, run_dir)
     old_hash = old["config_hash"].iloc[0]
-    before = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()}
-    old_shards = {p.name: p.read_bytes() for p in _shards(run_dir)}
-    assert len(old_shards) == 3
+    assert calls == [1, 1, 1] and len(_shards(run_dir)) == 3
 
-    def no_work(self, items):
-        raise AssertionError("work started despite a config clash")
-
-    monkeypatch.setattr(Evaluator, "run_chunk_all", no_work)
+    calls.clear()
     changed = overrides + ["seed=1", "chunk_size=2"]
-    with pytest.raises(StoreError, match="another config") as info:
-        evaluate(_cfg(changed), run_dir)
-    assert old_hash in str(info.value) and "resume=false" in str(info.value)
-    # nothing in the directory changed: shards, results, store stamp and the protocol card all
-    # still describe the old run
-    assert {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()} == before
-    assert {p.name: p.read_bytes() for p in _shards(run_dir)} == old_shards
-    monkeypatch.undo()
-
-    # resume=false: old shards are discarded and everything is recomputed under the new config
-    calls = []
-    orig_chunk = Evaluator.run_chunk_all
-
-    def counting(self, items):
-        calls.append(len(items))
-        return orig_chunk(self, items)
-
-    monkeypatch.setattr(Evaluator, "run_chunk_all", counting)
-    new = _run(changed + ["resume=false"], run_dir)
+    new = _run(changed, run_dir)
     assert calls == [2, 1]
     new_hash = new["config_hash"].iloc[0]
     assert new_hash != old_hash and (new["config_hash"] == new_hash).all()
-    assert [p.name for p in _shards(run_dir)] == ["chunk-000000.parquet", "chunk-000001.parquet"]
-    for p in _shards(run_dir):
-        assert (pd.read_parquet(p)["config_hash"] == new_hash).all()
-    assert json.loads((run_dir / "store.json").read_text())["config_hash"] == new_hash
-    assert json.loads((run_dir / "protocol.json").read_text())["config_hash"] == new_hash
     assert len(new) == 3 and not new.duplicated(KEYS).any()
+    assert json.loads((run_dir / "protocol.json").read_text())["config_hash"] == new_hash
+    report = json.loads((run_dir / "protocol.json").read_text())["resume"]
+    assert report == {"groups": 3, "reused": 0, "computed": 3, "dropped": 3}
     # the seed is semantic: the surface samples, hence the distances, changed
     assert not np.allclose(_sorted(new)["cd"], _sorted(old)["cd"])
-    # and resuming the new config now works (and computes nothing)
-    calls.clear()
-    pd.testing.assert_frame_equal(_run(changed, run_dir), new)
+
+    calls.clear()  # back to the old config: its groups are all still there
+    pd.testing.assert_frame_equal(_run(overrides, run_dir), old)
     assert calls == []
+
+    calls.clear()  # resume=false: every shard is discarded and everything recomputed
+    again = _run(changed + ["resume=false"], run_dir)
+    assert calls == [2, 1] and len(_shards(run_dir)) == 2
+    pd.testing.assert_frame_equal(again, new)
+
+
+def test_non_semantic_nested_key_resumes_without_recomputing(synth, tmp_path, monkeypatch):
+    overrides = synth + ["model=oracle", "dataset.n=2"]
+    run_dir = tmp_path / "run"
+    ref = _run(overrides, run_dir)
+    calls = []
+    monkeypatch.setattr(Evaluator, "run_chunk", lambda self, chunk, on_stage=None: calls.append(chunk))
+    got = _run(overrides + ["collision.threads=1", "stability.chunk=64", "batch_size=2", "progress=true"], run_dir)
+    assert calls == []
+    pd.testing.assert_frame_equal(got, ref)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -395,16 +395,22 @@ def test_other_config_in_same_dir_fails_fast_and_resume_false_discards(synth, tm
 
 
 @pytest.mark.parametrize("override, message", [
-    ("sampling=bogus", "sampling='bogus' must be 'area' or 'fps'"),
+    ("sampling=bogus", "sampling='bogus' must be one of ['area', 'fps']"),
     ("align.stages=[]", "align.stages is empty"),
     ("align.stages=[{n_source:2000,n_target:0,max_iters:5,keep:1}]", "subset sizes exceed n_points=1000"),
     ("align.n_starts=0", "align.n_starts must be >= 1"),
-    ("metric.d1_threshold_mm=0", "d1_threshold_mm must be > 0"),
-    ("chunk_size=0", "chunk_size must be >= 1"),
-    ("align.stages=[{n_source:64}]", "align.stages must be a list of"),
+    ("accuracy.threshold_mm=0", "accuracy.threshold_mm=0.0 must be > 0"),
+    ("chunk_size=0", "chunk_size=0 must be >= 1"),
+    ("align.stages=[{n_source:64}]", "invalid align.stages[0]"),
     ("n_points=many", "n_points='many' is not an integer"),
-    ("metric.d1_threshold_mm=abc", "metric.d1_threshold_mm='abc' is not a number"),
-    ("fps_oversample=0", "fps_oversample must be >= 1"),
+    ("accuracy.threshold_mm=abc", "accuracy.threshold_mm='abc' is not a number"),
+    ("fps_oversample=0", "fps_oversample=0 must be >= 1"),
+    ("+collision.threadz=2", "unknown config key collision.threadz; allowed in collision:"),
+    ("placement=bogus", "placement='bogus' must be one of ['aligned', 'model']"),
+    ("stability.solver=euler", "solver='euler' must be one of"),
+    ("occlusion.targets=some", "occlusion.targets='some' must be one of ['full', 'class']"),
+    ("stability.thresholds_deg=[5,120]", "stability.thresholds_deg=(5.0, 120.0) must be <= 90"),
+    ("+bogus_group=1", "unknown config key bogus_group"),
 ])
 def test_bad_config_fails_before_any_work(tmp_path, override, message):
     # the folder dataset's root does not exist: the config must be rejected before it is opened
@@ -423,7 +429,8 @@ def test_missing_dataset_root_is_a_dataset_error(tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["sampling=bogus"], "sampling='bogus' must be 'area' or 'fps'"),
+    (["sampling=bogus"], "sampling='bogus' must be one of ['area', 'fps']"),
+    (["+collision.threadz=2"], "unknown config key collision.threadz"),
     (["dataset=folder", "dataset.root=/nonexistent/dir"], "dataset root /nonexistent/dir is not a directory"),
     (["n_points=many"], "n_points='many' is not an integer"),
 ])
@@ -442,7 +449,7 @@ def test_console_script_exits_2_with_message(tmp_path, args, message):
 
 def test_multirun_sweep(tmp_path):
     sweep = tmp_path / "sweep"
-    res = _cli(["-m", "model=oracle,inflated", "metric.d1_threshold_mm=1,5", "dataset=objects", "dataset.n=2",
+    res = _cli(["-m", "model=oracle,inflated", "accuracy.threshold_mm=1,5", "dataset=objects", "dataset.n=2",
                 *SMALL_CLI, f"hydra.sweep.dir={sweep}"], tmp_path, timeout=400)
     assert res.returncode == 0, res.stderr[-3000:]
     jobs = sorted(p.parent for p in sweep.rglob("results.parquet"))

@@ -87,8 +87,8 @@ def test_scene_kill_and_resume_keeps_all_tables(scene_overrides, tmp_path, monke
     monkeypatch.setattr(Evaluator, "run", dying)
     with pytest.raises(Killed):
         evaluate(_cfg(overrides), run_dir)
-    assert len(list((run_dir / "shards").glob("chunk-*.parquet"))) == 1
-    assert len(list((run_dir / "shards").glob("scenes-chunk-*.parquet"))) == 1
+    assert len(list((run_dir / "shards").glob("objects-*.parquet"))) == 1
+    assert len(list((run_dir / "shards").glob("scenes-*.parquet"))) == 1
     monkeypatch.setattr(Evaluator, "run", orig_run)
     evaluate(_cfg(overrides), run_dir)
     for name, keys in (("results", ["model", "scene_id", "object_id"]), ("pairs", ["model", "scene_id", "index_a", "index_b"]),

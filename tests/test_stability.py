@@ -222,30 +222,32 @@ def test_open_mesh_is_flagged_and_filled(ycb):
     assert rows[1]["d3_pass_5"] and rows[0]["d3_pass_5"]
 
 
-def test_config_from_dict():
-    from jaxeval.runner import ConfigError
+def test_stability_group_loads_and_validates():
+    from pathlib import Path
 
     import yaml  # omegaconf dependency
 
-    from pathlib import Path
+    from jaxeval.config import load
+    from jaxeval.errors import ConfigError
 
     root = Path(__file__).resolve().parents[1] / "conf" / "stability"
     d = yaml.safe_load((root / "default.yaml").read_text())
-    assert S.config_from_dict(d) == S.D3Config()
-    assert S.config_from_dict(yaml.safe_load((root / "off.yaml").read_text())).enabled is False
-    assert S.config_from_dict({"thresholds_deg": 20}).thresholds_deg == (20.0,)
-    assert S.config_from_dict({"thresholds_deg": [20, 5]}).thresholds_deg == (5.0, 20.0)
+    assert load(S.D3Config, d) == S.D3Config()
+    assert load(S.D3Config, yaml.safe_load((root / "off.yaml").read_text())).enabled is False
+    assert load(S.D3Config, {"thresholds_deg": 20}).thresholds_deg == (20.0,)
+    assert load(S.D3Config, {"thresholds_deg": [20, 5]}).thresholds_deg == (5.0, 20.0)
+    assert load(S.D3Config, {"duration": 1.5}).sim.duration == 1.5  # flat yaml key, nested field
     for bad in ({"thresholds_deg": []}, {"thresholds_deg": [0]}, {"iterations": 1}, {"solver": "pgs"},
                 {"timestep": -1}, {"friction": [0]}, {"chunk": 12}, {"mass_fill": "magic"}, {"bogus": 1},
                 {"enabled": "yes"}, {"condim": 2}):
         with pytest.raises(ConfigError):
-            S.config_from_dict(bad)
+            load(S.D3Config, bad, "stability")
 
 
 def test_threshold_tag_and_summary():
     import pandas as pd
 
-    from jaxeval.report.summary import wilson_interval
+    from jaxeval.stats import wilson_interval
 
     assert S.threshold_tag(5.0) == "5" and S.threshold_tag(2.5) == "2p5"
     df = pd.DataFrame({"model": ["a"] * 4 + ["b"] * 2,

@@ -1,0 +1,92 @@
+"""The house's walls: no import cycle anywhere in jaxeval/, and kernel modules (pure jitted
+functions over padded arrays) import no host-side library or orchestration module."""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PKG = Path(__file__).resolve().parents[1] / "jaxeval"
+# kernel modules: geometry and physics kernels (host builders of MuJoCo models live in physics/
+# modules named below as host)
+KERNELS = ["geometry/sampling.py", "geometry/chamfer.py", "geometry/rotations.py", "geometry/winding.py",
+           "geometry/render.py", "geometry/nn_pallas.py", "physics/rollout.py", "types.py"]
+HOST_ONLY = ("trimesh", "pandas", "pyarrow", "hydra", "omegaconf", "fcl", "tqdm", "jaxeval.runner", "jaxeval.app",
+             "jaxeval.store", "jaxeval.prepare", "jaxeval.datasets", "jaxeval.report", "jaxeval.metrics")
+
+
+def _module(path: Path) -> str:
+    rel = path.relative_to(PKG.parent).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _imports(path: Path) -> set[str]:
+    """Modules imported at module level (function-level lazy imports do not form load-time cycles)."""
+    tree = ast.parse(path.read_text())
+    mod = _module(path)
+    pkg = mod if path.name == "__init__.py" else mod.rsplit(".", 1)[0]
+    out = set()
+    for node in tree.body:
+        nodes = [node]
+        if isinstance(node, (ast.If, ast.Try)):
+            nodes = list(ast.walk(node))
+        for n in nodes:
+            if isinstance(n, ast.Import):
+                out.update(a.name for a in n.names)
+            elif isinstance(n, ast.ImportFrom):
+                if n.level:
+                    base = pkg.split(".")
+                    base = base[:len(base) - (n.level - 1)]
+                    target = ".".join(base + ([n.module] if n.module else []))
+                else:
+                    target = n.module or ""
+                out.add(target)
+                for a in n.names:  # "from . import x" imports a submodule
+                    out.add(f"{target}.{a.name}")
+    return out
+
+
+def _graph() -> dict[str, set[str]]:
+    mods = {_module(p): p for p in PKG.rglob("*.py")}
+    graph = {}
+    for m, p in mods.items():
+        graph[m] = {i for i in _imports(p) if i in mods and i != m}
+    return graph
+
+
+def test_no_import_cycles():
+    graph = _graph()
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(m):
+        state[m] = 1
+        stack.append(m)
+        for n in sorted(graph[m]):
+            if state.get(n) == 1:
+                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(n):] + [n]))
+            if n not in state:
+                visit(n)
+        stack.pop()
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m)
+
+
+def test_kernel_modules_import_no_host_code():
+    for rel in KERNELS:
+        path = PKG / rel
+        if not path.is_file():
+            continue
+        bad = sorted(i for i in _imports(path) if i.startswith(HOST_ONLY))
+        assert not bad, f"{rel} imports host-side modules {bad}"
+
+
+def test_bottom_modules_import_nothing_of_jaxeval():
+    for rel in ("errors.py", "config.py", "stats.py"):
+        got = {i for i in _imports(PKG / rel) if i.startswith("jaxeval") and not i.startswith("jaxeval.errors")}
+        assert not got, (rel, got)
