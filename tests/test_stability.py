@@ -1,7 +1,7 @@
 """D3 stability: verdicts vs an independent PyBullet implementation of the same protocol on real YCB
 meshes in several poses, re-thresholding, bad input, config, one compile for many meshes, summaries.
 
-The reference (tests/pybullet_reference.py) shares only the inputs with jaxeval: the collision hull
+The reference (jaxeval/references/pybullet_stability.py) shares only the inputs with jaxeval: the collision hull
 vertices MJX uses (the protocol says the simulator's hull), trimesh's float64 centre of mass and
 inertia (jaxeval uses MuJoCo's; test_physics checks they agree), and up_obj. Candidates come from
 scipy's ConvexHull with transitively merged coplanar triangles and a 2D point-in-polygon test;
@@ -21,7 +21,7 @@ import pytest
 from jaxeval.metrics import stability as S
 
 import pybullet  # noqa: F401,E402  (test extra: the reference must run in CI, never skip silently)
-from pybullet_reference import Bullet, axis_angle, ref_candidates, ref_d3  # noqa: E402
+from jaxeval.references.pybullet_stability import Bullet, axis_angle, ref_candidates, ref_d3  # noqa: E402
 
 DEFAULT_MESHES = ("003_cracker_box", "005_tomato_soup_can", "006_mustard_bottle", "011_banana", "024_bowl",
                   "025_mug", "035_power_drill", "052_extra_large_clamp")

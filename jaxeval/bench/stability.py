@@ -7,7 +7,7 @@ variants of each (``noisy`` 1 mm, ``flat_base_removed``) resting upright; ``--n-
 Timed (seconds): a cold pass (fresh process state: mass models and MJX models built, kernels compiled),
 a warm pass (kernels compiled, objects rebuilt) and a device-only pass (objects cached). Reported: phase
 times, compile time (cold minus warm rollout phase), rollouts per second, and references on CPU cores:
-- ``pybullet``: the same protocol in PyBullet (tests/pybullet_reference.py, its own candidates) on
+- ``pybullet``: the same protocol in PyBullet (jaxeval/references/pybullet_stability.py, its own candidates) on
   every CPU core of this machine (one process per core), when pybullet is installed;
 - ``mujoco_c``: jaxeval's own rollouts (same initial states) stepped by MuJoCo's C simulator on every
   core (the same physics on the CPU), when ``--mujoco-c`` is given.
@@ -19,7 +19,6 @@ import json
 import multiprocessing as mp
 import os
 import platform
-import sys
 import time
 from pathlib import Path
 
@@ -29,10 +28,9 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def _ref_module():
-    sys.path.insert(0, str(REPO / "tests"))
-    import pybullet_reference  # noqa: F401  (test-only reference, not part of the package)
+    from ..references import pybullet_stability
 
-    return pybullet_reference
+    return pybullet_stability
 
 
 def build_workload(models: Path, n_objects: int, seed: int = 0):
