@@ -6,7 +6,6 @@ per-model summary. Outputs per run directory: results.parquet, summary.csv, summ
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import platform
 import subprocess
@@ -165,14 +164,22 @@ def evaluate(cfg: DictConfig, run_dir: Path, task_overrides: list[str] | None = 
     return card
 
 
+def _error_once(message: str) -> None:
+    """The error on stderr once, and in app.log (file handlers only: the console shows it once)."""
+    print(message, file=sys.stderr)
+    record = log.makeRecord(log.name, logging.ERROR, __file__, 0, message, None, None)
+    for h in logging.getLogger().handlers + log.handlers:
+        if isinstance(h, logging.FileHandler):
+            h.handle(record)
+
+
 @hydra.main(config_path=str(CONF_DIR), config_name="config", version_base=None)
 def _hydra_main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
         evaluate(cfg, run_dir, list(HydraConfig.get().overrides.task))
     except (ConfigError, DatasetError, StoreError) as exc:
-        log.error("%s", exc)
-        print(f"jaxeval: error: {exc}", file=sys.stderr)
+        _error_once(f"jaxeval: error: {exc}")
         raise SystemExit(2) from None
 
 

@@ -13,7 +13,6 @@ On a CPU (no memory stats; the k-d tree path scores item by item) it is ``cpu_ba
 from __future__ import annotations
 
 import math
-import os
 
 import jax
 
@@ -110,9 +109,4 @@ def batch_mesh(devices=None):
     return Mesh(np.array(devices), ("batch",))
 
 
-def host_memory_bytes() -> int | None:
-    """Available host memory (Linux), for information."""
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None
+

@@ -56,9 +56,14 @@ def array_digest(a: Any) -> str:
     return _h(a.dtype.str, a.shape, a.tobytes())
 
 
+def arrays_digest(vertices, faces) -> str:
+    """Geometry content: vertices (float64) and faces (int64), whatever dtypes they came in."""
+    return _h(array_digest(np.asarray(vertices, np.float64)), array_digest(np.asarray(faces, np.int64)))
+
+
 def mesh_digest(mesh) -> str:
     """Geometry content of a loaded mesh (vertices and faces)."""
-    return _h(array_digest(mesh.vertices), array_digest(mesh.faces))
+    return arrays_digest(mesh.vertices, mesh.faces)
 
 
 def _jsonable(x: Any) -> Any:

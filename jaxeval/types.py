@@ -44,6 +44,11 @@ class MeshBatch:
 DEFAULT_BUCKETS: tuple[int, ...] = tuple(int(1024 * 2 ** (k / 2)) // 256 * 256 for k in range(0, 17))
 
 
+def pow2_at_least(n: int, lo: int = 1) -> int:
+    """The smallest power of two >= max(n, lo) (fixed launch sizes)."""
+    return max(int(lo), 1 << max(0, int(n - 1).bit_length()))
+
+
 def bucket_size(n: int, buckets: Sequence[int] = DEFAULT_BUCKETS) -> int:
     """The smallest bucket >= n (n itself rounded up to a multiple of 1024 beyond the largest)."""
     for b in buckets:

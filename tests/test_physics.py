@@ -131,7 +131,6 @@ def test_canonical_rollouts_match_mujoco_c(objects):
     q0 = RO.initial_qpos(np.stack([objs[i].hull_vertices for i in idx]), np.stack([objs[i].com for i in idx]), R0)
     steps = int(1.0 / CFG.timestep)
     qpos, _ = RO.simulate(objs, idx, q0, CFG, chunk=256, n_steps=steps)
-    from jaxeval.metrics.stability import D3Config
     for r in range(len(idx)):
         mesh = objects[names[idx[r]]]
         mj = MM.build_mjmodel(MM.mass_model(_MESHES[names[idx[r]]], CFG), CFG)

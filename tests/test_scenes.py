@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from scipy.spatial import ConvexHull, Delaunay
+from scipy.spatial import ConvexHull
 
 from jaxeval.datasets.probes import make_probe, undo_similarity
 from jaxeval.datasets.scenes import SyntheticScenes, polygon_distance, resting_facets

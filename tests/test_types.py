@@ -7,6 +7,7 @@ import sys
 import textwrap
 
 import jax
+import pytest
 import numpy as np
 import trimesh
 
@@ -71,3 +72,35 @@ def test_chamfer_sharded_over_devices_matches_one_device():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0 and "ok" in res.stdout, res.stderr[-2000:]
+
+
+def test_public_api_takes_plain_arrays_like_pytorch3d(ycb):
+    """jaxeval.chamfer / sample_surface / align on plain numpy arrays (with lengths), against a float64
+    scipy reference; unbatched in, unbatched out."""
+    import numpy as np
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    import jaxeval
+
+    rng = np.random.default_rng(0)
+    a = trimesh.sample.sample_surface(ycb("025_mug"), 700, seed=1)[0]
+    b = trimesh.sample.sample_surface(ycb("025_mug"), 500, seed=2)[0] + rng.normal(0, 1e-3, (500, 3))
+    ref = 0.5 * (cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean())
+    got = jaxeval.chamfer(a.astype(np.float32), b.astype(np.float32))
+    assert np.ndim(got["cd"]) == 0
+    assert float(got["cd"]) == pytest.approx(ref, rel=1e-5)
+    # batched with lengths: the padded tail is ignored
+    pad = np.zeros((2, 800, 3), np.float32)
+    pad[0, :700], pad[1, :500] = a, b
+    pad[0, 700:], pad[1, 500:] = 9.0, -9.0  # garbage beyond the lengths
+    got2 = jaxeval.chamfer(pad[:1], pad[1:], pred_lengths=np.array([700]), gt_lengths=np.array([500]))
+    assert got2["cd"].shape == (1,) and float(got2["cd"][0]) == pytest.approx(ref, rel=1e-5)
+    mesh = ycb("025_mug")
+    pts, nrm = jaxeval.sample_surface((np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces)),
+                                      jax.random.key(0), n=256)
+    assert pts.points.shape == (256, 3) and bool(pts.mask.all())
+    assert np.abs(trimesh.proximity.closest_point(mesh, np.asarray(pts.points, np.float64))[1]).max() < 1e-4
+    cfg = jaxeval.AlignConfig(n_starts=8, stages=(jaxeval.Stage(0, 0, 30, 1),))
+    al = jaxeval.align(a.astype(np.float32), a.astype(np.float32) + np.float32([0.01, 0, 0]), config=cfg)
+    assert np.ndim(al.rmse) == 0 and float(al.rmse) < 1e-4

@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .render import backproject
+
 HI = jax.lax.Precision.HIGHEST
 
 
@@ -32,15 +34,6 @@ class PlaneConfig:
     refine: int = 2  # least-squares refinement rounds on the inliers
     min_inliers: int = 200  # below this the fit is reported as failed
     max_depth: float = 5.0  # metres; farther pixels are ignored
-
-
-def backproject(depth: jax.Array, K: jax.Array) -> jax.Array:
-    """depth [H, W] metres, K [3, 3] -> points [H, W, 3] in the OpenCV camera frame."""
-    h, w = depth.shape
-    v, u = jnp.meshgrid(jnp.arange(h, dtype=depth.dtype), jnp.arange(w, dtype=depth.dtype), indexing="ij")
-    x = (u - K[0, 2]) / K[0, 0] * depth
-    y = (v - K[1, 2]) / K[1, 1] * depth
-    return jnp.stack([x, y, depth], -1)
 
 
 def _plane_from(p0, p1, p2):
@@ -66,7 +59,7 @@ def fit_plane_kernel(depth: jax.Array, valid: jax.Array, K: jax.Array, key: jax.
     """depth [H, W] metres, valid [H, W] bool (background with a reading), K [3, 3], PRNG key ->
     dict(normal [3] pointing to the camera side, offset (metres, n . x = offset on the plane),
     n_inliers (among the subsample), n_valid (valid pixels), rms (metres, inlier residual))."""
-    pts = backproject(depth, K).reshape(-1, 3)
+    pts = backproject(depth, K)[0]
     ok = valid.reshape(-1) & (depth.reshape(-1) > 0) & (depth.reshape(-1) < cfg.max_depth)
     n_valid = jnp.sum(ok)
     k1, k2 = jax.random.split(key)

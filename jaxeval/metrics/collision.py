@@ -46,7 +46,7 @@ import numpy as np
 import trimesh
 
 from ..geometry import winding as W
-from ..types import bucket_size
+from ..types import bucket_size, pow2_at_least
 from ..config import field
 from . import fcl_pool as FP
 
@@ -340,10 +340,6 @@ def _fcl(op: str, pairs: Sequence[tuple[_Prep, _Prep]], cfg: D2Config) -> list:
 # ----------------------------------------------------------------------------- the batched kernels
 
 
-def _pow2(n: int, lo: int = 32) -> int:
-    return max(lo, 1 << max(0, int(n - 1).bit_length()))
-
-
 def _run_kernel(jobs: list[tuple[np.ndarray, "_Prep"]], kind: str, cfg: D2Config) -> list[np.ndarray]:
     """jobs: (points [P_i, 3] in the scene frame, container prep) -> per job [P_i] winding numbers
     (kind ``winding``) or surface distances in metres (kind ``distance``). Jobs are grouped by
@@ -354,17 +350,17 @@ def _run_kernel(jobs: list[tuple[np.ndarray, "_Prep"]], kind: str, cfg: D2Config
         if len(pts) == 0:
             out[i] = np.zeros(0)
             continue
-        groups[(_pow2(len(pts)), prep.v_size, prep.f_size)].append(i)
+        groups[(pow2_at_least(len(pts), 32), prep.v_size, prep.f_size)].append(i)
     fn = W.winding_number_batch if kind == "winding" else W.surface_distance_batch
     for (p_size, v_size, f_size), idx in sorted(groups.items()):
         per_launch = max(1, min(len(idx), cfg.max_points_per_launch // p_size))
-        batch = _pow2(per_launch, 1)
+        batch = pow2_at_least(per_launch, 1)
         if batch > per_launch:
             batch //= 2
         batch = max(1, batch)
         for b0 in range(0, len(idx), batch):
             part = idx[b0:b0 + batch]
-            size = _pow2(len(part), 1)
+            size = pow2_at_least(len(part), 1)
             padded = part + [part[0]] * (size - len(part))
             q = np.zeros((size, p_size, 3), np.float32)
             vs, fs, ms = [], [], []
@@ -381,10 +377,6 @@ def _run_kernel(jobs: list[tuple[np.ndarray, "_Prep"]], kind: str, cfg: D2Config
 
 
 # ----------------------------------------------------------------------------- verdicts
-
-VERDICT_COLUMNS = ("collision", "intersects", "contains_ab", "contains_ba", "penetration_depth_m",
-                   "depth_a_in_b_m", "depth_b_in_a_m", "intersection_volume_m3", "flags")
-
 
 def _no_verdict() -> dict:
     """The verdict fields of a pair nobody could judge (failed FCL, missing or bad reconstruction)."""
@@ -519,7 +511,7 @@ def evaluate_scenes(scenes: Sequence[SceneMeshes], cfg: D2Config, cache: D2Cache
 
     Pair rows: ``scene_key`` fields, ``object_a``/``object_b``, ``index_a``/``index_b``,
     ``gt_distance_m`` (FCL distance of the GT pair, 0 if intersecting), ``status`` (ok | fcl_failed |
-    missing_recon | bad_recon), ``reason``, the model verdict (``VERDICT_COLUMNS`` and
+    missing_recon | bad_recon), ``reason``, the model verdict (``collision``, ``intersects``, ``contains_ab/ba``, depths, volume, flags and
     ``n_inside_a_in_b``/``n_inside_b_in_a``) and the control (``gt_`` + the same names).
     Scene rows: ``scene_key`` fields, ``status`` (ok | incomplete: a pair lacked a usable
     reconstruction), ``n_objects``, ``n_pairs``, ``n_pairs_failed``, ``collision`` (any ok pair

@@ -18,7 +18,6 @@ from __future__ import annotations
 import atexit
 import collections
 import dataclasses
-import hashlib
 import multiprocessing as mp
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -50,11 +49,10 @@ class FclError:
 
 
 def mesh_key(vertices: np.ndarray, faces: np.ndarray) -> str:
-    h = hashlib.blake2b(digest_size=16)
-    for a in (np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces, np.int64)):
-        h.update(str(a.shape).encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
+    """Content hash routing a mesh to the worker that holds its BVH (``jaxeval.keys.arrays_digest``)."""
+    from ..keys import arrays_digest
+
+    return arrays_digest(vertices, faces)
 
 
 # ----------------------------------------------------------------------------- one query (any process)

@@ -38,7 +38,7 @@ from ..datasets.symmetry import Symmetry, declarations, padded
 from ..geometry.align import AlignConfig, pca_sigmas, scale_from_sigmas
 from ..geometry.chamfer import chamfer_single, tau_name
 from ..geometry.masked_align import MaskedAlignConfig, View, gt_visible_disc, masked_align_single, symmetric_best
-from ..geometry.visibility import (CLASS_NAMES, INVALID, OCCLUDED, OUTSIDE, SELF_OCCLUDED, VISIBLE,
+from ..geometry.visibility import (CLASS_NAMES, OCCLUDED, VISIBLE,
                                    VisibilityConfig, classify, mask_code_from_bool, mask_crop)
 
 HI = jax.lax.Precision.HIGHEST

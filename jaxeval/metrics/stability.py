@@ -27,7 +27,6 @@ largest simulated one, return tolerance) needs only these lists, no new simulati
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import math
 from collections import OrderedDict
 from typing import Sequence
@@ -36,6 +35,8 @@ import numpy as np
 import trimesh
 
 from ..config import field
+from ..keys import mesh_digest
+from ..types import pow2_at_least
 from ..physics import hull as H
 from ..physics import mjx_model as MM
 from ..physics import rollout as RO
@@ -95,13 +96,6 @@ TAG_PATTERN = r"(\d+(?:p\d+)?)"  # a threshold_tag in column names (d3_pass_<tag
 _CACHE: "OrderedDict[tuple, MM.ObjectModel]" = OrderedDict()
 
 
-def _mesh_key(mesh: trimesh.Trimesh) -> str:
-    h = hashlib.blake2b(digest_size=16)
-    h.update(np.ascontiguousarray(np.asarray(mesh.vertices, np.float64)).tobytes())
-    h.update(np.ascontiguousarray(np.asarray(mesh.faces, np.int64)).tobytes())
-    return h.hexdigest()
-
-
 def prepare_objects(meshes: Sequence[trimesh.Trimesh], cfg: D3Config, workers: int | None = None
                     ) -> list[MM.ObjectModel]:
     """Host: ``ObjectModel`` per mesh (cached by mesh content and ``cfg.sim``; identical meshes in one
@@ -116,7 +110,7 @@ def prepare_objects(meshes: Sequence[trimesh.Trimesh], cfg: D3Config, workers: i
         if mesh is None or not hasattr(mesh, "vertices"):
             keys.append(None)
             continue
-        key = (_mesh_key(mesh), cfg.sim)
+        key = (mesh_digest(mesh), cfg.sim)
         keys.append(key)
         if key not in _CACHE and key not in todo:
             todo[key] = mesh
@@ -145,13 +139,6 @@ def prepare_objects(meshes: Sequence[trimesh.Trimesh], cfg: D3Config, workers: i
     return out
 
 
-def _bucket(n: int, lo: int = 16) -> int:
-    b = lo
-    while b < n:
-        b *= 2
-    return b
-
-
 def find_candidates(objs: Sequence[MM.ObjectModel], up_obj: np.ndarray, cfg: D3Config) -> list[dict]:
     """Per ok object: candidate facet indices, their up axes (object frame), tilts to the scene pose
     (degrees, ascending), support margins (m) and COM heights (m). Padded to fixed shapes (facets to
@@ -159,7 +146,7 @@ def find_candidates(objs: Sequence[MM.ObjectModel], up_obj: np.ndarray, cfg: D3C
     f_size = cfg.sim.pad_sizes["face"]
     b = len(objs)
     hb = H.hull_batch([o.facet_normals for o in objs], [o.facet_offsets for o in objs], [o.com for o in objs],
-                      f_size, _bucket(b))
+                      f_size, pow2_at_least(b, 16))
     up = np.zeros((hb.com.shape[0], 3), np.float32)
     up[:, 2] = 1.0
     up[:b] = up_obj

@@ -36,6 +36,8 @@ from typing import Sequence
 import numpy as np
 import trimesh
 
+from ..geometry.rotations import quat_to_matrix
+
 _MJX_LOCK = threading.Lock()
 
 SOLVERS = ("newton", "cg")
@@ -228,10 +230,7 @@ def build_mjmodel(mm: MassModel, cfg: SimConfig):
 
 
 def _quat_to_mat(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return quat_to_matrix(np.asarray(q, np.float64))
 
 
 def _pad_rows(a: np.ndarray, n: int, what: str) -> np.ndarray:

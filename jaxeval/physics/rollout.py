@@ -21,6 +21,8 @@ import numpy as np
 
 from .mjx_model import ObjectModel, SimConfig, stack_leaves, template
 
+from ..geometry.rotations import quat_to_matrix
+
 
 def rotation_to_z(u: np.ndarray) -> np.ndarray:
     """[..., 3] unit vectors -> [..., 3, 3] minimal rotations R with R @ u = +z (float64)."""
@@ -72,14 +74,8 @@ def mat_to_quat(R: np.ndarray) -> np.ndarray:
 
 
 def quat_to_mat(q: np.ndarray) -> np.ndarray:
-    """[..., 4] wxyz -> [..., 3, 3] (float64, normalised)."""
-    q = np.asarray(q, np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+    """[..., 4] wxyz -> [..., 3, 3] (float64, normalised; ``geometry.rotations.quat_to_matrix``)."""
+    return quat_to_matrix(np.asarray(q, np.float64))
 
 
 def perturbed_rotations(up: np.ndarray, azimuth_rad: np.ndarray, perturb_rad: float) -> np.ndarray:
