@@ -113,6 +113,10 @@ def evaluate(cfg: DictConfig, run_dir: Path, task_overrides: list[str] | None = 
     plain = folder_default_model(OmegaConf.to_container(cfg, resolve=True), task_overrides)
     settings = load_settings(plain)
     run = settings.run
+    if run.compile_cache:
+        Path(run.compile_cache).mkdir(parents=True, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", str(Path(run.compile_cache).resolve()))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     d1 = settings.d1
     batch = resolve_batch_size(run.batch_size, d1, n_items=run.chunk_size)
     chash = settings.hash()

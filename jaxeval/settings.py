@@ -48,6 +48,8 @@ class RunConfig:
     progress: bool = field(True, doc="progress display", semantic=False)
     summary_print: bool = field(True, doc="print summary.md at the end", semantic=False)
     profile_name: str = field("custom", doc="set by conf/profile/*.yaml", semantic=False)
+    compile_cache: Union[str, None] = field("data/cache/jax", doc="persistent XLA compilation cache folder "
+                                            "(relative to the working directory; null: off)", semantic=False)
     figures: FiguresConfig = field(default_factory=FiguresConfig, semantic=False)
 
     def __post_init__(self):

@@ -11,6 +11,24 @@ SHARED = ROOT.parent / "shared" / "data"
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # tests/reference.py
 
 
+def _persistent_jit_cache() -> None:
+    """One on-disk XLA compilation cache for the whole test run, shared by the xdist workers and kept
+    across modules (``_release_memory_between_modules`` clears the in-memory caches; a recompile then
+    loads from disk instead of compiling again). ``JAXEVAL_TEST_JIT_CACHE`` overrides the folder."""
+    import os
+
+    import jax
+
+    path = os.environ.get("JAXEVAL_TEST_JIT_CACHE", str(ROOT / ".cache" / "jax-tests"))
+    Path(path).mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+_persistent_jit_cache()
+
+
 def ycb_mesh_path(name: str) -> Path:
     return SHARED / "ycb_models" / name / "nontextured.ply"
 
