@@ -1,7 +1,7 @@
 """D3 stability: verdicts vs an independent PyBullet implementation of the same protocol on real YCB
 meshes in several poses, re-thresholding, bad input, config, one compile for many meshes, summaries.
 
-The reference (tests/pybullet_reference.py) shares only the inputs with jaxeval: the collision hull
+The reference (jaxeval/references/pybullet_stability.py) shares only the inputs with jaxeval: the collision hull
 vertices MJX uses (the protocol says the simulator's hull), trimesh's float64 centre of mass and
 inertia (jaxeval uses MuJoCo's; test_physics checks they agree), and up_obj. Candidates come from
 scipy's ConvexHull with transitively merged coplanar triangles and a 2D point-in-polygon test;
@@ -21,7 +21,7 @@ import pytest
 from jaxeval.metrics import stability as S
 
 import pybullet  # noqa: F401,E402  (test extra: the reference must run in CI, never skip silently)
-from pybullet_reference import Bullet, axis_angle, ref_candidates, ref_d3  # noqa: E402
+from jaxeval.references.pybullet_stability import Bullet, axis_angle, ref_candidates, ref_d3  # noqa: E402
 
 DEFAULT_MESHES = ("003_cracker_box", "005_tomato_soup_can", "006_mustard_bottle", "011_banana", "024_bowl",
                   "025_mug", "035_power_drill", "052_extra_large_clamp")
@@ -222,30 +222,32 @@ def test_open_mesh_is_flagged_and_filled(ycb):
     assert rows[1]["d3_pass_5"] and rows[0]["d3_pass_5"]
 
 
-def test_config_from_dict():
-    from jaxeval.runner import ConfigError
+def test_stability_group_loads_and_validates():
+    from pathlib import Path
 
     import yaml  # omegaconf dependency
 
-    from pathlib import Path
+    from jaxeval.config import load
+    from jaxeval.errors import ConfigError
 
     root = Path(__file__).resolve().parents[1] / "conf" / "stability"
     d = yaml.safe_load((root / "default.yaml").read_text())
-    assert S.config_from_dict(d) == S.D3Config()
-    assert S.config_from_dict(yaml.safe_load((root / "off.yaml").read_text())).enabled is False
-    assert S.config_from_dict({"thresholds_deg": 20}).thresholds_deg == (20.0,)
-    assert S.config_from_dict({"thresholds_deg": [20, 5]}).thresholds_deg == (5.0, 20.0)
+    assert load(S.D3Config, d) == S.D3Config()
+    assert load(S.D3Config, yaml.safe_load((root / "off.yaml").read_text())).enabled is False
+    assert load(S.D3Config, {"thresholds_deg": 20}).thresholds_deg == (20.0,)
+    assert load(S.D3Config, {"thresholds_deg": [20, 5]}).thresholds_deg == (5.0, 20.0)
+    assert load(S.D3Config, {"duration": 1.5}).sim.duration == 1.5  # flat yaml key, nested field
     for bad in ({"thresholds_deg": []}, {"thresholds_deg": [0]}, {"iterations": 1}, {"solver": "pgs"},
                 {"timestep": -1}, {"friction": [0]}, {"chunk": 12}, {"mass_fill": "magic"}, {"bogus": 1},
                 {"enabled": "yes"}, {"condim": 2}):
         with pytest.raises(ConfigError):
-            S.config_from_dict(bad)
+            load(S.D3Config, bad, "stability")
 
 
 def test_threshold_tag_and_summary():
     import pandas as pd
 
-    from jaxeval.report.summary import wilson_interval
+    from jaxeval.stats import wilson_interval
 
     assert S.threshold_tag(5.0) == "5" and S.threshold_tag(2.5) == "2p5"
     df = pd.DataFrame({"model": ["a"] * 4 + ["b"] * 2,
