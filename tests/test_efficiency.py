@@ -177,8 +177,8 @@ def test_baseline_through_the_evaluation_loop(shared_data, tmp_path):
     d1 = D1Config(n_points=2000, sampling="area", fps_oversample=1, taus=(0.005, 0.01), normal_consistency=True,
                   threshold=0.01, align=AlignConfig(n_starts=32, stages=(Stage(500, 1000, 20, 4), Stage(2000, 2000, 20, 1))))
     plugin = EfficiencyPlugin(EfficiencyConfig())
-    ev = Evaluator(ds, [src], d1, batch_size=4, chunk_size=8, progress=False, metrics=[plugin])
-    df = ev.run(ResultStore(tmp_path, "x"))
+    ev = Evaluator(ds, [src], d1, batch_size=4, chunk_size=8, progress=False, plugins=[plugin])
+    df = ev.run(ResultStore(tmp_path))
     assert (df["status"] == "ok").all() and len(df) == 7
     assert (df["cd"] < 0.02).all()
     assert (df["d5_status"] == "ok").all() and (df["d5_scene_s"] > 0).all()

@@ -46,6 +46,21 @@ class AdapterSource:
         self._result: dict[str | None, Reconstruction | Exception] = {}
         self._rows: dict[tuple, list[dict]] = {}  # (dataset, scene_id) -> rows of its latest calls
 
+    def content_key(self, scene: Scene, obj: ObjectRecord) -> str:
+        """What determines this source's output (the resume key, ``jaxeval.keys``): the adapter's
+        class or function and, for dataclass adapters (the baseline), its parameters; units and mode."""
+        import dataclasses
+        import functools
+        import json
+
+        fn = self.adapter.func if isinstance(self.adapter, functools.partial) else self.adapter
+        kind = fn if callable(fn) and hasattr(fn, "__qualname__") else type(fn)
+        params = dataclasses.asdict(fn) if dataclasses.is_dataclass(fn) and not isinstance(fn, type) else {}
+        if isinstance(self.adapter, functools.partial):
+            params = {**params, **self.adapter.keywords}
+        return json.dumps({"adapter": f"{kind.__module__}.{kind.__qualname__}", "params": params,
+                           "units": self.units, "per_object": self.per_object}, sort_keys=True, default=str)
+
     # ------------------------------------------------------------------ calls
     def run_view(self, view: View) -> tuple[Reconstruction | None, list[dict]]:
         """Run the adapter on one view (per object or whole), timed. Returns (merged reconstruction
