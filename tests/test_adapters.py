@@ -204,6 +204,16 @@ def test_load_adapter():
         load_adapter("jaxeval.adapters.baseline:Nope")
     (src,) = sources_from_config({"kind": "adapter", "target": "jaxeval.adapters.baseline:baseline"})
     assert src.name == "baseline"
+    from jaxeval.errors import DatasetError
+    from jaxeval.sources import build_sources
+
+    (src,) = build_sources({"kind": "baseline", "name": "b2", "params": {"max_pixels": 800}}, {})
+    assert src.name == "b2" and src.adapter.max_pixels == 800
+    assert "800" in src.content_key(None, None)
+    with pytest.raises(DatasetError, match="bad baseline params"):
+        build_sources({"kind": "baseline", "params": {"nope": 1}}, {})
+    with pytest.raises(DatasetError, match="cannot import"):
+        build_sources({"kind": "adapter", "target": "nope.nope:X"}, {})
 
 
 # ----------------------------------------------------------------------------- timing logs
