@@ -9,10 +9,11 @@ What one timed call measures (``Timer.call``):
   writing are outside);
 - peak host RSS of this process, sampled every ``interval`` seconds on a background thread
   (psutil, else ``/proc/self/statm``), plus one read at start and end;
-- peak device memory, from the first available of: NVML (``nvidia-ml-py``: this process's used
-  memory on every GPU, sampled), torch (``max_memory_allocated`` after ``reset_peak_memory_stats``,
-  when the model uses torch on CUDA), JAX (``memory_stats()`` of the first device: sampled
-  ``bytes_in_use`` and ``peak_bytes_in_use``); ``device_mem_source`` says which, ``n/a`` if none.
+- peak device memory: NVML (``nvidia-ml-py``: this process's used memory on every GPU, sampled)
+  where NVML lists this process, and the framework's own counters (torch ``max_memory_allocated``
+  after ``reset_peak_memory_stats`` when the model uses torch on CUDA, else JAX ``memory_stats()``
+  of the first device: sampled ``bytes_in_use`` and a new ``peak_bytes_in_use``); the row's value
+  is the largest reading, ``device_mem_source`` says which answered (``n/a``: none, e.g. CPU only).
 - the first ``warmup`` calls of a ``Timer`` (compilation, cache fills, lazy loading) run on the
   first view and are recorded with ``warmup=True``; they never count towards D5.
 
@@ -125,54 +126,73 @@ def host_rss_bytes() -> int | None:
 
 
 class _DeviceMemory:
-    """Reads this process's device memory from NVML, torch or JAX (the first that works)."""
+    """This process's device memory: NVML's per-process figure where NVML lists this process (in a
+    container NVML may report host PIDs: then it cannot), else the framework's own counter (torch
+    when the model uses it on CUDA, else JAX's ``memory_stats``). ``source`` names what answered."""
 
     def __init__(self) -> None:
-        self.source, self._nvml, self._handles = "n/a", None, []
+        self._nvml, self._handles, self._fw, self._jax_peak0 = None, [], None, 0
+        self.used: set[str] = set()
         try:
             import pynvml  # nvidia-ml-py
 
             pynvml.nvmlInit()
             self._handles = [pynvml.nvmlDeviceGetHandleByIndex(i) for i in range(pynvml.nvmlDeviceGetCount())]
             self._nvml = pynvml
-            self.source = "nvml"
-            return
         except Exception:  # noqa: BLE001 - no NVML (no NVIDIA driver or package)
             pass
+
+    @property
+    def source(self) -> str:
+        return "+".join(sorted(self.used)) if self.used else "n/a"
+
+    def _framework(self) -> str | None:
         if torch_cuda() is not None:
-            self.source = "torch"
-            return
+            return "torch"
         try:
             import jax
 
             st = jax.devices()[0].memory_stats()
-            if st and "bytes_in_use" in st:
-                self.source = "jax"
+            return "jax" if st and "bytes_in_use" in st else None
         except Exception:  # noqa: BLE001
-            pass
+            return None
+
+    def _nvml_own(self) -> int | None:
+        if self._nvml is None:
+            return None
+        pid, total, found = os.getpid(), 0, False
+        for h in self._handles:
+            try:
+                procs = self._nvml.nvmlDeviceGetComputeRunningProcesses(h)
+            except Exception:  # noqa: BLE001
+                continue
+            for p in procs:
+                if p.pid == pid:
+                    found = True
+                    total += int(p.usedGpuMemory or 0)
+        return total if found else None
 
     def now(self) -> int | None:
-        if self.source == "nvml":
-            pid, total = os.getpid(), 0
-            for h in self._handles:
-                try:
-                    procs = self._nvml.nvmlDeviceGetComputeRunningProcesses(h)
-                except Exception:  # noqa: BLE001
-                    continue
-                total += sum(int(p.usedGpuMemory or 0) for p in procs if p.pid == pid)
-            return total
-        if self.source == "torch":
+        v = self._nvml_own()
+        if v is not None:
+            self.used.add("nvml")
+            return v
+        if self._fw == "torch":
+            self.used.add("torch")
             return int(torch_cuda().cuda.memory_allocated())
-        if self.source == "jax":
+        if self._fw == "jax":
             import jax
 
+            self.used.add("jax")
             return int(jax.devices()[0].memory_stats().get("bytes_in_use", 0))
         return None
 
     def start(self) -> int | None:
-        if self.source == "torch":
+        self.used = set()
+        self._fw = self._framework()
+        if self._fw == "torch":
             torch_cuda().cuda.reset_peak_memory_stats()
-        if self.source == "jax":
+        if self._fw == "jax":
             import jax
 
             self._jax_peak0 = int(jax.devices()[0].memory_stats().get("peak_bytes_in_use", 0))
@@ -180,13 +200,16 @@ class _DeviceMemory:
 
     def exact_peak(self) -> int | None:
         """A peak the framework tracked itself (between samples), if it has one."""
-        if self.source == "torch":
+        if self._fw == "torch":
+            self.used.add("torch")
             return int(torch_cuda().cuda.max_memory_allocated())
-        if self.source == "jax":
+        if self._fw == "jax":
             import jax
 
             peak = int(jax.devices()[0].memory_stats().get("peak_bytes_in_use", 0))
-            return peak if peak > self._jax_peak0 else None  # a process-lifetime peak: only a new one is ours
+            if peak > self._jax_peak0:  # a process-lifetime peak: only a new one is this call's
+                self.used.add("jax")
+                return peak
         return None
 
 
