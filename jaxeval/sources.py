@@ -13,7 +13,11 @@ from .datasets.probes import make_probe
 def build_sources(model_cfg: dict, dataset_cfg: dict) -> list[ReconSource]:
     """``kind: probes`` -> one probe per name; ``kind: folder`` -> one FolderRecon per model folder
     (every subfolder of recon_root when ``models`` is null; recon_root defaults to the folder
-    dataset's ROOT/recon)."""
+    dataset's ROOT/recon); ``kind: adapter`` / ``kind: baseline`` -> one AdapterSource. ``also``: a
+    list of further model configs whose sources are appended (e.g. ``also: [{kind: baseline}]``)."""
+    if model_cfg.get("also"):
+        rest = {k: v for k, v in model_cfg.items() if k != "also"}
+        return build_sources(rest, dataset_cfg) + [s for e in model_cfg["also"] for s in build_sources(dict(e), dataset_cfg)]
     kind = model_cfg.get("kind")
     if kind == "probes":
         params = model_cfg.get("params") or {}

@@ -210,6 +210,8 @@ def test_load_adapter():
     (src,) = build_sources({"kind": "baseline", "name": "b2", "params": {"max_pixels": 800}}, {})
     assert src.name == "b2" and src.adapter.max_pixels == 800
     assert "800" in src.content_key(None, None)
+    both = build_sources({"kind": "probes", "names": ["oracle"], "also": [{"kind": "baseline"}]}, {})
+    assert [s.name for s in both] == ["oracle", "baseline"]
     with pytest.raises(DatasetError, match="bad baseline params"):
         build_sources({"kind": "baseline", "params": {"nope": 1}}, {})
     with pytest.raises(DatasetError, match="cannot import"):
