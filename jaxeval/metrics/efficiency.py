@@ -222,6 +222,9 @@ def compute_figure(t, path: str | Path, cfg: EfficiencyConfig = EfficiencyConfig
     host_gib = np.array([np.nan if pd.isna(v) else v / 2**30 for v in host])
     ax2.bar(x - w / 2, np.nan_to_num(dev_gib), w, label="peak device memory", color="#55A868")
     ax2.bar(x + w / 2, np.nan_to_num(host_gib), w, label="peak host RSS", color="#8172B2")
+    for xi, d in zip(x, dev_gib):
+        if np.isnan(d):
+            ax2.text(xi - w / 2, 0, "n/a", ha="center", va="bottom", fontsize=7)
     ax2.set_xticks(x, models, rotation=30, ha="right")
     ax2.set_ylabel("GiB")
     ax2.legend(fontsize=8)
