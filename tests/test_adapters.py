@@ -454,3 +454,12 @@ def test_baseline_on_embedded_synthetic_scenes(tmp_path_factory):
     assert max(cds) < 0.03 and np.mean(cds) < 0.016, cds
     st = src.scene_timing(sc)
     assert st["status"] == "ok" and st["n_warmup"] == 1 and st["n_objects"] == 3 and st["scene_s"] > 0
+
+
+def test_scene_without_camera_fails_each_object_with_the_reason():
+    src = AdapterSource(SlowAdapter(sleep=0.0, alloc=8, first_extra=0.0), "m", warmup=0)
+    sc = Scene("objects", None, [ObjectRecord("a"), ObjectRecord("b")])
+    for o in sc.objects:
+        with pytest.raises(ValueError, match="no camera"):
+            src.reconstruct(sc, o, None)
+    assert src.timing_rows() == [] and src.scene_timing(sc) is None
