@@ -188,5 +188,10 @@ def main(argv=None) -> dict:
     return result
 
 
+def efficiency(argv=None) -> dict:
+    """The ``efficiency`` workload (``python -m jaxeval.bench efficiency ...``): same as ``main``."""
+    return main(argv)
+
+
 if __name__ == "__main__":
     main()
