@@ -29,6 +29,7 @@ from jaxeval.datasets.base import (  # noqa: E402
 from jaxeval.datasets.bop import BOP, ycbv_to_bop  # noqa: E402
 from jaxeval.datasets.folder import FolderDataset, FolderRecon, list_models  # noqa: E402
 from jaxeval.datasets.ycbv import YCBV_CLASSES, YCBVideo, silhouette_pixel_count  # noqa: E402
+from jaxeval.validate import mesh_columns, mesh_flags  # noqa: E402
 
 FRAME_IDS = ["000001", "000002"]
 
@@ -354,7 +355,7 @@ def test_folder_scenes_and_units(folder_root: Path, ycbv: YCBVideo, ycbv_scenes:
     assert sc2.labels is None and sc2.K is None
 
 
-def test_folder_without_scenes_and_unit_warning(tmp_path: Path) -> None:
+def test_folder_without_scenes_and_unit_flag(tmp_path: Path) -> None:
     (tmp_path / "gt").mkdir()
     mesh = load_mesh(MODELS / "061_foam_brick" / "nontextured.ply")  # metres
     mesh.export(tmp_path / "gt" / "brick.ply")
@@ -363,8 +364,9 @@ def test_folder_without_scenes_and_unit_warning(tmp_path: Path) -> None:
     assert [(s.dataset, s.scene_id, s.objects[0].object_id, s.objects[0].pose_cam) for s in ds.scenes()] == [
         ("mine", None, "brick", None), ("mine", None, "cube", None)]
     wrong = FolderDataset(tmp_path, units="mm")  # metres declared as mm: 0.08 mm across
-    with pytest.warns(UserWarning, match="implausible"):
-        m = wrong.gt_mesh("brick")
+    m = wrong.gt_mesh("brick")  # no warning: a row flag naming the likely unit
+    assert "gt_size_implausible_suggest_m" in mesh_flags(m, "gt")
+    assert mesh_columns(m, "gt")["gt_units"] == "mm"
     np.testing.assert_allclose(m.vertices, mesh.vertices * 1e-3, rtol=1e-6, atol=1e-12)
     with pytest.raises(DatasetError, match="no ground-truth mesh"):
         ds.gt_mesh("mug")
@@ -399,11 +401,11 @@ def test_folder_recon(folder_root: Path, ycbv: YCBVideo) -> None:
         rec.reconstruct(sc, by_id["010_potted_meat_can"], gt)
     (folder_root / "recon" / "other" / "empty.obj").write_text("not a mesh\n")  # parses to zero faces
     empty = Scene("x", None, [ObjectRecord("empty")])
-    with pytest.raises(ReconUnreadable, match="no faces"):
+    with pytest.raises(ReconUnreadable, match="no vertices or faces"):
         FolderRecon(folder_root, "other").reconstruct(empty, empty.objects[0], gt)
     alias = FolderRecon(None, "probe", units="m", recon_root=folder_root / "recon")  # metres declared: 1000x
-    with pytest.warns(UserWarning, match="implausible"):
-        big = alias.reconstruct(sc, by_id["002_master_chef_can"], gt)
+    big = alias.reconstruct(sc, by_id["002_master_chef_can"], gt)
+    assert "rec_size_implausible_suggest_mm" in mesh_flags(big, "rec")  # a row flag, not a warning
     np.testing.assert_allclose(big.vertices, can.vertices * 1000, rtol=1e-9)
     with pytest.raises(DatasetError, match=r"models found: \['other', 'probe'\]"):
         FolderRecon(folder_root, "missing_model")

@@ -23,6 +23,7 @@ from scipy.spatial.distance import pdist
 from jaxeval.datasets.base import UNIT_SCALE, DatasetError, ObjectRecord, ReconUnreadable, Scene, load_mesh
 from jaxeval.datasets.ycbv import YCBV_CLASSES, YCBVideo, read_png
 from jaxeval.geometry.plane import table_up
+from jaxeval.validate import check_intrinsics, check_pose, check_units, check_up
 
 
 def _read_json(path: Path) -> dict:
@@ -34,12 +35,18 @@ def _read_json(path: Path) -> dict:
         raise DatasetError(f"malformed JSON {path}: {exc}") from exc
 
 
-def _pose(R: Iterable[float], t: Iterable[float], scale: float) -> np.ndarray:
-    """4x4 from BOP's row-major ``R [9]`` and ``t [3]`` (dataset units), translation in metres."""
+def _pose(R: Iterable[float], t: Iterable[float], scale: float, what: str = "pose") -> np.ndarray:
+    """4x4 from BOP's row-major ``R [9]`` and ``t [3]`` (dataset units), translation in metres;
+    validated (``validate.check_pose``: a ``DatasetError`` naming ``what``)."""
+    try:
+        R = np.asarray(R, np.float64).reshape(3, 3)
+        t = np.asarray(t, np.float64).reshape(3)
+    except (TypeError, ValueError) as exc:
+        raise DatasetError(f"{what}: expected R [9] and t [3] numbers: {exc}") from exc
     T = np.eye(4)
-    T[:3, :3] = np.asarray(R, np.float64).reshape(3, 3)
-    T[:3, 3] = np.asarray(t, np.float64).reshape(3) * scale
-    return T
+    T[:3, :3] = R
+    T[:3, 3] = t * scale
+    return check_pose(T, what)
 
 
 class BOP:
@@ -61,9 +68,7 @@ class BOP:
         self.name = name
         self.root = Path(root)
         self.split = split
-        if units not in UNIT_SCALE:
-            raise DatasetError(f"unknown units {units!r}; expected one of {sorted(UNIT_SCALE)}")
-        self.units = units
+        self.units = check_units(units, "dataset.units", allow_auto=False)
         self.scale = UNIT_SCALE[units]
         self.split_dir = self.root / split
         if not self.split_dir.is_dir():
@@ -118,7 +123,7 @@ class BOP:
             if not path.is_file():
                 raise DatasetError(f"missing BOP model {path}")
             try:
-                self._mesh_cache[object_id] = load_mesh(path, self.units)
+                self._mesh_cache[object_id] = load_mesh(path, self.units, units_source="argument")
             except ReconUnreadable as exc:
                 raise DatasetError(f"ground-truth mesh {path}: {exc}") from exc
         return self._mesh_cache[object_id]
@@ -141,7 +146,13 @@ class BOP:
     def _scene(self, sdir: Path, im_id: int, gts: list, cam: dict | None, infos: list | None, sid: str) -> Scene:
         if cam is None:
             raise DatasetError(f"{sdir}/scene_camera.json has no entry for image {im_id}")
-        K = np.asarray(cam["cam_K"], np.float64).reshape(3, 3)
+        where = f"{sdir}/scene_camera.json image {im_id}"
+        if "cam_K" not in cam:
+            raise DatasetError(f"{where}: missing key 'cam_K'")
+        try:
+            K = np.asarray(cam["cam_K"], np.float64).reshape(3, 3)
+        except (TypeError, ValueError) as exc:
+            raise DatasetError(f"{where}: cam_K must be 9 numbers: {exc}") from exc
         stem = f"{im_id:06d}"
         depth_path = sdir / "depth" / f"{stem}.png"
         depth = None
@@ -157,13 +168,19 @@ class BOP:
                 image_size = im.size
         else:
             image_size = None
+        K = check_intrinsics(K, image_size, f"{where} cam_K")
         labels = np.zeros((image_size[1], image_size[0]), np.int32) if image_size is not None else None
         objects, missing_masks = [], 0
         for gi, g in enumerate(gts):
             info = infos[gi] if infos is not None and gi < len(infos) else {}
+            missing = [k for k in ("obj_id", "cam_R_m2c", "cam_t_m2c") if k not in g]
+            if missing:
+                raise DatasetError(f"{sdir}/scene_gt.json image {im_id} gt {gi}: missing key(s) {missing}")
+            oid = self.object_id(int(g["obj_id"]))
             objects.append(ObjectRecord(
-                self.object_id(int(g["obj_id"])),
-                _pose(g["cam_R_m2c"], g["cam_t_m2c"], self.scale),
+                oid,
+                _pose(g["cam_R_m2c"], g["cam_t_m2c"], self.scale,
+                      f"BOP scene {sid} object {oid} (scene_gt.json image {im_id} gt {gi})"),
                 visib_fract=float(info["visib_fract"]) if "visib_fract" in info else None,
                 meta={"obj_id": int(g["obj_id"]), "gt_index": gi,
                       **{k: v for k, v in info.items() if k != "visib_fract"}},
@@ -183,13 +200,16 @@ class BOP:
             warnings.warn(f"BOP {sid}: {missing_masks} mask_visib files missing; those objects get empty masks")
         world_from_cam = None
         if "cam_R_w2c" in cam and "cam_t_w2c" in cam:
-            world_from_cam = np.linalg.inv(_pose(cam["cam_R_w2c"], cam["cam_t_w2c"], self.scale))
+            world_from_cam = np.linalg.inv(_pose(cam["cam_R_w2c"], cam["cam_t_w2c"], self.scale,
+                                                 f"{where} cam_R_w2c/cam_t_w2c"))
         meta = {"split": self.split, "im_id": im_id, "depth_scale": cam.get("depth_scale")}
         if depth_path.is_file():
             meta["depth_path"] = str(depth_path)
         if rgb_path is not None:
             meta["color_path"] = str(rgb_path)
         up_cam, meta["table_plane"] = table_up(depth, labels, K)  # BOP has no gravity: RANSAC table plane
+        if up_cam is not None:
+            up_cam = check_up(up_cam, f"BOP scene {sid} table-plane up")
         return Scene(self.name, sid, objects, K=K, image_size=image_size, depth=depth, labels=labels,
                      up_cam=up_cam, world_from_cam=world_from_cam, meta=meta)
 

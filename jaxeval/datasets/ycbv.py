@@ -27,6 +27,7 @@ from PIL import Image
 
 from jaxeval.datasets.base import DatasetError, ObjectRecord, ReconUnreadable, Scene, load_mesh
 from jaxeval.geometry.plane import table_up
+from jaxeval.validate import check_intrinsics, check_pose, check_up
 
 YCBV_CLASSES: tuple[str, ...] = (
     "002_master_chef_can", "003_cracker_box", "004_sugar_box", "005_tomato_soup_can",
@@ -264,7 +265,11 @@ class YCBVideo:
         if np.any(cls < 1) or np.any(cls > len(YCBV_CLASSES)):
             raise DatasetError(f"frame {scene_id}: cls_indexes {cls.tolist()} outside 1..{len(YCBV_CLASSES)}")
 
+        if not (np.isfinite(factor) and factor > 0):
+            raise DatasetError(f"frame {scene_id}: factor_depth {factor!r} must be a positive number")
         depth = read_png(paths["depth"]).astype(np.float32) / np.float32(factor)
+        h, w = depth.shape
+        K = check_intrinsics(K, (w, h), f"frame {scene_id} intrinsic_matrix")
         raw_label = read_png(paths["label"])
         if raw_label.shape != depth.shape:
             raise DatasetError(f"frame {scene_id}: label {raw_label.shape} and depth {depth.shape} differ")
@@ -275,6 +280,7 @@ class YCBVideo:
             labels[m] = i + 1
             pose = np.eye(4)
             pose[:3] = poses[:, :, i]
+            pose = check_pose(pose, f"frame {scene_id} object {YCBV_CLASSES[c - 1]} (poses[:, :, {i}])")
             obj = ObjectRecord(YCBV_CLASSES[c - 1], pose,
                                meta={"cls_index": int(c), "px_count_visib": int(m.sum())})
             if self.compute_visib:
@@ -282,8 +288,9 @@ class YCBVideo:
                 obj.meta["px_count_all"] = n_all
                 obj.visib_fract = None if not n_all else min(1.0, obj.meta["px_count_visib"] / n_all)
             objects.append(obj)
-        h, w = depth.shape
         up_cam, table_plane = table_up(depth, labels, K)  # YCB-Video has no gravity: RANSAC table plane
+        if up_cam is not None:
+            up_cam = check_up(up_cam, f"frame {scene_id} table-plane up")
         return Scene(
             dataset=self.name, scene_id=scene_id, objects=objects, K=K, image_size=(w, h),
             depth=depth, labels=labels, up_cam=up_cam, world_from_cam=None,
