@@ -216,8 +216,8 @@ def load_mesh(path: str | Path, units: str = "m", *, weld: bool = True,
         raise DatasetError(f"unknown units {units!r}; expected one of {sorted(UNIT_SCALE)} or 'auto'")
     ext = _suffix(path)
     if ext not in MESH_EXTENSIONS:
-        raise ReconUnreadable(f"unsupported mesh extension {path.suffix or '(none)'} ({path.name}); "
-                              f"supported: {', '.join(MESH_EXTENSIONS)} (any letter case)")
+        raise ReconUnreadable(f"unsupported mesh extension {path.suffix or '(none)'}; supported: "
+                              f"{', '.join(MESH_EXTENSIONS)} (any letter case): {path.name}")
     meta: dict = {"source": path.name}
     size = path.stat().st_size if path.is_file() else -1
     if size < 0:
@@ -234,11 +234,11 @@ def load_mesh(path: str | Path, units: str = "m", *, weld: bool = True,
             raise ReconUnreadable(f"{path.name} holds no triangle mesh ({type(loaded).__name__})")
         v, f = np.asarray(loaded.vertices, np.float64), np.asarray(loaded.faces, np.int64)
         if len(f) == 0:
-            n_points = _point_count(path, ext)
-            if len(v) == 0 and n_points == 0:
+            if len(v) == 0:
+                v = _point_cloud(path, ext)
+            if len(v) == 0:
                 raise ReconUnreadable(f"cannot read {path.name}: no vertices or faces in its {size} bytes")
-            v = v if len(v) else np.zeros((n_points, 3))
-            meta["empty_reason"] = f"{path.name} holds {max(len(v), n_points)} points and no faces (a point cloud)"
+            meta["empty_reason"] = f"{path.name} holds {len(v)} points and no faces (a point cloud)"
     meta["raw_vertices"], meta["raw_faces"] = int(len(v)), int(len(f))
     if units == "auto":
         units, units_source = pick_units(_extent(v, f)) or "m", "auto"
@@ -259,13 +259,15 @@ def _extent(v: np.ndarray, f: np.ndarray) -> float:
     return float(np.max(np.ptp(v, axis=0))) if len(v) else float("nan")
 
 
-def _point_count(path: Path, ext: str) -> int:
-    """Points of a file that trimesh reads as a point cloud (0 when it is not one)."""
+def _point_cloud(path: Path, ext: str) -> np.ndarray:
+    """The points [n, 3] of a file trimesh reads as a point cloud (none when it is not one)."""
     try:
         loaded = trimesh.load(path, file_type=ext[1:], process=False)
     except Exception:
-        return 0
-    return int(len(loaded.vertices)) if isinstance(loaded, trimesh.PointCloud) else 0
+        return np.zeros((0, 3))
+    if isinstance(loaded, trimesh.PointCloud):
+        return np.asarray(loaded.vertices, np.float64)
+    return np.zeros((0, 3))
 
 
 def find_mesh(folder: Path, stem: str) -> Path | None:

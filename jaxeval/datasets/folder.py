@@ -317,8 +317,8 @@ class FolderRecon:
             bad = unsupported_files(d, obj.object_id)
             if bad:
                 return ReconUnreadable(
-                    f"unsupported mesh extension {bad[0].suffix} ({self.name}/{bad[0].relative_to(self.model_dir)}); "
-                    f"supported: {', '.join(MESH_EXTENSIONS)} (any letter case)")
+                    f"unsupported mesh extension {bad[0].suffix}; supported: {', '.join(MESH_EXTENSIONS)} "
+                    f"(any letter case): {self.name}/{bad[0].relative_to(self.model_dir).as_posix()}")
         tried = " and ".join(f"{d}/{obj.object_id}.*" for d in dirs)
         return ReconMissing(f"model {self.name!r} has no reconstruction of {obj.object_id!r} in scene "
                             f"{scene.scene_id!r} (looked for {tried})")
