@@ -497,7 +497,7 @@ def test_weld_real_textured_obj(name: str) -> None:
         assert len(obj.vertices) == len(ply.vertices) + 4
     else:
         assert obj.is_watertight and components(obj) == 1 and len(obj.vertices) == len(ply.vertices)
-        assert obj.volume == pytest.approx(ply.volume, rel=1e-9)
+        assert obj.volume == pytest.approx(ply.volume, rel=1e-7)  # the OBJ prints 6 decimals
         np.testing.assert_allclose(obj.mass_properties.inertia, ply.mass_properties.inertia,
                                    rtol=0, atol=1e-7 * np.abs(ply.mass_properties.inertia).max())  # OBJ: 6 decimals
 
