@@ -491,15 +491,12 @@ def test_weld_real_textured_obj(name: str) -> None:
     assert cols["n_gt_faces_raw"] == len(obj.faces) == len(raw_obj.faces)
     _, counts = np.unique(np.sort(obj.edges, axis=1), axis=0, return_counts=True)
     assert counts.max() <= 2  # never the trap's non-manifold edges
-    if name == "025_mug":
-        # 4 open edges share one position edge at the mug's pinch point: ambiguous, left open
-        assert (counts == 1).sum() == 8 and components(obj) == 2
-        assert len(obj.vertices) == len(ply.vertices) + 4
-    else:
-        assert obj.is_watertight and components(obj) == 1 and len(obj.vertices) == len(ply.vertices)
-        assert obj.volume == pytest.approx(ply.volume, rel=1e-7)  # the OBJ prints 6 decimals
-        np.testing.assert_allclose(obj.mass_properties.inertia, ply.mass_properties.inertia,
-                                   rtol=0, atol=1e-7 * np.abs(ply.mass_properties.inertia).max())  # OBJ: 6 decimals
+    # the mug's seams run through zero-area slivers at its pinch points (_stitch_slivers)
+    assert obj.is_watertight and obj.is_winding_consistent and components(obj) == 1
+    assert len(obj.vertices) == len(ply.vertices) and obj.metadata["weld"]["degenerate_dropped"] == 0
+    assert obj.volume == pytest.approx(ply.volume, rel=1e-7)  # the OBJ prints 6 decimals
+    np.testing.assert_allclose(obj.mass_properties.inertia, ply.mass_properties.inertia,
+                               rtol=0, atol=1e-7 * np.abs(ply.mass_properties.inertia).max())
 
 
 # ----------------------------------------------------------------------------- units

@@ -97,8 +97,9 @@ def weld_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
     ``vertices [V, 3]``, ``faces [F, 3]`` int. Texture and normal seams split one surface point into
     several vertices at the same position; each seam then shows up as two *boundary* edges with the
     same end positions and opposite directions. Exactly those pairs are stitched: two vertices are
-    merged only when an edge through them is a seam, i.e. the position edge (by exact coordinates) is
-    used by two faces in all, each of which sees it as a boundary edge. Vertices that merely coincide
+    merged only when an edge through them is a seam, i.e. exactly two open (one-face) edges of opposite
+    direction lie on one position edge (by exact coordinates), or a seam runs through a zero-area
+    sliver (``_stitch_slivers``). Vertices that merely coincide
     (the pinch points of the YCB google_16k meshes, where a plain merge by position makes edges of
     four faces) stay apart, so a watertight mesh comes back unchanged. A stitch that would still give
     an edge of more than two faces is undone. Faces whose corners collapse onto one vertex (possible
@@ -161,7 +162,8 @@ def _stitch_seams(v: np.ndarray, f: np.ndarray, pos: np.ndarray) -> np.ndarray:
     # seam candidates: open half-edges of non-zero length, exactly two on their position edge (other,
     # closed sheets through the same positions, as at pinch points, are left alone)
     cand = np.flatnonzero(boundary & (n_open[p_inv] == 2) & (phe[:, 0] != phe[:, 1]))
-    if len(cand) == 0:
+    extra = _stitch_slivers(he, phe, p_inv, boundary, np.flatnonzero(n_open == 4))
+    if len(cand) == 0 and not extra:
         return np.arange(nv)
     order = cand[np.argsort(p_inv[cand], kind="stable")]
     grp = p_inv[order]
@@ -171,6 +173,9 @@ def _stitch_seams(v: np.ndarray, f: np.ndarray, pos: np.ndarray) -> np.ndarray:
     h1, h2 = order[pairs], order[pairs + 1]
     opposite = (phe[h1, 0] == phe[h2, 1]) & (phe[h1, 1] == phe[h2, 0])  # consistent winding only
     h1, h2 = h1[opposite], h2[opposite]
+    if extra:
+        x1, x2 = np.asarray(extra, np.int64).T
+        h1, h2 = np.r_[h1, x1], np.r_[h2, x2]
     a = np.r_[he[h1, 0], he[h1, 1]]
     b = np.r_[he[h2, 1], he[h2, 0]]
     banned = np.zeros(nv, bool)
@@ -192,6 +197,35 @@ def _stitch_seams(v: np.ndarray, f: np.ndarray, pos: np.ndarray) -> np.ndarray:
             return parent
         banned |= new
     return parent
+
+
+def _stitch_slivers(he: np.ndarray, phe: np.ndarray, p_inv: np.ndarray, boundary: np.ndarray,
+                    groups: np.ndarray) -> list[tuple[int, int]]:
+    """Seam pairs where a seam runs through a sliver: four open half-edges on one position edge, two
+    of them the two directions of one zero-area face (two corners at one position), the other two of
+    regular faces in opposite directions. The sliver is kept between them (as in the shipped mesh):
+    each regular half-edge is stitched to the sliver's half-edge of the opposite direction. Any other
+    configuration of three or more open half-edges stays open."""
+    out: list[tuple[int, int]] = []
+    if len(groups) == 0:
+        return out
+    fp = phe.reshape(-1, 3, 2)[:, :, 0]  # position id of each face corner
+    sliver = (fp[:, 0] == fp[:, 1]) | (fp[:, 1] == fp[:, 2]) | (fp[:, 0] == fp[:, 2])
+    order = np.argsort(p_inv, kind="stable")
+    starts = np.searchsorted(p_inv[order], groups)
+    ends = np.searchsorted(p_inv[order], groups, side="right")
+    for s0, s1 in zip(starts, ends):
+        hs = [int(h) for h in order[s0:s1] if boundary[h]]
+        reg = [h for h in hs if not sliver[h // 3]]
+        sl = [h for h in hs if sliver[h // 3]]
+        if len(reg) != 2 or len(sl) != 2 or sl[0] // 3 != sl[1] // 3:
+            continue
+        if phe[reg[0], 0] != phe[reg[1], 1] or phe[sl[0], 0] != phe[sl[1], 1]:
+            continue
+        for r in reg:
+            s = next(x for x in sl if phe[x, 0] == phe[r, 1])
+            out.append((r, s))
+    return out
 
 
 def _suffix(path: Path) -> str:
