@@ -18,7 +18,7 @@ import scipy.io
 import trimesh
 
 from jaxeval.datasets.base import (
-    MESH_EXTENSIONS, DatasetError, ObjectRecord, ReconMissing, ReconUnreadable, Scene, load_mesh, weld_geometry,
+    DatasetError, ObjectRecord, ReconMissing, ReconUnreadable, Scene, load_mesh, weld_geometry,
 )
 from jaxeval.datasets.folder import FolderDataset, FolderRecon
 from jaxeval.validate import (
@@ -637,3 +637,28 @@ def test_quiet_third_party(mode: str) -> None:
         assert not [n for n in noise if n in text], text
     else:  # the messages exist without the filters (so the quiet run shows the filters work)
         assert [n for n in noise if n in text] == noise, text
+
+
+# ----------------------------------------------------------------------------- runner integration
+
+def test_runner_rows_from_the_loaders(tmp_path: Path) -> None:
+    """The runner's prepare step on the loaders: statuses and flags as the corpus says. Live once the
+    runner imports mesh_problem / mesh_flags from jaxeval.validate (skipped before)."""
+    from jaxeval import runner
+
+    if getattr(runner, "mesh_flags", None) is not mesh_flags:
+        pytest.skip("runner does not use jaxeval.validate yet")
+    scenes = {"scenes": [{"scene_id": "s", "objects": [{"object_id": o, "pose": _pose((0.1 * i, 0, 50))}
+                                                        for i, o in enumerate(("a", "b", "c"))]}]}
+    root = _folder(tmp_path, {"a.ply": _box(8.0), "b.ply": _box(8.0), "c.ply": _box(8.0)}, scenes)  # cm, unsaid
+    d = root / "recon" / "net" / "s"
+    d.mkdir(parents=True)
+    _box(0.08).export(d / "a.PLY")
+    (d / "b.xyz").write_text("0 0 0\n")
+    (d / "c.obj").write_bytes(b"")
+    ev = runner.Evaluator(FolderDataset(root), [FolderRecon(root, "net")], None, progress=False)
+    work = ev.work()
+    got = [ev.prepare(i, it) for i, it in enumerate(work)]
+    assert "gt_size_implausible_suggest_cm" in got[0].flags
+    assert got[1]["status"] == "unreadable" and got[1]["reason"].startswith("unsupported mesh extension .xyz")
+    assert got[2]["status"] == "empty_mesh" and "empty file" in got[2]["reason"]
