@@ -262,3 +262,35 @@ def check_up(up: Any, what: str) -> np.ndarray:
     if not abs(float(np.linalg.norm(u)) - 1.0) < 1e-9:
         raise DatasetError(f"{what}: up vector {up!r} cannot be normalised")
     return u
+
+
+# ----------------------------------------------------------------------------- summary
+
+def units_summary(objects) -> str:
+    """Markdown lines for ``summary.md`` naming every object whose size flag fired, with the likely
+    unit and the setting that fixes it ('' when none fired). ``objects``: the results table
+    (``pandas.DataFrame`` with ``model``, ``object_id``, ``flags`` and, where present, the
+    ``gt_units``/``rec_units`` columns of :func:`mesh_columns`)."""
+    if objects is None or len(objects) == 0 or "flags" not in objects:
+        return ""
+    lines: dict[tuple, str] = {}
+    for _, r in objects.iterrows():
+        for flag in str(r.get("flags") or "").split(","):
+            if "_size_implausible" not in flag:
+                continue
+            role = flag.split("_", 1)[0]
+            hint = flag.rpartition("_suggest_")[2] if "_suggest_" in flag else None
+            declared = r.get(f"{role}_units")
+            declared = declared if isinstance(declared, str) and declared else "m"
+            who = (f"ground truth `{r['object_id']}`" if role == "gt"
+                   else f"model `{r.get('model')}` reconstruction of `{r['object_id']}`")
+            setting = "`units` in scenes.json or `dataset.units`" if role == "gt" else \
+                "`units` in recon/<model>/model.json or `model.units`"
+            key = (role, r.get("model") if role == "rec" else None, r["object_id"])
+            lines[key] = (f"- {who}: implausible size under units={declared}"
+                          + (f"; probably {hint} (set {setting}={hint}, or units=auto)" if hint else
+                             "; no unit makes it plausible"))
+    if not lines:
+        return ""
+    return "**Units.** Objects whose size is implausible for their declared unit:\n" + "\n".join(
+        lines[k] for k in sorted(lines, key=str)) + "\n"

@@ -662,3 +662,19 @@ def test_runner_rows_from_the_loaders(tmp_path: Path) -> None:
     assert "gt_size_implausible_suggest_cm" in got[0].flags
     assert got[1]["status"] == "unreadable" and got[1]["reason"].startswith("unsupported mesh extension .xyz")
     assert got[2]["status"] == "empty_mesh" and "empty file" in got[2]["reason"]
+
+
+def test_units_summary_lines() -> None:
+    import pandas as pd
+
+    from jaxeval.validate import units_summary
+
+    df = pd.DataFrame([
+        {"model": "net", "object_id": "a", "flags": "gt_size_implausible_suggest_cm,rec_not_watertight", "gt_units": "m"},
+        {"model": "net2", "object_id": "a", "flags": "gt_size_implausible_suggest_cm", "gt_units": "m"},
+        {"model": "net", "object_id": "b", "flags": "rec_size_implausible_suggest_mm", "rec_units": "m"},
+        {"model": "net", "object_id": "c", "flags": "", "gt_units": "m"}])
+    text = units_summary(df)
+    assert text.count("ground truth `a`") == 1 and "probably cm" in text
+    assert "model `net` reconstruction of `b`: implausible size under units=m; probably mm" in text
+    assert units_summary(df.iloc[3:]) == ""
