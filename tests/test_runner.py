@@ -91,7 +91,7 @@ YCB_NAMES = ["005_tomato_soup_can", "061_foam_brick", "010_potted_meat_can", "00
 BAD_EXPECTED = {  # object -> (status, words the reason must contain)
     "005_tomato_soup_can": ("missing_recon", ["005_tomato_soup_can"]),
     "061_foam_brick": ("unreadable", ["061_foam_brick.ply", "cannot read"]),
-    "010_potted_meat_can": ("unreadable", ["010_potted_meat_can.ply", "no faces"]),
+    "010_potted_meat_can": ("empty_mesh", ["010_potted_meat_can.ply", "no faces", "point cloud"]),
     "009_gelatin_box": ("nan_vertices", ["NaN"]),
     "007_tuna_fish_can": ("zero_area", ["area"]),
 }
