@@ -567,8 +567,9 @@ def _readme_statuses() -> list[str]:
 
 
 def _emitted_statuses() -> set[str]:
-    """String literals the code writes as a row status: the status argument of the runner's
-    ``_row(...)`` calls and of ``validate.status(...)`` (which ``mesh_problem`` returns through)."""
+    """String literals the code writes as a row status: the status argument of the row builders'
+    ``row(...)``/``_row(...)`` calls (a ``getattr`` default included) and of ``validate.status(...)``
+    (which ``mesh_problem`` returns through)."""
     found: set[str] = set()
 
     def strings(node) -> list[str]:
@@ -579,11 +580,14 @@ def _emitted_statuses() -> set[str]:
         for node in ast.walk(tree):
             if isinstance(node, ast.Call):
                 fn = node.func.attr if isinstance(node.func, ast.Attribute) else getattr(node.func, "id", "")
-                if fn == "_row" and len(node.args) >= 2:
-                    found.update(strings(node.args[1]))
+                if fn in ("_row", "row") and len(node.args) >= 2:
+                    arg = node.args[1]
+                    if isinstance(arg, ast.Call) and getattr(arg.func, "id", "") == "getattr":
+                        arg = arg.args[2] if len(arg.args) > 2 else ast.Constant(None)  # the default only
+                    found.update(strings(arg))
                 if fn == "status" and node.args and path.name == "validate.py":
                     found.update(strings(node.args[0]))
-                if fn == "_row":
+                if fn in ("_row", "row"):
                     for kw in node.keywords:
                         if kw.arg == "status":
                             found.update(strings(kw.value))
@@ -642,12 +646,13 @@ def test_quiet_third_party(mode: str) -> None:
 # ----------------------------------------------------------------------------- runner integration
 
 def test_runner_rows_from_the_loaders(tmp_path: Path) -> None:
-    """The runner's prepare step on the loaders: statuses and flags as the corpus says. Live once the
-    runner imports mesh_problem / mesh_flags from jaxeval.validate (skipped before)."""
-    from jaxeval import runner
+    """The runner's load step (``jaxeval.prepare.Preparer.load``) on the loaders: statuses and flags
+    as the corpus says (a cm dataset without units is a flagged row naming cm)."""
+    from jaxeval import prepare
+    from jaxeval.plugin import WorkItem
 
-    if getattr(runner, "mesh_flags", None) is not mesh_flags:
-        pytest.skip("runner does not use jaxeval.validate yet")
+    if getattr(prepare, "mesh_flags", None) is not mesh_flags:
+        pytest.skip("the runner does not use jaxeval.validate yet")
     scenes = {"scenes": [{"scene_id": "s", "objects": [{"object_id": o, "pose": _pose((0.1 * i, 0, 50))}
                                                         for i, o in enumerate(("a", "b", "c"))]}]}
     root = _folder(tmp_path, {"a.ply": _box(8.0), "b.ply": _box(8.0), "c.ply": _box(8.0)}, scenes)  # cm, unsaid
@@ -656,10 +661,11 @@ def test_runner_rows_from_the_loaders(tmp_path: Path) -> None:
     _box(0.08).export(d / "a.PLY")
     (d / "b.xyz").write_text("0 0 0\n")
     (d / "c.obj").write_bytes(b"")
-    ev = runner.Evaluator(FolderDataset(root), [FolderRecon(root, "net")], None, progress=False)
-    work = ev.work()
-    got = [ev.prepare(i, it) for i, it in enumerate(work)]
-    assert "gt_size_implausible_suggest_cm" in got[0].flags
+    ds, src = FolderDataset(root), FolderRecon(root, "net")
+    prep = prepare.Preparer(ds, None)
+    got = [prep.load(WorkItem(src, sc, o)) for sc in ds.scenes() for o in sc.objects]
+    gt, rec, flags = got[0]
+    assert "gt_size_implausible_suggest_cm" in flags and mesh_columns(rec, "rec")["n_rec_faces_raw"] == 12
     assert got[1]["status"] == "unreadable" and got[1]["reason"].startswith("unsupported mesh extension .xyz")
     assert got[2]["status"] == "empty_mesh" and "empty file" in got[2]["reason"]
 

@@ -274,6 +274,7 @@ def load_mesh(path: str | Path, units: str = "m", *, weld: bool = True,
                 raise ReconUnreadable(f"cannot read {path.name}: no vertices or faces in its {size} bytes")
             meta["empty_reason"] = f"{path.name} holds {len(v)} points and no faces (a point cloud)"
     meta["raw_vertices"], meta["raw_faces"] = int(len(v)), int(len(f))
+    meta["raw_counts"] = (meta["raw_vertices"], meta["raw_faces"])  # the form jaxeval.prepare reads
     if units == "auto":
         units, units_source = pick_units(_extent(v, f)) or "m", "auto"
     v = v * UNIT_SCALE[units]
