@@ -192,6 +192,9 @@ SUBCOMMANDS = {"report": "jaxeval.report.cli:main", "reconstruct": "jaxeval.reco
 
 def main() -> None:
     """Console script entry point: ``jaxeval [overrides]`` (Hydra), or ``jaxeval report|reconstruct ...``."""
+    from .logs import quiet_third_party
+
+    quiet_third_party()  # before logging is configured and before mujoco.mjx is imported
     if len(sys.argv) > 1 and sys.argv[1] in SUBCOMMANDS:
         import importlib
 
@@ -202,12 +205,6 @@ def main() -> None:
             print(f"jaxeval: error: {sys.argv[1]} is not available: {exc}", file=sys.stderr)
             raise SystemExit(2) from None
         raise SystemExit(entry(sys.argv[2:]) or 0)
-    try:
-        from .logs import quiet_third_party
-    except ImportError:
-        pass
-    else:
-        quiet_third_party()
     _hydra_main()
 
 

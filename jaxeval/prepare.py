@@ -21,7 +21,7 @@ from .datasets.base import ReconMissing, ReconUnreadable
 from .metrics import accuracy
 from .plugin import ObjectResult, WorkItem
 from .types import DEFAULT_BUCKETS, bucket_size, mesh_batch
-from .validate import mesh_flags, mesh_problem
+from .validate import mesh_columns, mesh_flags, mesh_problem
 
 
 def item_seed(seed: int, *parts: Any) -> int:
@@ -133,10 +133,8 @@ class Preparer:
             results[i].row = self.row(it, "ok", "", flags)
             results[i].row.update(n_gt_vertices=len(gt.vertices), n_gt_faces=len(gt.faces),
                                   n_rec_vertices=len(rec.vertices), n_rec_faces=len(rec.faces))
-            for role, m in (("gt", gt), ("rec", rec)):
-                raw = m.metadata.get("raw_counts") if hasattr(m, "metadata") else None
-                if raw:
-                    results[i].row.update({f"n_{role}_vertices_raw": int(raw[0]), f"n_{role}_faces_raw": int(raw[1])})
+            results[i].row.update(mesh_columns(gt, "gt"))
+            results[i].row.update(mesh_columns(rec, "rec"))
             if it.obj.visib_fract is not None:
                 results[i].row["visib_fract"] = float(it.obj.visib_fract)
             pose = rec.metadata.get("pose_cam")

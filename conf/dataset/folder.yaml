@@ -3,4 +3,4 @@
 _target_: jaxeval.datasets.folder.FolderDataset
 name: folder
 root: ???
-units: m
+units: m                     # m | cm | mm | auto (picked from object size, recorded per row); scenes.json and model.json may set units per file

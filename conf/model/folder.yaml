@@ -3,4 +3,4 @@
 kind: folder
 recon_root: null
 models: null
-units: m
+units: m                     # m | cm | mm | auto (picked from object size, recorded per row); scenes.json and model.json may set units per file

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from ..plugin import Tables
 from ..stats import wilson_interval  # noqa: F401  (re-exported for notebooks)
+from ..validate import units_summary
 from .verdicts import merge, verdict_frame, verdict_markdown
 
 
@@ -25,6 +26,9 @@ def write_summary(tables: Tables, run_dir: str | Path, plugins: list[tuple[type,
     table = merge([p.verdict(tables, c) for p, c in plugins], models) if models else []
     verdict_frame(table).to_csv(run_dir / "verdicts.csv", index=False)
     md = "\n".join(s for s in sections if s)
+    units = units_summary(tables.objects)
+    if units:
+        md += "\n## Units\n\n" + units + "\n"
     if skipped:
         md += "\n## Not evaluated in this run\n\n" + "".join(f"- {k}: {v}\n" for k, v in skipped.items())
     md += "\n## Verdicts (D1-D5)\n\n" + verdict_markdown(table)
