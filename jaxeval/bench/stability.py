@@ -109,16 +109,75 @@ def _mjc_worker(args):
     cfg = MM.SimConfig(**sim_d)
     models = {}
     out = []
+    t_build = t_step = 0.0
     for k, q0 in items:
+        t0 = time.perf_counter()
         if k not in models:
             models[k] = MM.build_mjmodel(MM.mass_model(trimesh.Trimesh(verts[k], faces[k], process=False), cfg), cfg)
         m = models[k]
         d = mujoco.MjData(m)
         d.qpos[:] = q0
+        t1 = time.perf_counter()
         for _ in range(cfg.n_steps):
             mujoco.mj_step(m, d)
+        t_step += time.perf_counter() - t1
+        t_build += t1 - t0
         out.append(np.concatenate([d.qpos, d.qvel]))
-    return out
+    return out, t_build, t_step
+
+
+def mujoco_c_agreement(states: np.ndarray, real: list[int], plan: dict, cands: list[dict], ok: list[int],
+                       rows: list[dict], cfg) -> dict:
+    """Verdicts of the MuJoCo C rollouts against jaxeval's (MJX) rows, by the same rules as
+    ``stability.evaluate_objects``. ``states [len(real), 13]``: final qpos (7) + qvel (6) of the real
+    (non-padding) plan rollouts ``real``, in that order; ``ok``: indices of ``rows`` that ``plan`` covers.
+    Returns per-rollout return agreement, per-object verdict agreement over all thresholds, the
+    disagreeing objects and the largest final-tilt difference of rollouts both engines call returned."""
+    from jaxeval.metrics import stability as S
+    from jaxeval.physics import rollout as RO
+
+    if len(real) == 0:
+        return {"agreement": float("nan"), "rollout_agreement": float("nan")}
+    qpos, qvel = states[:, :7].astype(np.float64), states[:, 7:13].astype(np.float64)
+    up = np.asarray(plan["up"])[real]
+    tilt = RO.final_tilt_deg(qpos, up)
+    finite = np.all(np.isfinite(states), axis=1)
+    rest = finite & (np.linalg.norm(qvel[:, :3], axis=1) < cfg.rest_lin_vel) & (np.linalg.norm(qvel[:, 3:], axis=1) < cfg.rest_ang_vel)
+    ret_c = finite & rest & (tilt < cfg.return_tol_deg)
+    # MJX per-rollout results, in slot order per object (the row lists follow the plan's non-padding slots)
+    seen = {k: 0 for k in range(len(ok))}
+    ret_j, tilt_j = np.zeros(len(real), bool), np.full(len(real), np.nan)
+    stable_c = {}
+    for q, r in enumerate(real):
+        k, j = plan["slots"][r]
+        row = rows[ok[k]]
+        p = seen[k]
+        seen[k] += 1
+        t_j = row["d3_rollout_tilt_deg"][p]
+        tilt_j[q] = t_j
+        ret_j[q] = bool(row["d3_rollout_at_rest"][p]) and np.isfinite(t_j) and t_j < cfg.return_tol_deg
+        stable_c[(k, j)] = stable_c.get((k, j), False) or bool(ret_c[q])
+    n_agree, n_cells, worst = 0, 0, []
+    for k, c in enumerate(cands):
+        row = rows[ok[k]]
+        bad = []
+        for thr in cfg.thresholds_deg:
+            tag = S.threshold_tag(thr)
+            kept = [j for j in range(len(c["facet"])) if c["tilt_deg"][j] <= thr]
+            v_c = any(stable_c.get((k, j), False) for j in kept)
+            n_cells += 1
+            if v_c == bool(row[f"d3_pass_{tag}"]):
+                n_agree += 1
+            else:
+                bad.append(f"@{tag}: mjx {bool(row[f'd3_pass_{tag}'])} c {v_c}")
+        if bad:
+            worst.append(f"object {ok[k]}: " + ", ".join(bad))
+    both = ret_c & ret_j
+    return {"agreement": n_agree / max(n_cells, 1), "verdict_cells": n_cells,
+            "rollout_agreement": float((ret_c == ret_j).mean()),
+            "rollouts_returned_c": int(ret_c.sum()), "rollouts_returned_mjx": int(ret_j.sum()),
+            "max_tilt_diff_deg_both_returned": float(np.max(np.abs(tilt[both] - tilt_j[both]))) if both.any() else None,
+            "disagreeing_objects": worst[:20]}
 
 
 def _pool(n):
@@ -220,11 +279,23 @@ def bench(args) -> dict:
         sim_d["friction"] = tuple(sim_d["friction"])
         t0 = time.perf_counter()
         with _pool(cores) as pool:
-            pool.map(_mjc_worker, [(verts, faces, s, sim_d) for s in shards])
+            res = pool.map(_mjc_worker, [(verts, faces, s, sim_d) for s in shards])
         t_c = time.perf_counter() - t0
         del ok_objs
+        flat = [None] * len(work)
+        for w, (out, _, _) in enumerate(res):
+            for k, st in enumerate(out):
+                flat[w + k * cores] = st
+        # wall time includes process start, imports and model builds; the slowest worker's stepping
+        # alone is the C simulator's own share (the fair figure against MJX's rollout phase)
+        t_step = max(r[2] for r in res)
         result["mujoco_c"] = {"seconds": t_c, "n_rollouts": len(work), "rollouts_per_s": len(work) / t_c,
-                              "ratio_cold": t_c / passes["cold"]["total"], "ratio_warm": t_c / passes["warm"]["total"]}
+                              "ratio_cold": t_c / passes["cold"]["total"], "ratio_warm": t_c / passes["warm"]["total"],
+                              "step_seconds_slowest_worker": t_step,
+                              "build_seconds_all_workers": float(sum(r[1] for r in res)),
+                              "ratio_step_vs_warm_rollouts": t_step / passes["warm"]["rollouts"],
+                              "ratio_step_vs_cold_total": t_step / passes["cold"]["total"],
+                              **mujoco_c_agreement(np.asarray(flat), real, plan, cands, ok, rows, cfg)}
     dev = jax.devices()[0]
     result.update(device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", jax=jax.__version__,
                   python=platform.python_version(), host_cpus=os.cpu_count())
@@ -252,6 +323,10 @@ def report(r: dict) -> str:
             extra = f", verdict agreement {x['agreement'] * 100:.1f}%" if "agreement" in x else ""
             lines.append(f"{ref} on {r['cpu_cores']} CPU cores: {x['seconds']:.2f} s, {x['rollouts_per_s']:.0f} rollouts/s; "
                          f"speed-up cold {x['ratio_cold']:.1f}x, warm {x['ratio_warm']:.1f}x{extra}")
+            if "step_seconds_slowest_worker" in x:
+                lines.append(f"  {ref} stepping only (slowest worker): {x['step_seconds_slowest_worker']:.3f} s; "
+                             f"vs MJX cold total {x['ratio_step_vs_cold_total']:.2f}x, vs MJX warm rollouts "
+                             f"{x['ratio_step_vs_warm_rollouts']:.2f}x; rollout agreement {x.get('rollout_agreement', float('nan')) * 100:.1f}%")
         elif ref in r:
             lines.append(f"{ref}: {r[ref]}")
     return "\n".join(lines)
