@@ -227,7 +227,17 @@ class FolderRecon:
         return find_mesh(self.model_dir, obj.object_id)
 
     def reconstruct(self, scene: Scene, obj: ObjectRecord, gt: trimesh.Trimesh) -> trimesh.Trimesh:
-        """The stored mesh (metres, own frame). Raises ``ReconMissing`` / ``ReconUnreadable``."""
+        """The stored mesh (metres, own frame). Raises ``ReconMissing`` / ``ReconUnreadable``.
+
+        A scene folder with ``model_poses.json`` is a scene-level model's output (per-object meshes
+        with poses, or one whole-scene mesh): ``jaxeval.datasets.scene_recon`` reads it and sets
+        ``rec.metadata["pose_cam"]``."""
+        from .scene_recon import layout_reconstruct
+
+        scene_level = layout_reconstruct(self.model_dir, self.name, self.units, scene, obj,
+                                         self.__dict__.setdefault("_scene_layouts", {}))
+        if scene_level is not None:
+            return scene_level
         path = self.path(scene, obj)
         if path is None:
             tried = [f"{self.model_dir / scene.scene_id}/{obj.object_id}.*"] if scene.scene_id is not None else []

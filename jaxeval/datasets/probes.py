@@ -309,8 +309,123 @@ class PoseJitter(Probe):
         return out
 
 
+def scene_offset(probe: "SceneOffsets", scene: Scene, obj: ObjectRecord) -> np.ndarray:
+    """The camera-frame translation [3] (metres) a scene-level probe adds to ``obj``'s ground-truth
+    pose: ``offsets[object_id]`` when listed, else a seeded random direction of norm ``random_offset``."""
+    if obj.object_id in probe.offsets:
+        d = np.asarray(probe.offsets[obj.object_id], np.float64).reshape(3)
+        if not np.all(np.isfinite(d)):
+            raise ValueError(f"offset of {obj.object_id!r} is not finite")
+        return d
+    if probe.random_offset <= 0:
+        return np.zeros(3)
+    rng = np.random.default_rng([int(probe.seed), 2, zlib.crc32(f"{scene.dataset}|{scene.scene_id}|{obj.object_id}".encode())])
+    d = rng.normal(size=3)
+    return d / np.linalg.norm(d) * float(probe.random_offset)
+
+
+def _offset_pose(pose_cam: np.ndarray, d: np.ndarray) -> np.ndarray:
+    T = np.array(pose_cam, np.float64)
+    T[:3, 3] += d
+    return T
+
+
+@dataclasses.dataclass
+class SceneOffsets(Probe):
+    """A scene-level model with known relative-pose errors: the exact shape (like ``oracle``) in a
+    random similarity frame, and its own object-to-camera pose = the ground-truth pose translated in
+    the camera frame by ``offsets[object_id]`` ([3] metres) or, for unlisted objects, by a seeded
+    random vector of norm ``random_offset`` metres. The relative displacement error of a pair is then
+    exactly |d_i - d_j| and a zero offset everywhere is the exact-pose control. Pose in
+    ``mesh.metadata["pose_cam"]``, the offset in ``mesh.metadata["scene_offset"]``."""
+
+    offsets: dict = dataclasses.field(default_factory=dict)
+    random_offset: float = 0.0  # metres
+    kind = "scene_offsets"
+
+    def reconstruct(self, scene, obj, gt):
+        out = super().reconstruct(scene, obj, gt)
+        if obj.pose_cam is not None:
+            d = scene_offset(self, scene, obj)
+            sim = out.metadata["probe_similarity"]["matrix"]
+            out.metadata["pose_cam"] = _offset_pose(obj.pose_cam, d) @ np.linalg.inv(sim)
+            out.metadata["scene_offset"] = d
+        return out
+
+
+@dataclasses.dataclass
+class WholeScene(Probe):
+    """A scene-level model that outputs ONE mesh for the whole scene: every object's exact surface
+    (re-tessellated like ``oracle``) at its ground-truth pose plus the ``SceneOffsets`` offsets, joined
+    and put in one random similarity frame for the whole scene. Each object's reconstruction is its
+    part of that mesh found by ``scene_recon.split_scene_mesh`` (connected components matched by the
+    image's instance labels), with ``pose_cam`` = the scene frame's pose in the camera (rigid part;
+    the scene's scale stays in the mesh). Needs the dataset's ground-truth meshes: ``bind(dataset)``
+    before use (``sources.build_sources`` does)."""
+
+    offsets: dict = dataclasses.field(default_factory=dict)
+    random_offset: float = 0.0
+    scene_scale: float = 1.0  # the whole scene's mesh scale (1 = metric, like a depth-based model)
+    kind = "whole_scene"
+    needs_scene = True
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.dataset = None
+        self._cache: dict = {}
+
+    def bind(self, dataset) -> "WholeScene":
+        self.dataset = dataset
+        return self
+
+    def scene_mesh(self, scene: Scene) -> tuple[trimesh.Trimesh, np.ndarray]:
+        """(the whole-scene mesh in its own frame, its 4x4 rigid scene-to-camera pose)."""
+        if self.dataset is None:
+            raise ValueError("probe whole_scene needs the dataset's meshes: call bind(dataset)")
+        parts = []
+        for o in scene.objects:
+            if o.pose_cam is None:
+                raise ValueError("needs object poses")
+            m = Oracle(seed=self.seed).degrade(_fresh(self.dataset.gt_mesh(o.object_id)), self.rng(scene, o))
+            T = _offset_pose(o.pose_cam, scene_offset(self, scene, o))
+            parts.append(trimesh.Trimesh(np.asarray(m.vertices) @ T[:3, :3].T + T[:3, 3], m.faces, process=False))
+        v = np.concatenate([p.vertices for p in parts])
+        offs = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
+        f = np.concatenate([p.faces + k for p, k in zip(parts, offs)])
+        key = f"{self.name}\x1f{scene.dataset}\x1f{scene.scene_id}".encode()
+        rng = np.random.default_rng([int(self.seed), 3, zlib.crc32(key)])
+        _, R, t = random_similarity(rng, 1.0, 1.0, self.max_translation)
+        cam_from_scene = similarity_matrix(1.0, R, t)  # rigid
+        scene_from_cam = np.linalg.inv(cam_from_scene)
+        v = self.scene_scale * (v @ scene_from_cam[:3, :3].T + scene_from_cam[:3, 3])
+        pose = cam_from_scene.copy()
+        return trimesh.Trimesh(v, f, process=False), pose
+
+    def reconstruct(self, scene, obj, gt):
+        from .scene_recon import split_scene_mesh
+
+        key = (scene.dataset, scene.scene_id, id(scene))
+        if key not in self._cache:
+            mesh, pose = self.scene_mesh(scene)
+            # the split sees the scene as the model's output is read: scaled back by the scene scale
+            unscaled = pose.copy()
+            unscaled[:3, :3] /= self.scene_scale
+            parts = split_scene_mesh(mesh, scene, unscaled, "components", what=f"probe {self.name} scene {scene.scene_id!r}")
+            self._cache = {key: (parts, pose)}
+        parts, pose = self._cache[key]
+        if obj.object_id not in parts:
+            raise ValueError(f"no component of the whole-scene mesh matched {obj.object_id!r}")
+        p = parts[obj.object_id]
+        out = trimesh.Trimesh(np.array(p.vertices), np.array(p.faces), process=False)
+        out.metadata["pose_cam"] = pose.copy()  # scene frame -> camera (the scale stays in the mesh)
+        out.metadata["scene_offset"] = scene_offset(self, scene, obj)
+        out.metadata["probe"] = self.name
+        return out
+
+
 PROBES: dict[str, type[Probe]] = {
-    cls.kind: cls for cls in (Oracle, Noisy, Smoothed, Inflated, ConvexHull, FlatBaseRemoved, RoundedBase, VisibleOnly, PoseJitter)
+    cls.kind: cls for cls in (Oracle, Noisy, Smoothed, Inflated, ConvexHull, FlatBaseRemoved, RoundedBase, VisibleOnly,
+                              PoseJitter, SceneOffsets, WholeScene)
 }
 
 
