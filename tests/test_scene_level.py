@@ -174,7 +174,7 @@ def test_cd_variant_2cm_on_a_line(ycb):
     poses = []
     for k in range(3):
         T = np.eye(4)
-        T[:3, 3] = [0.4 * k - surface_centroid(meshes[k])[0], 0.0, 0.8]
+        T[:3, 3] = np.array([0.4 * k, 0.0, 0.8]) - surface_centroid(meshes[k])  # centroids on one line
         poses.append(T)
     d = np.array([SHIFT, 0.0, 0.0])
 
