@@ -1,0 +1,2 @@
+# Scene-level metrics off.
+enabled: false
