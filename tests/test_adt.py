@@ -18,11 +18,11 @@ import trimesh
 
 pytest.importorskip("projectaria_tools")
 
-from projectaria_tools.core import calibration, sophus  # noqa: E402
+from projectaria_tools.core import calibration, sophus
 
-from jaxeval.datasets.adt import ADTDataset  # noqa: E402
-from jaxeval.datasets.scenes import SyntheticScenes  # noqa: E402
-from jaxeval.geometry.render import render_scenes  # noqa: E402
+from jaxeval.datasets.adt import ADTDataset
+from jaxeval.datasets.scenes import SyntheticScenes
+from jaxeval.geometry.render import render_scenes
 
 T_NS = 1_234_567_000
 FE_PARAMS = np.array([610.0, 703.2, 704.1, 0.39, -0.41, 0.08, 1.2, -1.9, 0.8, 3e-4, -2e-4, 4e-4, 1e-4, -3e-4, 2e-4])
@@ -73,8 +73,7 @@ def fixture(tmp_path_factory):
     (seq / "instances.json").write_text(json.dumps(instances))
     with open(seq / "scene_objects.csv", "w") as fh:
         fh.write("object_uid,timestamp[ns],t_wo_x[m],t_wo_y[m],t_wo_z[m],q_wo_w,q_wo_x,q_wo_y,q_wo_z\n")
-        for r in rows:
-            fh.write(",".join(str(v) for v in r) + "\n")
+        fh.writelines(",".join(str(v) for v in r) + "\n" for r in rows)
     qd = _quat_wxyz(T_wd[:3, :3])
     with open(seq / "aria_trajectory.csv", "w") as fh:
         fh.write("graph_uid,tracking_timestamp_us,utc_timestamp_ns,tx_world_device,ty_world_device,tz_world_device,"

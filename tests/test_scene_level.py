@@ -22,8 +22,16 @@ from jaxeval.datasets.probes import make_probe
 from jaxeval.datasets.scene_recon import PoseError, validate_pose
 from jaxeval.geometry.align import AlignConfig, Stage
 from jaxeval.metrics import accuracy
-from jaxeval.metrics.scene import (SceneConfig, SceneObject, ScenePlugin, pair_errors, qmc_surface_samples,
-                                   surface_centroid, union, whole_scene_chamfer)
+from jaxeval.metrics.scene import (
+    SceneConfig,
+    SceneObject,
+    ScenePlugin,
+    pair_errors,
+    qmc_surface_samples,
+    surface_centroid,
+    union,
+    whole_scene_chamfer,
+)
 from jaxeval.plugin import RunContext, Tables
 from jaxeval.runner import Evaluator
 

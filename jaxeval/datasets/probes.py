@@ -309,7 +309,7 @@ class PoseJitter(Probe):
         return out
 
 
-def scene_offset(probe: "SceneOffsets", scene: Scene, obj: ObjectRecord) -> np.ndarray:
+def scene_offset(probe: SceneOffsets, scene: Scene, obj: ObjectRecord) -> np.ndarray:
     """The camera-frame translation [3] (metres) a scene-level probe adds to ``obj``'s ground-truth
     pose: ``offsets[object_id]`` when listed, else a seeded random direction of norm ``random_offset``."""
     if obj.object_id in probe.offsets:
@@ -374,7 +374,7 @@ class WholeScene(Probe):
         self.dataset = None
         self._cache: dict = {}
 
-    def bind(self, dataset) -> "WholeScene":
+    def bind(self, dataset) -> WholeScene:
         self.dataset = dataset
         return self
 

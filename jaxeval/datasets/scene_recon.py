@@ -52,7 +52,15 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from .base import UNIT_SCALE, ObjectRecord, ReconMissing, ReconUnreadable, Scene, find_mesh, load_mesh
+from .base import (
+    UNIT_SCALE,
+    ObjectRecord,
+    ReconMissing,
+    ReconUnreadable,
+    Scene,
+    find_mesh,
+    load_mesh,
+)
 
 POSES_FILE = "model_poses.json"
 ORTHO_TOL = 1e-4  # max |R^T R - I| of an accepted rotation (float32 round-trips are ~1e-7)

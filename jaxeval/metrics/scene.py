@@ -36,8 +36,8 @@ kernels (``metrics.accuracy``) and the Chamfer kernel (``geometry.chamfer``).
 from __future__ import annotations
 
 import dataclasses
-import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any, ClassVar
 
 import jax
 import numpy as np
@@ -249,7 +249,7 @@ class ScenePlugin:
 
     name = "scene"
     Config = SceneConfig
-    tables = {"scene_level": SCENE_KEYS, "scene_pairs": PAIR_KEYS}
+    tables: ClassVar[dict[str, tuple[str, ...]]] = {"scene_level": SCENE_KEYS, "scene_pairs": PAIR_KEYS}
 
     def __init__(self, cfg: SceneConfig, ctx: RunContext):
         self.cfg, self.ctx = cfg, ctx
@@ -308,7 +308,7 @@ class ScenePlugin:
         rec_u = union([o.rec for o, p in zip(sr.objects, posed) if p],
                       [np.asarray(o.model_pose_cam, np.float64) for o, p in zip(sr.objects, posed) if p])
         ws = whole_scene_chamfer(gt_u, rec_u, self.d1, _seed(self.ctx.seed, "scene", *sr.key.values()))
-        S = ws.pop("_similarity")
+        row["scene_similarity"] = [float(x) for x in ws.pop("_similarity").ravel()]  # 4x4 rec -> GT, row-major
         row.update(ws)
         row["scene_status"] = "ok" if all(posed) else "partial"
         scale = 1.0 if self.cfg.pair_scale == "model" else float(ws["scene_align_scale"])
@@ -364,14 +364,14 @@ class ScenePlugin:
             return ""
         import pandas as pd
 
-        lines = ["## Scene level (PROTOCOL.md 8)", "",
-                 "Whole-scene Chamfer: reconstructions at the model's own poses, aligned as a whole to the "
+        intro = ("Whole-scene Chamfer: reconstructions at the model's own poses, aligned as a whole to the "
                  "ground-truth scene (D1 procedure); relative object position errors per pair (metres shown "
                  "in mm): rel_cd_err = |cd_rec(i, j) - cd_gt(i, j)| (cd = Chamfer between the two objects), "
-                 "centroid-distance, displacement-vector and relative-rotation variants.", "",
-                 "| model | scenes | scene cd median [q25, q75] mm | pairs | rel_cd_err median [q25, q75] mm "
-                 f"| share < {cfg.threshold_mm:g} mm | rel_centroid_err median mm | rel_disp_err median mm "
-                 "| rel_rot_err median deg |", "|---|---|---|---|---|---|---|---|---|"]
+                 "centroid-distance, displacement-vector and relative-rotation variants.")
+        header = ("| model | scenes | scene cd median [q25, q75] mm | pairs | rel_cd_err median [q25, q75] mm "
+                  f"| share < {cfg.threshold_mm:g} mm | rel_centroid_err median mm | rel_disp_err median mm "
+                  "| rel_rot_err median deg |")
+        lines = ["## Scene level (PROTOCOL.md 8)", "", intro, "", header, "|---|---|---|---|---|---|---|---|---|"]
 
         def q(x, scale=1000.0):
             x = pd.to_numeric(x, errors="coerce").dropna() * scale
