@@ -302,3 +302,38 @@ def test_folder_pose_reaches_metadata(frame, tmp_path):
     (tmp_path / "per_object" / f"{o.object_id}.ply").write_bytes(
         (tmp_path / "per_object" / sc.scene_id / f"{o.object_id}.ply").read_bytes())
     assert "pose_cam" not in fr.reconstruct(other, other.objects[0], None).metadata
+
+
+def test_bad_input_is_flagged_not_raised(run, monkeypatch):
+    """A ground truth that failed to load keeps its pairs as bad_gt rows; a failure inside the metric
+    becomes a scene_error status on every object and the scene row (never an exception)."""
+    from jaxeval.metrics import scene as scene_mod
+    from jaxeval.plugin import ObjectResult, SceneResult, WorkItem
+
+    sc, ds = run["scene"], run["ds"]
+    src = make_probe("scene_offsets")
+
+    def results(drop_gt):
+        out = []
+        for k, o in enumerate(sc.objects):
+            m = ds.gt_mesh(o.object_id)
+            out.append(ObjectResult(WorkItem(src, sc, o), {"status": "ok"}, gt=None if k == drop_gt else m, rec=m,
+                                    similarity=np.eye(4), model_pose_cam=np.asarray(o.pose_cam)))
+        return out
+
+    objs = results(drop_gt=2)
+    got = run["plugin"].evaluate([SceneResult(src, sc, objs)])
+    lv = got["scene_level"][0]
+    assert lv["scene_status"] == "ok" and np.isfinite(lv["scene_cd"])
+    pairs = {(p["index_a"], p["index_b"]): p for p in got["scene_pairs"]}
+    assert pairs[(0, 2)]["pair_status"] == "bad_gt" and np.isnan(pairs[(1, 2)]["rel_cd_err"])
+    assert pairs[(0, 1)]["pair_status"] == "ok" and pairs[(0, 1)]["rel_cd_err"] < 0.5 * MM
+
+    def boom(*a, **k):
+        raise FloatingPointError("synthetic failure")
+
+    monkeypatch.setattr(scene_mod, "whole_scene_chamfer", boom)
+    objs = results(drop_gt=-1)
+    got = run["plugin"].evaluate([SceneResult(src, sc, objs)])
+    assert got["scene_level"][0]["scene_status"].startswith("scene_error: FloatingPointError")
+    assert all(o.row["scene_status"].startswith("scene_error") for o in objs)
