@@ -330,7 +330,17 @@ class FolderRecon:
     def reconstruct(self, scene: Scene, obj: ObjectRecord, gt: trimesh.Trimesh) -> trimesh.Trimesh:
         """The stored mesh (metres, own frame, welded). Raises ``ReconMissing`` (no file) or
         ``ReconUnreadable`` (unsupported extension, unparseable file); an empty file or a point cloud
-        comes back without faces (``validate.mesh_problem``: ``empty_mesh``)."""
+        comes back without faces (``validate.mesh_problem``: ``empty_mesh``).
+
+        A scene folder with ``model_poses.json`` is a scene-level model's output (per-object meshes
+        with poses, or one whole-scene mesh): ``jaxeval.datasets.scene_recon`` reads it and sets
+        ``rec.metadata["pose_cam"]``."""
+        from .scene_recon import layout_reconstruct
+
+        scene_level = layout_reconstruct(self.model_dir, self.name, self.units, scene, obj,
+                                         self.__dict__.setdefault("_scene_layouts", {}))
+        if scene_level is not None:
+            return scene_level
         path = self.path(scene, obj)
         if path is None:
             raise self._not_found(scene, obj)
