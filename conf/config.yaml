@@ -7,6 +7,7 @@ defaults:
   - collision: default
   - stability: default
   - occlusion: default
+  - scene: default
   - _self_
   - profile: quick      # quick: a CPU demo in ~3 minutes | paper: the protocol's constants (use on a GPU)
 

@@ -126,6 +126,9 @@ def evaluate(cfg: DictConfig, run_dir: Path, task_overrides: list[str] | None = 
         cause = exc.__cause__ or exc
         raise DatasetError(f"cannot open dataset {cfg.dataset.get('name')!r}: {cause}") from exc
     sources = build_sources(settings.model, settings.dataset)
+    for src in sources:  # sources that need the dataset (e.g. the whole_scene probe joins its meshes)
+        if hasattr(src, "bind"):
+            src.bind(dataset)
     run_dir.mkdir(parents=True, exist_ok=True)
     ctx = RunContext(seed=run.seed, d1=d1, placement=run.placement, run_dir=run_dir)
     plugins = [plugin_class(n)(settings.groups[n], ctx) for n in PLUGINS if n in settings.enabled()]

@@ -32,6 +32,7 @@ PLUGINS: dict[str, str] = {
     "collision": "jaxeval.metrics.collision:CollisionPlugin",
     "stability": "jaxeval.metrics.stability:StabilityPlugin",
     "occlusion": "jaxeval.metrics.occlusion:OcclusionPlugin",
+    "scene": "jaxeval.metrics.scene:ScenePlugin",
 }
 
 
@@ -82,6 +83,11 @@ class ObjectResult:
     @property
     def ok(self) -> bool:
         return self.row.get("status") == "ok" and self.similarity is not None
+
+    def placement_used(self, placement: str = "aligned") -> str:
+        """The placement ``rec_pose_cam`` actually uses: ``model`` only where the model gave a pose
+        (``aligned`` otherwise, also under ``placement=model``: recorded in the rows, never silent)."""
+        return "model" if placement == "model" and self.model_pose_cam is not None else "aligned"
 
     def rec_pose_cam(self, placement: str = "aligned") -> np.ndarray | None:
         """Object-to-camera pose [4, 4] of the reconstruction's own frame: the D1 alignment carried by

@@ -14,3 +14,5 @@ occlusion:                 # a lighter masked-ICP schedule
   keep: 4
   keep_ranked: 2
   refine_iters: 25
+scene:                     # scene level: fewer samples per object pair
+  pair_points: 2000

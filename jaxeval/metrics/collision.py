@@ -690,8 +690,15 @@ class CollisionPlugin:
         if not inputs:
             return {}
         pairs, scene_rows = evaluate_scenes(inputs, self.cfg, self.cache)
-        for r in pairs + scene_rows:
-            r["placement"] = self.placement
+        used = {tuple(sr.key.values()): {o.item.obj.object_id: o.placement_used(self.placement) for o in sr.objects}
+                for sr in scenes}
+        for r in pairs:
+            u = used.get((r["model"], r["dataset"], r["scene_id"]), {})
+            r["placement"] = "model" if u.get(r["object_a"]) == u.get(r["object_b"]) == "model" else \
+                ("aligned" if self.placement == "aligned" else "aligned_fallback")
+        for r in scene_rows:
+            u = set(used.get((r["model"], r["dataset"], r["scene_id"]), {}).values())
+            r["placement"] = "aligned" if u <= {"aligned"} else ("model" if u == {"model"} else "mixed")
         return {"pairs": pairs, "scenes": scene_rows}
 
     @staticmethod

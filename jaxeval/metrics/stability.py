@@ -457,7 +457,7 @@ class StabilityPlugin:
             for o in sr.objects:
                 pose = np.asarray(o.item.obj.pose_cam, np.float64)
                 up_obj = pose[:3, :3].T @ up_cam
-                o.row["d3_placement"] = self.placement
+                o.row["d3_placement"] = o.placement_used(self.placement)
                 if o.gt is not None:
                     key = self._gt_key(o)
                     if key not in self._table:  # a property of the GT instance: once for every model
