@@ -126,6 +126,9 @@ def evaluate(cfg: DictConfig, run_dir: Path, task_overrides: list[str] | None = 
         cause = exc.__cause__ or exc
         raise DatasetError(f"cannot open dataset {cfg.dataset.get('name')!r}: {cause}") from exc
     sources = build_sources(settings.model, settings.dataset)
+    for src in sources:  # sources that need the dataset (e.g. the whole_scene probe joins its meshes)
+        if hasattr(src, "bind"):
+            src.bind(dataset)
     run_dir.mkdir(parents=True, exist_ok=True)
     ctx = RunContext(seed=run.seed, d1=d1, placement=run.placement, run_dir=run_dir)
     plugins = [plugin_class(n)(settings.groups[n], ctx) for n in PLUGINS if n in settings.enabled()]
@@ -192,6 +195,9 @@ SUBCOMMANDS = {"report": "jaxeval.report.cli:main", "reconstruct": "jaxeval.reco
 
 def main() -> None:
     """Console script entry point: ``jaxeval [overrides]`` (Hydra), or ``jaxeval report|reconstruct ...``."""
+    from .logs import quiet_third_party
+
+    quiet_third_party()  # before logging is configured and before mujoco.mjx is imported
     if len(sys.argv) > 1 and sys.argv[1] in SUBCOMMANDS:
         import importlib
 
@@ -202,12 +208,6 @@ def main() -> None:
             print(f"jaxeval: error: {sys.argv[1]} is not available: {exc}", file=sys.stderr)
             raise SystemExit(2) from None
         raise SystemExit(entry(sys.argv[2:]) or 0)
-    try:
-        from .logs import quiet_third_party
-    except ImportError:
-        pass
-    else:
-        quiet_third_party()
     _hydra_main()
 
 
