@@ -1,13 +1,14 @@
 # jaxeval: top-level config. Protocol constants live in the groups below (PROTOCOL.md names).
 defaults:
   - dataset: default
-  - model: probes
+  - model: default      # the probes + the RGB-D baseline (model=probes: probes only)
   - accuracy: default
   - align: coarse_to_fine
   - collision: default
   - stability: default
   - occlusion: default
   - scene: default
+  - efficiency: default
   - _self_
   - profile: quick      # quick: a CPU demo in ~3 minutes | paper: the protocol's constants (use on a GPU)
 

@@ -161,6 +161,12 @@ def evaluate(cfg: DictConfig, run_dir: Path, task_overrides: list[str] | None = 
     tables = Tables.read(run_dir)
     md = write_summary(tables, run_dir, [(type(p), settings.groups[p.name]) for p in plugins],
                        skipped=_skipped(settings, tables, plugins))
+    if "efficiency" in settings.enabled():
+        from .metrics.efficiency import compute_figure
+
+        fig = compute_figure(tables, run_dir / "figures" / "compute.png", settings.groups["efficiency"])
+        if fig is not None:
+            log.info("figure %s", fig)
     if run.summary_print:
         r = ev.report
         print(f"\njaxeval: {len(tables.objects)} rows -> {run_dir / 'results.parquet'} "

@@ -33,6 +33,7 @@ PLUGINS: dict[str, str] = {
     "stability": "jaxeval.metrics.stability:StabilityPlugin",
     "occlusion": "jaxeval.metrics.occlusion:OcclusionPlugin",
     "scene": "jaxeval.metrics.scene:ScenePlugin",
+    "efficiency": "jaxeval.metrics.efficiency:EfficiencyPlugin",
 }
 
 

@@ -12,7 +12,7 @@ from jaxeval.app import evaluate
 from jaxeval.runner import Evaluator
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
-SMALL = ["n_points=2000", "align.n_starts=64", "progress=false", "summary_print=false",
+SMALL = ["model=probes", "n_points=2000", "align.n_starts=64", "progress=false", "summary_print=false",
          "align.stages=[{n_source:128,n_target:512,max_iters:20,keep:8,restart:true},"
          "{n_source:0,n_target:0,max_iters:40,keep:1,restart:true}]"]
 
