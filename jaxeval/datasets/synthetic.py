@@ -313,7 +313,8 @@ class SyntheticObjects:
                 mesh = load_mesh(path)
             else:
                 mesh = _make_by_id(object_id, self.seed)
-                if path is not None:
+                if path is not None:  # read back, so a cached and a fresh mesh are the same object
                     write_ply_f64(path, mesh)
+                    mesh = load_mesh(path)
             self._meshes[object_id] = mesh
         return self._meshes[object_id].copy()
