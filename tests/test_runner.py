@@ -73,10 +73,14 @@ def _shards(run_dir: Path) -> list[Path]:
     return sorted((run_dir / "shards").glob("objects-*.parquet"))
 
 
+# console-script runs share the test run's persistent compilation cache (tests/conftest.py)
+JIT_CACHE = os.environ.get("JAXEVAL_TEST_JIT_CACHE", str(REPO / ".cache" / "jax-tests"))
+
+
 def _cli(args: list[str], cwd: Path, timeout: float = 240) -> subprocess.CompletedProcess:
     exe = [str(JAXEVAL)] if JAXEVAL.exists() else [sys.executable, "-m", "jaxeval.app"]
-    return subprocess.run(exe + args, cwd=cwd, capture_output=True, text=True, timeout=timeout,
-                          env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    return subprocess.run(exe + args + [f"compile_cache={JIT_CACHE}"], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, "JAX_PLATFORMS": "cpu"})
 
 
 @pytest.fixture(scope="module")
@@ -305,7 +309,7 @@ def test_console_script_killed_and_resumed(resume_setup, tmp_path):
     run_dir = tmp_path / "run"
     args = cli + [f"hydra.run.dir={run_dir}"]
     exe = [str(JAXEVAL)] if JAXEVAL.exists() else [sys.executable, "-m", "jaxeval.app"]
-    proc = subprocess.Popen(exe + args, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    proc = subprocess.Popen(exe + args + [f"compile_cache={JIT_CACHE}"], cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             env={**os.environ, "JAX_PLATFORMS": "cpu"})
     deadline = time.monotonic() + 180
     try:
@@ -448,10 +452,20 @@ def test_console_script_exits_2_with_message(tmp_path, args, message):
 
 
 def test_multirun_sweep(tmp_path):
+    """A 4-point Hydra sweep, run by the local joblib launcher (conf/hydra/launcher/local.yaml) in two
+    parallel worker processes when it is installed: one complete run directory per point."""
     sweep = tmp_path / "sweep"
+    try:
+        import hydra_plugins.hydra_joblib_launcher  # noqa: F401
+
+        launcher = ["hydra/launcher=local", "hydra.launcher.n_jobs=2"]
+    except ImportError:
+        launcher = []
     res = _cli(["-m", "model=oracle,inflated", "accuracy.threshold_mm=1,5", "dataset=objects", "dataset.n=2",
-                *SMALL_CLI, f"hydra.sweep.dir={sweep}"], tmp_path, timeout=400)
+                *launcher, *SMALL_CLI, f"hydra.sweep.dir={sweep}"], tmp_path, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
+    if launcher:
+        assert "Joblib" in res.stdout + res.stderr  # the joblib launcher ran the jobs
     jobs = sorted(p.parent for p in sweep.rglob("results.parquet"))
     assert len(jobs) == 4, [str(j) for j in jobs]
     got = {}

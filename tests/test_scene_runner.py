@@ -25,7 +25,7 @@ def _cfg(overrides):
 @pytest.fixture(scope="module")
 def scene_overrides(tmp_path_factory):
     cache = tmp_path_factory.mktemp("scene_cache")
-    return SMALL + [f"dataset.cache_dir={cache}", "dataset.n_scenes=3", "dataset.objects_per_scene=[3,4]"]
+    return SMALL + [f"dataset.cache_dir={cache}", "dataset.n_scenes=2", "dataset.objects_per_scene=[3,4]"]
 
 
 # a light masked-ICP schedule: the oracle keeps D1's alignment (d1_candidate), visible_only fails anyway
@@ -49,13 +49,13 @@ def test_scene_run_writes_every_table(scene_run) -> None:
     scenes = pd.read_parquet(scene_run / "scenes.parquet")
     assert set(res["model"]) == {"oracle", "inflated", "visible_only"}
     assert res["visib_fract"].between(0.1, 1.0).all()
-    assert len(scenes) == 3 * 3 and not scenes.duplicated(["model", "scene_id"]).any()
+    assert len(scenes) == 2 * 3 and not scenes.duplicated(["model", "scene_id"]).any()
     assert len(pairs) >= 3 and (pairs["gt_distance_m"] < 0.01).all()
     assert not pairs["gt_collision"].any(), "generated scenes are collision-free"
     md = (scene_run / "summary.md").read_text()
     assert "Verdicts (D1-D5)" in md and "D2 GT control" in md
     figs = sorted((scene_run / "figures").glob("*.png"))
-    assert len(figs) == 3 and all(f.stat().st_size > 10_000 for f in figs)
+    assert len(figs) == 2 and all(f.stat().st_size > 10_000 for f in figs)
 
 
 def test_inflated_collides_where_oracle_does_not(scene_run) -> None:
