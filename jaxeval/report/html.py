@@ -108,7 +108,7 @@ def write_html(out: str | Path, title: str, verdict_table: pd.DataFrame, figures
                  "<a href='#worst'>worst objects</a> | <a href='#protocol'>protocol</a></nav>")
     parts.append("<h2 id='verdicts'>Verdicts (D1-D5) across the sweep</h2>")
     model_col = list(verdict_table.columns).index("model") if "model" in verdict_table else None
-    parts.append(table_html(verdict_table, "verdicts", links={model_col: "#worst-"} if model_col is not None else None))
+    parts.append(table_html(verdict_table, "verdict-table", links={model_col: "#worst-"} if model_col is not None else None))
     parts.append("<h2 id='figures'>Figures</h2>")
     for name, f in figures.items():
         parts.append(f"<figure id='fig-{_anchor(name)}'><figcaption><b>{html.escape(name)}</b> "
