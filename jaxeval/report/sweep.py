@@ -4,10 +4,10 @@
 directories (any directory below which run directories lie, e.g. ``multirun/scenes``), or several of
 either, and returns a :class:`Sweep`: one long object table (model x dataset x config point x
 object) with the run's identity (``run``: the run directory relative to the common root, ``point``:
-its override string) and **one column per swept config key** (dotted names, e.g.
+its swept overrides) and **one column per swept config key** (dotted names, e.g.
 ``metric.d1_threshold_mm``). Swept keys are the config keys whose values differ between the runs'
-``protocol.json`` cards (so a directory name that cut a value off does not matter), plus every key a
-run's ``.hydra/overrides.yaml`` names. Lists are stored as their JSON text.
+``protocol.json`` cards (so a directory name that cut a value off does not matter), plus the keys of
+the runs' ``.hydra/overrides.yaml`` whose values differ between runs. Lists are stored as JSON text.
 
 Re-thresholding never recomputes a metric:
 
@@ -162,7 +162,10 @@ def load(paths) -> Sweep:
     # swept: keys named by an override or differing between cards; model membership is the
     # ``model`` column already, so ``model.names`` is kept only when it is what differs
     keys = set().union(*[set(f) for f in flat.values()]) if flat else set()
-    swept = set().union(*[set(o) for o in ovr.values()]) if ovr else set()
+    # an override key is swept only where the runs disagree on it (a constant of the whole sweep,
+    # e.g. ``n_points=600`` on every point, is not)
+    okeys = set().union(*[set(o) for o in ovr.values()]) if ovr else set()
+    swept = {k for k in okeys if len({o.get(k) for o in ovr.values()}) > 1}
     for k in keys:
         vals = {json.dumps(_cell(f.get(k)), default=str) for f in flat.values()}
         if len(vals) > 1:
