@@ -79,29 +79,32 @@ def test_centred_chamfer_invariance_and_gradient(mug_clouds):
     p, g = p[:100], g[:120]
     with jax.enable_x64(True):
         P, G = jnp.asarray(p), jnp.asarray(g)
-        base = float(losses.centred_chamfer_loss(P, G))
-        moved = float(losses.centred_chamfer_loss(P + jnp.array([0.3, -0.2, 1.0]), G))
+        cc = jax.jit(losses.centred_chamfer_loss, static_argnames=("variant", "scale", "tile"))
+        base = float(cc(P, G))
+        moved = float(cc(P + jnp.array([0.3, -0.2, 1.0]), G))
         np.testing.assert_allclose(moved, base, rtol=1e-10)
         # equals the plain loss of the centred clouds (scipy reference)
         ref = _ref_chamfer(p - p.mean(0), g - g.mean(0))["cd"]
         np.testing.assert_allclose(base, ref, rtol=1e-9)
         # scale invariance with scale=True; at equal sizes it is the centred loss
-        s1 = float(losses.centred_chamfer_loss(P * 1.7 + 0.1, G, scale=True))
-        s0 = float(losses.centred_chamfer_loss(P, G, scale=True))
+        s1 = float(cc(P * 1.7 + 0.1, G, scale=True))
+        s0 = float(cc(P, G, scale=True))
         np.testing.assert_allclose(s1, s0, rtol=1e-9)
-        assert float(losses.centred_chamfer_loss(P * 1.7, G)) > 2 * base
+        assert float(cc(P * 1.7, G)) > 2 * base
         _fd_check(lambda x: losses.centred_chamfer_loss(x, G, scale=True), P)
         # not rotation invariant (documented): a 90-degree turn about x (across the mug's axis)
         Rx = jnp.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
-        assert float(losses.centred_chamfer_loss(P @ Rx.T, G)) > 1.3 * base
+        assert float(cc(P @ Rx.T, G)) > 1.3 * base
 
 
 def test_chamfer_loss_coincident_points_zero_loss_zero_gradient(mug_clouds):
     _, g = mug_clouds
     with jax.enable_x64(True):
         G = jnp.asarray(g[:60])
-        for variant in losses.VARIANTS:
-            val, grad = jax.jit(jax.value_and_grad(lambda x, v=variant: losses.chamfer_loss(x, G, variant=v)))(G)
+        # every variant in one compiled function: values and gradients at pred == gt
+        vg = jax.jit(lambda x: [jax.value_and_grad(lambda y, v=v: losses.chamfer_loss(y, G, variant=v))(x)
+                                for v in losses.VARIANTS])
+        for val, grad in vg(G):
             assert float(val) == 0.0
             assert np.all(np.isfinite(grad)) and np.all(np.asarray(grad) == 0.0)
         # duplicated points inside one set: still finite
@@ -115,11 +118,10 @@ def test_chamfer_loss_empty_masks(mug_clouds):
     P, G = jnp.asarray(p[:50], jnp.float32), jnp.asarray(g[:60], jnp.float32)
     none_p, none_g = jnp.zeros(50, bool), jnp.zeros(60, bool)
     all_p, all_g = jnp.ones(50, bool), jnp.ones(60, bool)
-    vg = {v: jax.jit(jax.value_and_grad(lambda x, pm, gm, v=v: losses.chamfer_loss(x, G, pm, gm, variant=v)))
-          for v in losses.VARIANTS}
+    vg = jax.jit(lambda x, pm, gm: [jax.value_and_grad(lambda y, v=v: losses.chamfer_loss(y, G, pm, gm, variant=v))(x)
+                                    for v in losses.VARIANTS])
     for pm, gm in ((none_p, all_g), (all_p, none_g), (none_p, none_g)):
-        for variant in losses.VARIANTS:
-            val, grad = vg[variant](P, pm, gm)
+        for val, grad in vg(P, pm, gm):
             assert float(val) == 0.0
             assert np.all(np.asarray(grad) == 0.0)
     assert not bool(losses.valid_pair(none_p, jnp.ones(60, bool)))
@@ -168,20 +170,33 @@ def test_penetration_loss_gradient_float64_and_degenerate(can):
     assert can.contains(pts).all()
     with jax.enable_x64(True):
         V, F = jnp.asarray(can.vertices), jnp.asarray(can.faces, jnp.int32)
-        fm = jnp.ones(len(can.faces), bool)
-        f = jax.jit(lambda x: losses.penetration_loss(x, None, V, F, fm))
-        g = _fd_check(f, jnp.asarray(pts), n_dirs=2, eps=1e-7, rtol=1e-4, atol=1e-9)
+        fm_all = jnp.ones(len(can.faces), bool)
+        pm_all = jnp.ones(6, bool)
+        # one compiled loss (and one gradient) serves every case below
+        loss = jax.jit(lambda x, pm, v, fm: losses.penetration_loss(x, pm, v, F, fm))
+        grad = jax.jit(jax.grad(lambda x, pm, v, fm: losses.penetration_loss(x, pm, v, F, fm), argnums=(0, 2)))
+        X = jnp.asarray(pts)
+        gx, gv = grad(X, pm_all, V, fm_all)
+        assert np.all(np.isfinite(gx)) and np.all(np.isfinite(gv)) and np.any(np.asarray(gv) != 0)
+        vdir = rng.normal(size=X.shape)
+        vdir /= np.linalg.norm(vdir)
+        eps = 1e-7
+        fd = (float(loss(X + eps * vdir, pm_all, V, fm_all)) - float(loss(X - eps * vdir, pm_all, V, fm_all))) / (2 * eps)
+        np.testing.assert_allclose(float(np.sum(np.asarray(gx) * vdir)), fd, rtol=1e-4, atol=1e-9)
+        # w.r.t. the mesh vertices as well (moving the surface outward lowers the depth of inside points)
+        wdir = rng.normal(size=V.shape)
+        wdir /= np.linalg.norm(wdir)
+        fdv = (float(loss(X, pm_all, V + eps * wdir, fm_all)) - float(loss(X, pm_all, V - eps * wdir, fm_all))) / (2 * eps)
+        np.testing.assert_allclose(float(np.sum(np.asarray(gv) * wdir)), fdv, rtol=1e-4, atol=1e-9)
         # the gradient pushes points out: moving against it lowers the loss
-        assert float(f(jnp.asarray(pts) - 1e-3 * g / np.linalg.norm(g))) < float(f(jnp.asarray(pts)))
-        # w.r.t. the mesh vertices too (finite)
-        gv = jax.grad(lambda v: losses.penetration_loss(jnp.asarray(pts), None, v, F, fm))(V)
-        assert np.all(np.isfinite(gv)) and np.any(np.asarray(gv) != 0)
-        # degenerate: a point exactly on a vertex, empty point mask, no valid face
-        on_vertex = V[:3]
-        val, gr = jax.value_and_grad(f)(on_vertex)
-        assert np.isfinite(float(val)) and np.all(np.isfinite(gr))
-        assert float(losses.penetration_loss(jnp.asarray(pts), jnp.zeros(6, bool), V, F, fm)) == 0.0
-        assert float(losses.penetration_loss(jnp.asarray(pts), None, V, F, jnp.zeros(len(can.faces), bool))) == 0.0
+        assert float(loss(X - 1e-3 * gx / np.linalg.norm(gx), pm_all, V, fm_all)) < float(loss(X, pm_all, V, fm_all))
+        # degenerate: points exactly on vertices, empty point mask, no valid face
+        on_vertex = X.at[:3].set(V[:3])
+        val = loss(on_vertex, pm_all, V, fm_all)
+        gx2, gv2 = grad(on_vertex, pm_all, V, fm_all)
+        assert np.isfinite(float(val)) and np.all(np.isfinite(gx2)) and np.all(np.isfinite(gv2))
+        assert float(loss(X, jnp.zeros(6, bool), V, fm_all)) == 0.0
+        assert float(loss(X, pm_all, V, jnp.zeros(len(can.faces), bool))) == 0.0
 
 
 @pytest.mark.slow
