@@ -200,16 +200,16 @@ def test_penetration_loss_gradient_float64_and_degenerate(can):
 
 
 @pytest.mark.slow
-def test_tilt_loss_gradient_finite_differences():
-    """The wrapper's gradient against central differences (float32 MJX; ~90 s compile on 2 cores)."""
-    import trimesh
-
-    prob, v0 = losses.make_tilt_problem(trimesh.creation.box([0.06, 0.04, 0.03]), n_steps=10)
-    val, g = jax.value_and_grad(losses.tilt_loss)(v0, prob)
-    assert np.isfinite(float(val)) and np.all(np.isfinite(g))
+def test_tilt_loss_gradient_finite_differences(ycb):
+    """Through the wrapper, the check tests/test_physics.py makes on the physics module (float32 MJX,
+    a real YCB mesh; the first reverse-mode compile takes ~2 minutes on 2 cores)."""
+    prob, v0 = losses.make_tilt_problem(ycb("006_mustard_bottle"), n_steps=30, perturb_deg=5.0)
+    vg = jax.jit(jax.value_and_grad(losses.tilt_loss))
+    val, g = vg(v0, prob)
+    assert np.isfinite(float(val)) and float(val) > 0 and np.all(np.isfinite(g))
     rng = np.random.default_rng(0)
+    eps = 1e-4
     d = jnp.asarray(rng.normal(size=v0.shape), jnp.float32)
     d = d / jnp.linalg.norm(d)
-    eps = 1e-4
-    fd = (float(losses.tilt_loss(v0 + eps * d, prob)) - float(losses.tilt_loss(v0 - eps * d, prob))) / (2 * eps)
-    np.testing.assert_allclose(float(jnp.sum(g * d)), fd, rtol=0.1, atol=1e-4)
+    fd = (float(vg(v0 + eps * d, prob)[0]) - float(vg(v0 - eps * d, prob)[0])) / (2 * eps)
+    assert float(jnp.sum(g * d)) == pytest.approx(fd, rel=0.05, abs=1e-4)
