@@ -137,5 +137,12 @@ def make_tilt_problem(*args, **kwargs):
     return _make(*args, **kwargs)
 
 
-__all__ = ["chamfer_loss", "centred_chamfer_loss", "penetration_loss", "tilt_loss", "make_tilt_problem",
-           "valid_pair", "VARIANTS"]
+__all__ = [
+    "VARIANTS",
+    "centred_chamfer_loss",
+    "chamfer_loss",
+    "make_tilt_problem",
+    "penetration_loss",
+    "tilt_loss",
+    "valid_pair",
+]

@@ -68,7 +68,7 @@ def test_chamfer_loss_gradient_float64_finite_differences(mug_clouds, variant):
     with jax.enable_x64(True):
         gg = jnp.asarray(g, jnp.float64)
         mask = jnp.asarray(np.arange(len(p)) % 7 != 0)  # some pred points masked out
-        f = lambda x: losses.chamfer_loss(x, gg, mask, None, variant=variant)  # noqa: E731
+        f = lambda x: losses.chamfer_loss(x, gg, mask, None, variant=variant)
         grad = _fd_check(f, jnp.asarray(p, jnp.float64))
         # masked points get no gradient
         assert np.all(grad[~np.asarray(mask)] == 0)

@@ -6,7 +6,6 @@ import os
 from pathlib import Path
 
 import pytest
-
 from report_fixtures import base_config, write_run
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
-
 from report_fixtures import D3_CASES, base_config, write_run, write_sweep
 
-from jaxeval.report import cli, paper, sweep as SW
+from jaxeval.report import cli, paper
+from jaxeval.report import sweep as SW
 
 
 @pytest.fixture(scope="module")
@@ -38,8 +38,7 @@ def test_load_multirun_long_table_with_swept_columns(loaded, sweep_dir):
         assert {"run", "point", "sampling"} <= set(loaded.get(t).columns)
     assert loaded.get("grasps") is None and loaded.get("timing") is None
     # a single run and several paths read the same rows
-    one = SW.load(next(sweep_dir.iterdir()) if (next(sweep_dir.iterdir()) / "results.parquet").exists()
-                  else sorted(p for p in sweep_dir.iterdir() if p.is_dir())[0])
+    one = SW.load(min(p for p in sweep_dir.iterdir() if p.is_dir()))
     assert len(one.runs) == 1 and len(one.objects) == 10
     both = SW.load([p for p in sorted(sweep_dir.iterdir()) if p.is_dir()][:2])
     assert len(both.runs) == 2

@@ -7,7 +7,6 @@ from __future__ import annotations
 import shutil
 
 import pytest
-
 from report_fixtures import write_sweep
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

@@ -26,7 +26,14 @@ import numpy as np
 import pandas as pd
 
 from .html import scene_key, write_html
-from .paper import ReportConfig, annotate, subsets_card, verdict_display, verdicts, write_figures
+from .paper import (
+    ReportConfig,
+    annotate,
+    subsets_card,
+    verdict_display,
+    verdicts,
+    write_figures,
+)
 from .sweep import SweepError, load
 
 
@@ -99,8 +106,9 @@ def worst_objects(o: pd.DataFrame, n: int, pictures: dict[tuple, Path]) -> pd.Da
     return w.drop(columns=["run"]).sort_values(["model", "cd_mm"], ascending=[True, False])
 
 
-def report(paths, out: Path | None = None, cfg: ReportConfig = ReportConfig(), html: bool = True) -> dict:
+def report(paths, out: Path | None = None, cfg: ReportConfig | None = None, html: bool = True) -> dict:
     """Build every output; returns {"out", "figures", "html", "n_objects", "n_runs", "swept"}."""
+    cfg = ReportConfig() if cfg is None else cfg
     paths = [Path(p) for p in paths]
     sweep = load(paths)
     if out is None:

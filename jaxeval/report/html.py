@@ -102,8 +102,8 @@ def write_html(out: str | Path, title: str, verdict_table: pd.DataFrame, figures
     run_cards: run -> protocol.json; worst: rows (point, model, dataset, scene_id, object_id, cd_mm, ...);
     scene_pictures: (run, dataset, scene_id) -> PNG under ``out/figures/scenes/``."""
     out = Path(out)
-    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-             f"<style>{CSS}</style></head><body><h1>{html.escape(title)}</h1>"]
+    parts = [(f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+              f"<style>{CSS}</style></head><body><h1>{html.escape(title)}</h1>")]
     parts.append("<nav><a href='#verdicts'>verdicts</a> | <a href='#figures'>figures</a> | "
                  "<a href='#worst'>worst objects</a> | <a href='#protocol'>protocol</a></nav>")
     parts.append("<h2 id='verdicts'>Verdicts (D1-D5) across the sweep</h2>")

@@ -28,7 +28,7 @@ import numpy as np
 import pandas as pd
 
 from ..stats import share, wilson_interval
-from .sweep import Sweep, d1_pass_at, d3_pass_at, d4_pass_at, d5_pass_at, scene_times
+from .sweep import Sweep, d3_pass_at, d4_pass_at, d5_pass_at, scene_times
 
 GROUP = ["point", "dataset", "model"]
 
@@ -121,7 +121,7 @@ def d4_paper_stat(g: pd.DataFrame, ratio: float, n_boot: int = 1000, seed: int =
     mo, mv = float(np.median(occ)), float(np.median(vis))
     inc = mo / mv - 1.0
     lo, hi = _median_ratio_ci(occ, vis, n_boot, seed)
-    return {"n": int(len(occ)), "median_occluded": mo, "median_visible": mv, "increase": inc,
+    return {"n": len(occ), "median_occluded": mo, "median_visible": mv, "increase": inc,
             "ci_low": lo, "ci_high": hi, "pass": bool(inc <= ratio - 1.0 + 1e-12)}
 
 
@@ -133,7 +133,7 @@ def _d3_cell(g: pd.DataFrame, col: str) -> dict:
     failed = g.loc[on_table, "d3_status"].fillna("") != "ok" if "d3_status" in g else pd.Series(False, v.index)
     # failed objects count as not stable (as verdicts.py); a threshold beyond what was simulated is n/a
     na = v.isna() & ~failed
-    k = int((v[~na] == True).sum())  # noqa: E712
+    k = int((v[~na] == True).sum())
     return share(k, int((~na).sum()), n_na=int(na.sum()))
 
 
@@ -176,7 +176,7 @@ def verdicts(sweep: Sweep, cfg: ReportConfig, objects: pd.DataFrame | None = Non
                     cells[f"D3_{t:g}deg_gt_control"] = _d3_cell(g, f"r_gt_d3_pass_{t:g}")
         if "r_d4_pass" in g:
             ev = g["r_d4_pass"].notna()
-            cells["D4_share"] = share(int((g.loc[ev, "r_d4_pass"] == True).sum()), int(ev.sum()))  # noqa: E712
+            cells["D4_share"] = share(int((g.loc[ev, "r_d4_pass"] == True).sum()), int(ev.sum()))
             ratio = float(g["r_d4_ratio"].iloc[0])
             st = d4_paper_stat(g, ratio, cfg.bootstrap, cfg.seed)
             row["d4_ratio"] = ratio
