@@ -31,13 +31,16 @@ figures:                # per-scene PNGs (depth, masks, placed reconstructions) 
   scale: 0.5            # overlay resolution relative to the camera image
 
 hydra:
+  callbacks:
+    sweep_index:              # <sweep dir>/sweep.json: every job, its overrides and config hash
+      _target_: jaxeval.sweep_index.SweepIndex
   run:
     dir: outputs/${dataset.name}/${jaxeval_dirname:${hydra:job.override_dirname}}
   sweep:
-    dir: multirun/${dataset.name}
+    dir: multirun/${dataset.name}/${jaxeval_sweepname:}
     subdir: ${jaxeval_dirname:${hydra:job.override_dirname}}
   job:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [resume, progress, summary_print, dataset, hydra.verbose]
+        exclude_keys: [resume, progress, summary_print, dataset, hydra.verbose, compile_cache]

@@ -32,17 +32,59 @@ from .types import DEFAULT_BUCKETS
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 
 
+def _split_overrides(name: str) -> list[str]:
+    """``a=1,b=[x,y],c=2`` -> ["a=1", "b=[x,y]", "c=2"] (commas inside brackets or quotes stay)."""
+    out, depth, cur, quote = [], 0, "", None
+    for ch in name:
+        if quote:
+            quote = None if ch == quote else quote
+        elif ch in "'\"":
+            quote = ch
+        elif ch in "[{(":
+            depth += 1
+        elif ch in "]})":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            out.append(cur)
+            cur = ""
+            continue
+        cur += ch
+    return out + [cur] if cur else out
+
+
 def short_dirname(name: str, limit: int = 100) -> str:
-    """Run-directory name from Hydra's override string: kept as is when short, else a readable
-    prefix plus a hash (file systems cap a name at 255 bytes; stage lists get long)."""
+    """Run-directory name from Hydra's override string: kept as is when short; else the overrides that
+    fit are kept readable (shortest first, so swept values like ``model=oracle`` survive a long
+    ``align.stages=[...]``), the rest replaced by a count, and a hash of the whole string makes the
+    name unique (file systems cap a name at 255 bytes)."""
     name = name or "default"
     if len(name) <= limit and "/" not in name:
         return name
     digest = hashlib.sha1(name.encode()).hexdigest()[:10]
-    return f"{name[:limit - 12].replace('/', '_')}-{digest}"
+    items = [i.replace("/", "_") for i in _split_overrides(name)]
+    keep, used = set(), 0
+    for k in sorted(range(len(items)), key=lambda k: len(items[k])):
+        if used + len(items[k]) + 1 > limit - 24:
+            break
+        keep.add(k)
+        used += len(items[k]) + 1
+    parts = [items[k] for k in range(len(items)) if k in keep]
+    dropped = len(items) - len(parts)
+    return ",".join(parts) + (f",+{dropped}" if dropped else "") + f"-{digest}"
+
+
+SWEEP_NAME_EXCLUDE = ("hydra.", "hydra/", "resume=", "progress=", "summary_print=", "dataset=")
+
+
+def sweep_dirname(*_args) -> str:
+    """The folder of one multirun sweep, from the command line's overrides (swept lists included), so
+    the same sweep command resumes in the same folder and another sweep never overwrites its files."""
+    over = [a for a in sys.argv[1:] if not a.startswith("-") and "=" in a and not a.startswith(SWEEP_NAME_EXCLUDE)]
+    return short_dirname(",".join(over), limit=80)
 
 
 OmegaConf.register_new_resolver("jaxeval_dirname", short_dirname, replace=True)
+OmegaConf.register_new_resolver("jaxeval_sweepname", sweep_dirname, replace=True)
 log = logging.getLogger("jaxeval")
 
 VERSIONED = ("jax", "jaxlib", "numpy", "scipy", "trimesh", "pandas", "pyarrow", "hydra-core",

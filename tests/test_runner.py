@@ -468,6 +468,11 @@ def test_multirun_sweep(tmp_path):
         assert "Joblib" in res.stdout + res.stderr  # the joblib launcher ran the jobs
     jobs = sorted(p.parent for p in sweep.rglob("results.parquet"))
     assert len(jobs) == 4, [str(j) for j in jobs]
+    index = json.loads((sweep / "sweep.json").read_text())  # the Hydra callback's index of the sweep
+    assert index["n_jobs"] == index["n_finished"] == 4
+    assert sorted(j["dir"] for j in index["jobs"]) == sorted(j.name for j in jobs)
+    for j in jobs:  # readable names: the swept values survive the long constant overrides
+        assert "model=" in j.name and "accuracy.threshold_mm=" in j.name, j.name
     got = {}
     for job in jobs:
         proto = json.loads((job / "protocol.json").read_text())
