@@ -126,7 +126,7 @@ def _skipped(settings, tables: Tables, plugins) -> dict[str, str]:
                          col.startswith(("d2", "d3", "d4", p.name)) for v in tables.objects[col].dropna().unique()
                          if str(v) != "ok"})
             out[p.name] = "nothing evaluable" + (f" ({', '.join(na)})" if na else "")
-        elif not cells and p.name != "accuracy":
+        elif not cells and p.name != "accuracy" and not type(p).summary(tables, settings.groups[p.name]):
             out[p.name] = "nothing evaluable in this dataset (no scenes, camera or pairs)"
     return out
 
