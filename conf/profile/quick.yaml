@@ -7,12 +7,12 @@ defaults:
   - override /align: quick
 profile_name: quick
 n_points: 2000
-occlusion:                 # a lighter masked-ICP schedule
-  rank_source: 256
-  rank_target: 512
-  rank_iters: 15
-  keep: 4
-  keep_ranked: 2
-  refine_iters: 25
+occlusion:                 # a lighter masked-ICP schedule (tests/test_scene_runner.py: the oracle still keeps
+  rank_source: 128         # D1's alignment and meets D4, visible_only still fails it)
+  rank_target: 256
+  rank_iters: 8
+  keep: 2
+  keep_ranked: 1
+  refine_iters: 15
 scene:                     # scene level: fewer samples per object pair
   pair_points: 2000
