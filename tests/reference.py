@@ -90,3 +90,52 @@ def align_exhaustive_ref(rec: np.ndarray, gt: np.ndarray, scale: float, n_starts
     rmses = np.array([res[2] for res in results])
     best = int(np.argmin(rmses))
     return rmses[best], results[best][0], results[best][1], best, rmses
+
+
+def kabsch_batch_ref(src: np.ndarray, tgt: np.ndarray):
+    """kabsch_ref of S problems at once: src [N, 3], tgt [S, N, 3] -> (R [S, 3, 3], t [S, 3])."""
+    cs, ct = src.mean(0), tgt.mean(1)
+    h = np.einsum("ni,snj->sij", src - cs, tgt - ct[:, None])
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(np.einsum("sji,skj->sik", vt, u)))
+    d[d == 0] = 1.0
+    v = np.transpose(vt, (0, 2, 1)).copy()
+    v[:, :, 2] *= d[:, None]
+    r = np.einsum("sij,skj->sik", v, u)
+    return r, ct - np.einsum("sij,j->si", r, cs)
+
+
+def align_exhaustive_batched_ref(rec: np.ndarray, gt: np.ndarray, scale: float, n_starts: int,
+                                 max_iters: int = 100, rel_tol: float = 1e-5, workers: int = -1):
+    """``align_exhaustive_ref`` with every running start's queries in one cKDTree call (float64,
+    ``workers`` threads): the same procedure (``icp_ref``) step for step. Returns (rmse, R, t, start,
+    all_rmse, iters [S])."""
+    src = scale * (np.asarray(rec, np.float64) - np.asarray(rec, np.float64).mean(0))
+    tgt = np.asarray(gt, np.float64) - np.asarray(gt, np.float64).mean(0)
+    tree = cKDTree(tgt)
+    rot = quat_wxyz_to_matrix(super_fibonacci_ref(n_starts))
+    s = len(rot)
+    r, t = rot.copy(), np.zeros((s, 3))
+
+    def corr(rr, tt):
+        d, idx = tree.query((np.einsum("sij,nj->sni", rr, src) + tt[:, None]).reshape(-1, 3), workers=workers)
+        return idx.reshape(len(rr), -1), np.sqrt(np.mean(d.reshape(len(rr), -1) ** 2, 1))
+
+    idx, rmse = corr(r, t)
+    done = np.zeros(s, bool)
+    iters = np.zeros(s, int)
+    for _ in range(max_iters):
+        live = np.flatnonzero(~done)
+        if len(live) == 0:
+            break
+        r_new, t_new = kabsch_batch_ref(src, tgt[idx[live]])
+        idx_new, rmse_new = corr(r_new, t_new)
+        worse = rmse_new > rmse[live]
+        acc = live[~worse]
+        imp = rmse[acc] - rmse_new[~worse]
+        r[acc], t[acc], idx[acc], rmse[acc] = r_new[~worse], t_new[~worse], idx_new[~worse], rmse_new[~worse]
+        iters[acc] += 1
+        done[live[worse]] = True
+        done[acc[imp <= rel_tol * (rmse[acc] + imp)]] = True
+    best = int(np.argmin(rmse))
+    return rmse[best], r[best], t[best], best, rmse, iters

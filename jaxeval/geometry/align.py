@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from typing import Sequence
 
 import jax
@@ -36,6 +37,10 @@ from .sampling import farthest_point_sampling
 
 # float32 matmuls at full precision: GPUs default to TF32, which picks wrong nearest neighbours
 HI = jax.lax.Precision.HIGHEST
+
+# the exhaustive engine's neighbour search on an accelerator for nn_method="auto" (override for
+# comparisons with JAXEVAL_AUTO_EXHAUSTIVE_NN=brute|pallas)
+AUTO_EXHAUSTIVE_ACCELERATOR = os.environ.get("JAXEVAL_AUTO_EXHAUSTIVE_NN", "grid")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,14 +71,28 @@ class AlignConfig:
     scale_from: str = "vertices"  # "vertices" (the paper) or "samples"
     estimate_scale: bool = True
     tile: int = DEFAULT_TILE
-    nn_method: str = "auto"  # exact nearest neighbours: auto | brute | kdtree | pallas (see geometry.nn)
+    nn_method: str = "auto"  # exact nearest neighbours: auto | brute | kdtree | pallas | grid (see geometry.nn)
     loop: str = "auto"  # ICP loop: device (jittable) | host (needed by kdtree) | auto (follows nn_method)
+    engine: str = "auto"  # exhaustive | coarse_to_fine | auto (exhaustive iff stages is one full-resolution stage)
+    block: int = 64  # exhaustive engine, device loop: live starts per block of the compacted launch
+
+    def engine_resolved(self) -> str:
+        """"exhaustive" or "coarse_to_fine" (``engine="auto"``: exhaustive exactly when the schedule is
+        one full-resolution stage, i.e. the exhaustive procedure itself)."""
+        if self.engine not in ("auto", "exhaustive", "coarse_to_fine"):
+            raise ValueError(f"unknown alignment engine {self.engine!r} (auto | exhaustive | coarse_to_fine)")
+        if self.engine != "auto":
+            return self.engine
+        one_full = len(self.stages) == 1 and self.stages[0].n_source == 0 and self.stages[0].n_target == 0
+        return "exhaustive" if one_full else "coarse_to_fine"
 
     def resolved(self, traced: bool = False) -> "AlignConfig":
         """nn_method and loop made concrete for the default backend; under tracing (jit/vmap of the
         caller) "auto" means a device loop with the fused Pallas kernel on an accelerator and the
         tiled brute force on a CPU (no host callback)."""
         nn = traced_method(self.nn_method) if traced else resolve_method(self.nn_method)
+        if self.nn_method == "auto" and jax.default_backend() != "cpu" and self.engine_resolved() == "exhaustive":
+            nn = AUTO_EXHAUSTIVE_ACCELERATOR  # the grid: cheap near the surface, where ICP spends its iterations
         loop = self.loop if self.loop != "auto" else ("host" if nn == "kdtree" else "device")
         if nn == "kdtree" and loop == "device":
             raise ValueError("nn_method='kdtree' needs loop='host' (see icp)")
@@ -83,7 +102,7 @@ class AlignConfig:
     def exhaustive(n_starts: int = 512, max_iters: int = 50, rel_tol: float = 1e-5, **kw) -> "AlignConfig":
         """Every start at full resolution until convergence (slow; the reference procedure)."""
         return AlignConfig(n_starts=n_starts, stages=(Stage(0, 0, max_iters, 1),), rel_tol=rel_tol,
-                           dedupe_deg=0.0, **kw)
+                           dedupe_deg=0.0, engine="exhaustive", **kw)
 
 
 @jax.tree_util.register_dataclass
@@ -273,6 +292,164 @@ def icp(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, ti
     return r, t, rmse, iters
 
 
+# ----------------------------------------------------------------------------- the exhaustive engine
+# Every start iterated at full resolution to the convergence test of ``icp`` (the same step:
+# ``_fit`` -> nearest neighbours -> ``_rmse`` -> ``_accept``), with the cost following the live starts.
+
+def _bucket(n: int, cap: int) -> int:
+    """Launch size for n live starts: the next power of four (few shapes, few compiles), at most cap."""
+    b = 1
+    while b < n:
+        b *= 4
+    return min(cap, b)
+
+
+def icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, stats=None):
+    """The exhaustive engine on the host (CPU): a k-d tree over the target built once; every iteration
+    runs the jitted ``_fit`` / ``_rmse`` / ``_accept`` on the live starts only (compacted, padded to a
+    power of four), and searches again only the points that may have changed neighbour: each point
+    keeps the position of its last search and a margin (half the gap between its nearest and
+    second-nearest distances, ``HostKDTree.query_margin``); a point that moved less than its margin
+    keeps its neighbour (exact, triangle inequality), every other point is searched again.
+    Same arguments and returns as ``icp``; ``stats`` (a dict, optional) receives the counts of
+    point searches (``searched``), of skipped ones (``skipped``), start-iterations (``steps``) and
+    the seconds spent in the tree (``search_s``)."""
+    import time
+
+    s_, n = r0.shape[0], src.shape[0]
+    tree = HostKDTree(tgt, tgt_mask)
+    valid = np.asarray(src_mask, bool)
+    t_search = 0.0
+    moved0 = np.asarray(_move_jit(src, r0, t0))
+    t1 = time.perf_counter()
+    cur = np.zeros((s_, n), np.int32)
+    margin = np.full((s_, n), np.inf, np.float32)
+    i0, m0 = tree.query_margin(moved0[:, valid].reshape(-1, 3))
+    cur[:, valid], margin[:, valid] = i0.reshape(s_, -1), m0.reshape(s_, -1)
+    t_search += time.perf_counter() - t1
+    qref = np.array(moved0)
+    searched, skipped, steps = int(valid.sum()) * s_, 0, 0
+    r, t = np.array(r0), np.array(t0)
+    rmse = np.array(_rmse_jit(moved0, tgt, jnp.asarray(cur), src_mask))
+    idx = cur.copy()
+    done = np.zeros(s_, bool)
+    iters = np.zeros(s_, np.int32)
+    for _ in range(max_iters):
+        live = np.flatnonzero(~done)
+        if len(live) == 0:
+            break
+        nl = len(live)
+        cap = _bucket(nl, s_)
+        sel = np.concatenate([live, np.full(cap - nl, live[0])])
+        r_new, t_new, moved = _fit_jit(src, src_mask, tgt, jnp.asarray(idx[sel]))
+        mv = np.asarray(moved)[:nl]
+        d2 = np.sum((mv - qref[live]) ** 2, -1)
+        need = valid[None, :] & ~(d2 < np.square(margin[live]))
+        ci, mg, qr = cur[live], margin[live], qref[live]
+        k = int(need.sum())
+        if k:
+            t1 = time.perf_counter()
+            ci[need], mg[need] = tree.query_margin(mv[need])
+            t_search += time.perf_counter() - t1
+            qr[need] = mv[need]
+        cur[live], margin[live], qref[live] = ci, mg, qr
+        searched += k
+        skipped += int(valid.sum()) * nl - k
+        steps += nl
+        idx_new = jnp.asarray(cur[sel])
+        rmse_new = _rmse_jit(moved, tgt, idx_new, src_mask)
+        pad_done = np.concatenate([np.zeros(nl, bool), np.ones(cap - nl, bool)])
+        st = (jnp.int32(0), jnp.asarray(r[sel]), jnp.asarray(t[sel]), jnp.asarray(idx[sel]), jnp.asarray(rmse[sel]),
+              jnp.asarray(pad_done), jnp.asarray(iters[sel]))
+        _, r_s, t_s, idx_s, rmse_s, done_s, it_s = _accept_jit(st, r_new, t_new, idx_new, rmse_new, rel_tol=rel_tol)
+        r[live], t[live] = np.asarray(r_s)[:nl], np.asarray(t_s)[:nl]
+        idx[live], rmse[live] = np.asarray(idx_s)[:nl], np.asarray(rmse_s)[:nl]
+        done[live], iters[live] = np.asarray(done_s)[:nl], np.asarray(it_s)[:nl]
+    if stats is not None:
+        stats.update(searched=searched, skipped=skipped, steps=steps, search_s=t_search)
+    return jnp.asarray(r), jnp.asarray(t), jnp.asarray(rmse), jnp.asarray(iters)
+
+
+def device_searcher(tgt, tgt_mask, nn_method: str, tile: int = DEFAULT_TILE):
+    """``flat [Q, 3] -> idx [Q]`` exact nearest target indices for a device loop, with its target
+    structure built once: the uniform grid (``grid_nn``), the fused kernel's prepared arrays, or the
+    tiled brute force."""
+    if nn_method == "grid":
+        from . import grid_nn
+
+        grid = grid_nn.build(tgt, tgt_mask)
+        return lambda flat: grid_nn.query(grid, flat)
+    if nn_method == "pallas":
+        from . import nn_pallas
+
+        centre, cols = nn_pallas.prepare_ref(tgt, tgt_mask)
+        return lambda flat: nn_pallas.argmin_prepared(flat, centre, cols, None,
+                                                      interpret=jax.default_backend() == "cpu")
+    return lambda flat: nn_index(flat, tgt, tgt_mask, tile, nn_method)
+
+
+def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float,
+                          nn_method: str = "grid", block: int = 64, tile: int = DEFAULT_TILE):
+    """The exhaustive engine as one jittable loop: every iteration sorts the live starts to the front
+    and runs the ICP step (``_fit`` -> search -> ``_rmse`` -> ``_accept``) on ``ceil(live / block)``
+    blocks of ``block`` starts only, so converged starts leave the launch. The target's search
+    structure (``device_searcher``) is built once. Same arguments and returns as ``icp``."""
+    s_, n = r0.shape[0], src.shape[0]
+    b = min(block, s_)
+    nb_max = -(-s_ // b)
+    search = device_searcher(tgt, tgt_mask, nn_method, tile)
+
+    def nn_rows(moved):  # [B, n, 3] -> [B, n]
+        return search(moved.reshape(-1, 3)).reshape(moved.shape[:2])
+
+    def first(blk):  # initial correspondences of one block of starts
+        rr, tt = blk
+        moved = _move(src, rr, tt)
+        idx = nn_rows(moved)
+        return idx, _rmse(moved, tgt, idx, src_mask)
+
+    pad = nb_max * b - s_
+    r_p = jnp.concatenate([r0, jnp.broadcast_to(jnp.eye(3, dtype=r0.dtype), (pad, 3, 3))]) if pad else r0
+    t_p = jnp.concatenate([t0, jnp.zeros((pad, 3), t0.dtype)]) if pad else t0
+    idx0, rmse0 = jax.lax.map(first, (r_p.reshape(nb_max, b, 3, 3), t_p.reshape(nb_max, b, 3)))
+    state = (jnp.int32(0), r_p, t_p, idx0.reshape(-1, n), rmse0.reshape(-1),
+             jnp.arange(nb_max * b) >= s_, jnp.zeros(nb_max * b, jnp.int32))
+
+    def one_block(j, carry):
+        st, order = carry
+        k, r, t, idx, rmse, done, iters = st
+        ids = jax.lax.dynamic_slice(order, (j * b,), (b,))
+        r_new, t_new, moved = _fit(src, src_mask, tgt, idx[ids])
+        idx_new = nn_rows(moved)
+        sub = (k, r[ids], t[ids], idx[ids], rmse[ids], done[ids], iters[ids])
+        _, r_s, t_s, idx_s, rmse_s, done_s, it_s = _accept(sub, r_new, t_new, idx_new,
+                                                           _rmse(moved, tgt, idx_new, src_mask), rel_tol)
+        st = (k, r.at[ids].set(r_s), t.at[ids].set(t_s), idx.at[ids].set(idx_s), rmse.at[ids].set(rmse_s),
+              done.at[ids].set(done_s), iters.at[ids].set(it_s))
+        return st, order
+
+    def step(st):
+        done = st[5]
+        order = jnp.argsort(done, stable=True).astype(jnp.int32)  # live starts first
+        n_blocks = (jnp.sum(~done) + b - 1) // b
+        st, _ = jax.lax.fori_loop(0, n_blocks, one_block, (st, order))
+        return (st[0] + 1,) + st[1:]
+
+    state = jax.lax.while_loop(lambda st: (st[0] < max_iters) & ~jnp.all(st[5]), step, state)
+    _, r, t, _, rmse, _, iters = state
+    return r[:s_], t[:s_], rmse[:s_], iters[:s_]
+
+
+def icp_exhaustive(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, config: "AlignConfig",
+                   stats=None):
+    """The exhaustive engine with ``config``'s (resolved) backend: the host engine for the k-d tree
+    (eager only), else the jittable device engine (``nn_method="auto"`` on an accelerator: the grid)."""
+    if config.loop == "host":
+        return icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters, rel_tol, stats)
+    return icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters, rel_tol, config.nn_method,
+                                 config.block, config.tile)
+
+
 def select_candidates(rmse, r, k: int, dedupe_rad: float):
     """Indices [k] of the k lowest-RMSE candidates, skipping any within ``dedupe_rad`` of a better one
     (fast suppression); if fewer than k survive, the best suppressed ones fill the rest."""
@@ -300,12 +477,13 @@ def _subset(points, mask, n: int):
 
 def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=None,
                  gt_vertices=None, gt_vertex_mask=None, config: AlignConfig = AlignConfig(),
-                 scale=None) -> Alignment:
+                 scale=None, stats=None) -> Alignment:
     """Align one reconstruction sample set to one ground-truth sample set.
 
     rec: [N, 3], gt: [M, 3] surface samples (metres) with masks; optional mesh vertices ([V, 3] +
     masks) for the paper's vertex-PCA scale, or a precomputed ``scale`` (scalar). Returns an
-    unbatched Alignment. With ``config.loop == "host"`` (the CPU k-d tree default) it runs eagerly
+    unbatched Alignment. ``stats`` (dict, optional): the exhaustive host engine's search counts.
+    With ``config.loop == "host"`` (the CPU k-d tree default) it runs eagerly
     and cannot be traced by jit/vmap; use ``loop="device"`` for that."""
     config = config.resolved(traced=isinstance(rec, jax.core.Tracer))
     dtype = rec.dtype
@@ -331,6 +509,15 @@ def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=
     iters = jnp.zeros((config.n_starts,), jnp.int32)
     rmse = None
     dedupe = math.radians(config.dedupe_deg)
+    if config.engine_resolved() == "exhaustive":  # every start at full resolution, to convergence
+        last = config.stages[-1]
+        tol = config.rel_tol if last.rel_tol is None else last.rel_tol
+        r, t, rmse, iters = icp_exhaustive(src, rec_mask, tgt, gt_mask, r, t, last.max_iters, tol, config, stats)
+        best = jnp.argmin(rmse)
+        rb, tb = r[best], t[best]
+        trans = tb + c_gt - s * jnp.matmul(rb, c_rec, precision=HI)
+        return Alignment(scale=s, rotation=rb, translation=trans, rmse=rmse[best], start=start_ids[best],
+                         iters=iters[best])
     for stage in config.stages:
         if stage.restart:  # rank starts, do not move them: survivors rerun from their own start
             r, t = r_starts[start_ids], jnp.zeros_like(t)

@@ -3,6 +3,8 @@
 ``method="pallas"`` is a fused distance+argmin kernel (``nn_pallas``, Triton on GPUs) that never writes the distance
 matrix; ``auto`` picks it on GPUs. ``method="brute"`` is the tiled XLA fallback: it never materialises more than
 [tile, M] distances (any backend).
+``method="grid"`` is the uniform-grid search of ``grid_nn`` (sorted cell lists, exact fallback; cheap for
+queries near the reference surface, built once per reference when used through ``align``).
 ``method="kdtree"`` uses a k-d tree (pykdtree, else scipy's cKDTree; exact, O(N log M)): directly when called eagerly, through
 ``jax.pure_callback`` under tracing; on a CPU it is 20-50x faster than brute force at 10k x 10k. ``method="auto"`` picks kdtree when the
 default backend is the CPU, pallas otherwise. All return the same neighbours (ties aside).
@@ -27,7 +29,7 @@ DEFAULT_TILE = 1024
 HI = jax.lax.Precision.HIGHEST
 
 
-METHODS = ("auto", "brute", "kdtree", "pallas")
+METHODS = ("auto", "brute", "kdtree", "pallas", "grid")
 
 
 # What "auto" picks on an accelerator. The fused Pallas kernel ("pallas") is tested through the
@@ -41,7 +43,7 @@ def resolve_method(method: str) -> str:
     if method == "auto":
         return "kdtree" if jax.default_backend() == "cpu" else AUTO_ACCELERATOR
     if method not in METHODS:
-        raise ValueError(f"unknown nearest-neighbour method {method!r} (auto | brute | kdtree | pallas)")
+        raise ValueError(f"unknown nearest-neighbour method {method!r} (auto | brute | kdtree | pallas | grid)")
     return method
 
 
@@ -82,6 +84,23 @@ class HostKDTree:
         _, i = self._tree.query(query)
         return self.valid[np.asarray(i, np.int64)].astype(np.int32)
 
+    def query_margin(self, query):
+        """(idx [Q] int32, margin [Q] metres): the nearest valid point and half the gap between the
+        nearest and second-nearest distances, shrunk by a float32 safety term. A query that then
+        moves by less than its margin keeps the same nearest neighbour (triangle inequality: the old
+        neighbour is within d1 + delta, every other point beyond d2 - delta), so it need not be
+        searched again (``align.icp_exhaustive_host``). One valid point: margin inf; none: idx 0."""
+        query = np.ascontiguousarray(query, dtype=self._dtype)
+        q = query.shape[0]
+        if self._tree is None:
+            return np.zeros(q, np.int32), np.full(q, np.inf, np.float32)
+        if len(self.valid) < 2:
+            return np.zeros(q, np.int32) + self.valid[0], np.full(q, np.inf, np.float32)
+        d, i = self._tree.query(query, k=2)
+        d = np.asarray(d, np.float64)
+        margin = 0.5 * (d[:, 1] - d[:, 0]) * (1.0 - 1e-4) - 1e-7
+        return self.valid[np.asarray(i[:, 0], np.int64)].astype(np.int32), margin.astype(np.float32)
+
 
 def _kdtree_host(query, ref, ref_mask):
     """Host side of the k-d tree path (numpy in, int32 indices out)."""
@@ -101,6 +120,10 @@ def nn_index(query, ref, ref_mask, tile: int = DEFAULT_TILE, method: str = "auto
         from .nn_pallas import nn_index_pallas
 
         return nn_index_pallas(query, ref, ref_mask, active, interpret=jax.default_backend() == "cpu")
+    if method == "grid":
+        from .grid_nn import nn_index_grid
+
+        return nn_index_grid(query, ref, ref_mask)
     if method == "kdtree":
         if not any(isinstance(a, jax.core.Tracer) for a in (query, ref, ref_mask)):
             return jnp.asarray(_kdtree_host(query, ref, ref_mask))  # eager: no XLA callback at all
