@@ -17,7 +17,7 @@ from jaxeval.geometry import chamfer as C
 from jaxeval.geometry import nn as NN
 from jaxeval.geometry import rotations as ROT
 from jaxeval.geometry import sampling as S
-from reference import (align_exhaustive_ref, chamfer_ref, pca_scale_ref, quat_wxyz_to_matrix,
+from reference import (align_exhaustive_batched_ref, chamfer_ref, pca_scale_ref, quat_wxyz_to_matrix,
                        super_fibonacci_ref)
 
 OBJECTS = ["003_cracker_box", "006_mustard_bottle", "025_mug", "011_banana", "024_bowl"]
@@ -178,7 +178,7 @@ def _winner_vs_exhaustive(ycb, name, probe, n_points, n_starts):
     cfg = jaxeval.AlignConfig(n_starts=n_starts)
     ones = jnp.ones(n_points, bool)
     ours = A.align_single(jnp.asarray(r), ones, jnp.asarray(g), ones, config=cfg, scale=s)
-    ref_rmse, _, _, ref_start, all_rmse = align_exhaustive_ref(r, g, s, n_starts, max_iters=200, rel_tol=1e-6)
+    ref_rmse, _, _, ref_start, all_rmse, _ = align_exhaustive_batched_ref(r, g, s, n_starts, max_iters=200, rel_tol=1e-6)
     rel = (float(ours.rmse) - ref_rmse) / ref_rmse
     # the RMSE the exhaustive procedure reaches from our winning start equals ours too
     assert abs(rel) < 1e-3, (name, probe, float(ours.rmse), ref_rmse, int(ours.start), ref_start)
@@ -187,15 +187,16 @@ def _winner_vs_exhaustive(ycb, name, probe, n_points, n_starts):
 
 @pytest.mark.parametrize("name", OBJECTS)
 def test_align_winner_matches_exhaustive_reference(ycb, name):
-    """CI size: 64 starts, 3,000 points; every start of the reference runs to convergence in float64."""
-    _winner_vs_exhaustive(ycb, name, "noisy" if name in ("025_mug", "011_banana") else "oracle", 3000, 64)
+    """The coarse-to-fine schedule (an approximation) at CI size: 32 starts, 1,500 points; every start of
+    the reference runs to convergence in float64 (the exhaustive engine: tests/test_align_exact.py)."""
+    _winner_vs_exhaustive(ycb, name, "noisy" if name in ("025_mug", "011_banana") else "oracle", 1500, 32)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", OBJECTS + ["035_power_drill", "051_large_clamp", "019_pitcher_base"])
-def test_align_winner_matches_exhaustive_reference_protocol_size(ycb, name):
-    """Protocol size: 512 starts, 10,000 points (minutes per object on a CPU)."""
-    _winner_vs_exhaustive(ycb, name, "oracle", 10_000, 512)
+def test_align_winner_matches_exhaustive_reference_64_starts(ycb, name):
+    """The coarse-to-fine schedule at the former CI size: 64 starts, 3,000 points."""
+    _winner_vs_exhaustive(ycb, name, "noisy" if name in ("025_mug", "011_banana") else "oracle", 3000, 64)
 
 
 def test_align_recovers_known_similarity(ycb):

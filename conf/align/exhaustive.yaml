@@ -1,10 +1,16 @@
-# The reference procedure: every start at full resolution to convergence (slow on CPU).
+# The paper's procedure, exact (PROTOCOL.md 3, the paper profile's default): every one of the 512 starts
+# iterated at full resolution to the convergence test (100 iterations, rel_tol 1e-5). Nothing is
+# pruned; converged starts leave the launch, so the cost follows the live starts (docs/alignment.md).
+# CPU: k-d tree host engine (points whose neighbour cannot have changed are not searched again);
+# accelerators: the jittable compacted loop over the uniform-grid search (geometry/grid_nn.py).
 n_starts: 512
 rel_tol: 1.0e-5
 dedupe_deg: 0.0
 scale_from: vertices
 estimate_scale: true
 tile: 1024
-nn_method: auto
+nn_method: auto            # auto (kdtree on CPU; grid for this engine on accelerators) | brute | kdtree | pallas | grid
+engine: exhaustive         # exhaustive | coarse_to_fine | auto (exhaustive iff one full-resolution stage)
+block: 64                  # device loop: live starts per block of the compacted launch
 stages:
   - {n_source: 0, n_target: 0, max_iters: 100, keep: 1, restart: true}

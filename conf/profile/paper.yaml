@@ -1,5 +1,8 @@
 # @package _global_
-# The paper's protocol constants (PROTOCOL.md): 10,000 surface samples, ICP from 512 starts with the
-# coarse-to-fine schedule of conf/align/coarse_to_fine.yaml. Nothing to override: the groups' own
-# defaults are the protocol. Use on a GPU, or on a CPU with time to spare (minutes per object for D4).
+# The paper's protocol constants (PROTOCOL.md): 10,000 surface samples, ICP from 512 starts, every start
+# iterated at full resolution to convergence (conf/align/exhaustive.yaml: exact, nothing pruned).
+# align=coarse_to_fine is the faster, approximate schedule (it can lose the exhaustive winner on
+# near-symmetric shapes, docs/alignment.md). Minutes per object on a 2-core CPU; milliseconds on a GPU.
+defaults:
+  - override /align: exhaustive
 profile_name: paper

@@ -1,0 +1,93 @@
+"""The exhaustive alignment engine (every start at full resolution to convergence) against the float64
+scipy exhaustive reference of the same procedure (tests/reference.py), on real YCB objects."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxeval
+from jaxeval.geometry import align as A
+from reference import align_exhaustive_batched_ref, pca_scale_ref
+
+OBJECTS = ["024_bowl", "025_mug", "003_cracker_box", "011_banana", "006_mustard_bottle"]
+MAX_ITERS, REL_TOL = 100, 1e-5  # conf/align/exhaustive.yaml
+
+
+def _case(ycb, name, probe, n_points, seed=3):
+    from jaxeval.datasets.base import ObjectRecord, Scene
+    from jaxeval.datasets.probes import make_probe
+
+    gt = ycb(name)
+    rec = make_probe(probe, seed=0).reconstruct(Scene("ycb", None, []), ObjectRecord(name), gt)
+    pts, _ = jaxeval.sample_surface(jaxeval.mesh_batch([gt, rec]), jax.random.key(seed), n=n_points)
+    return np.asarray(pts.points[0]), np.asarray(pts.points[1]), pca_scale_ref(gt.vertices, rec.vertices)
+
+
+def _check_winner(ycb, name, probe, n_points, n_starts, config=None):
+    g, r, s = _case(ycb, name, probe, n_points)
+    cfg = config or A.AlignConfig.exhaustive(n_starts, MAX_ITERS, REL_TOL)
+    assert cfg.engine_resolved() == "exhaustive"
+    ones = jnp.ones(n_points, bool)
+    stats = {}
+    ours = A.align_single(jnp.asarray(r), ones, jnp.asarray(g), ones, config=cfg, scale=s, stats=stats)
+    ref_rmse, _, _, ref_start, all_rmse, _ = align_exhaustive_batched_ref(r, g, s, n_starts, MAX_ITERS, REL_TOL)
+    rel = (float(ours.rmse) - ref_rmse) / ref_rmse
+    msg = (name, probe, float(ours.rmse), ref_rmse, int(ours.start), ref_start)
+    assert abs(rel) < 1e-3, msg
+    # our winning start is the reference's winner, or a second minimum within 0.1% of it
+    assert abs(all_rmse[int(ours.start)] - ref_rmse) / ref_rmse < 1e-3, msg
+    return ours, stats
+
+
+@pytest.mark.parametrize("name", OBJECTS)
+def test_exhaustive_winner_matches_float64_reference(ycb, name):
+    """CI size: 24 starts x 1,200 points, both procedures 100 iterations, rel_tol 1e-5."""
+    _, stats = _check_winner(ycb, name, "noisy" if name in ("025_mug", "011_banana", "024_bowl") else "oracle",
+                             1200, 24)
+    if stats:  # the host engine (CPU k-d tree): converged points are not searched again
+        assert stats["skipped"] > 0 and stats["searched"] > 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", OBJECTS + ["035_power_drill", "051_large_clamp", "019_pitcher_base"])
+def test_exhaustive_winner_matches_float64_reference_paper_size(ycb, name):
+    """The paper's size: 512 starts x 10,000 points (about a minute or two per object on 2 cores)."""
+    _check_winner(ycb, name, "noisy" if name in ("025_mug", "011_banana", "024_bowl") else "oracle", 10_000, 512)
+
+
+def test_device_engines_equal_host_engine(ycb):
+    """The jittable compacted loop (tiled brute force, uniform grid) gives every start the result of the
+    host engine (k-d tree with margin skips): same procedure, same exact neighbours."""
+    g, r, s = _case(ycb, "011_banana", "noisy", 400)
+    src = jnp.asarray(s * (r - r.mean(0)))
+    tgt = jnp.asarray(g - g.mean(0))
+    m = jnp.ones(400, bool)
+    r0 = A.quat_to_matrix(jnp.asarray(A.super_fibonacci(12), jnp.float32))
+    t0 = jnp.zeros((12, 3))
+    host = A.icp_exhaustive_host(src, m, tgt, m, r0, t0, 60, REL_TOL)
+    for nn in ("brute", "grid"):
+        dev = jax.jit(lambda a, b, nn=nn: A.icp_exhaustive_device(a, m, b, m, r0, t0, 60, REL_TOL, nn, block=5))(src, tgt)
+        np.testing.assert_allclose(np.asarray(dev[2]), np.asarray(host[2]), rtol=1e-5, err_msg=nn)
+        np.testing.assert_array_equal(np.asarray(dev[3]), np.asarray(host[3]), err_msg=nn)
+    assert len(set(np.asarray(host[3]).tolist())) > 1  # starts converge at different iterations
+
+
+def test_engine_choice_and_coarse_to_fine_is_named():
+    assert A.AlignConfig().engine_resolved() == "coarse_to_fine"
+    full = A.AlignConfig(stages=(A.Stage(0, 0, 100, 1),))
+    assert full.engine_resolved() == "exhaustive"  # one full-resolution stage is the exhaustive procedure
+    assert dataclasses.replace(full, engine="coarse_to_fine").engine_resolved() == "coarse_to_fine"
+    with pytest.raises(ValueError, match="engine"):
+        dataclasses.replace(full, engine="fast").engine_resolved()
+    import yaml
+    from pathlib import Path
+
+    conf = Path(__file__).resolve().parents[1] / "conf"
+    ex = yaml.safe_load((conf / "align" / "exhaustive.yaml").read_text())
+    assert ex["engine"] == "exhaustive" and len(ex["stages"]) == 1 and ex["n_starts"] == 512
+    paper = (conf / "profile" / "paper.yaml").read_text()
+    assert "override /align: exhaustive" in paper
