@@ -1,7 +1,7 @@
 """Benchmarks of the D1 kernels against references run in the same process.
 
     python -m jaxeval.bench chamfer --pairs 64            # (a) batched Chamfer, 10k x 10k pairs
-    python -m jaxeval.bench align --object 024_bowl       # (b) one object, 512 starts x 10k points
+    python -m jaxeval.bench align --object 024_bowl,025_mug   # (b) exhaustive vs pruned vs float64 scipy, per object
     python -m jaxeval.bench d1 --objects 177 --check-exhaustive   # (c) the whole D1 protocol, YCB-sized set
     python -m jaxeval.bench WORKLOAD ...                  # any module jaxeval/bench/WORKLOAD.py with main(argv)
 
@@ -130,6 +130,74 @@ def bench_chamfer(args) -> dict:
 # ----------------------------------------------------------------------------- (b) align
 
 def bench_align(args) -> dict:
+    """Per object (``--object``, comma-separated): the exhaustive engine (every start at full
+    resolution), the old pruned coarse-to-fine schedule and the float64 scipy exhaustive reference
+    (cKDTree, all cores), in one run; winners, RMSE gaps to the reference, search statistics.
+    ``--steps`` runs the former single-object kernel comparison instead (``bench_align_steps``)."""
+    if args.steps:
+        return bench_align_steps(args)
+    from ..geometry import align as A
+    from ..metrics import accuracy
+    from . import protocol as P
+
+    models = P.load_models(args.models)
+    names = args.object.split(",")
+    probes = args.probe.split(",")
+    exh = A.AlignConfig.exhaustive(args.starts, args.max_iters, 1e-5)
+    c2f = A.AlignConfig(n_starts=args.starts)
+    on_cpu = jax.default_backend() == "cpu"
+    rows = {k: [] for k in ("jaxeval exhaustive", "jaxeval coarse-to-fine (pruned)", "scipy float64 exhaustive (all cores)")}
+    per_object = []
+    for name in names:
+        for probe in probes:
+            it = [x for x in P.protocol_set(models, 126) if x.object_id == name and x.probe == probe][0]
+            cfg = accuracy.D1Config(n_points=args.points, align=exh)
+            g = P.sample_set([it.gt], [0], cfg, 1)
+            r = P.sample_set([it.rec], [1000], cfg, 1)
+            scale = A.scale_from_sigmas(jnp.asarray(g[3][0]), jnp.asarray(r[3][0]))
+            rec, gt = jnp.asarray(r[0][0]), jnp.asarray(g[0][0])
+            ones = jnp.ones(rec.shape[0], bool)
+            rec_o = {"object": f"{name}/{probe}"}
+            stats = {}
+            if on_cpu:  # eager: the host engine (k-d tree), timed once (compiles are a few seconds)
+                t0 = time.perf_counter()
+                al = A.align_single(rec, ones, gt, ones, config=exh, scale=scale, stats=stats)
+                float(al.rmse)
+                t_exh = time.perf_counter() - t0
+            else:
+                acfg = exh.resolved(traced=True)
+                f = jax.jit(lambda a, b, s: A.align_single(a, ones, b, ones, config=acfg, scale=s))
+                t_exh = statistics.median(_timeit(lambda: f(rec, gt, scale), args.repeat))
+                al = f(rec, gt, scale)
+            rows["jaxeval exhaustive"].append(t_exh)
+            rec_o["exhaustive"] = (float(al.rmse), int(al.start), t_exh)
+            if stats:
+                pts = stats["steps"] * int(ones.sum()) + args.starts * int(ones.sum())
+                rec_o["searched_share"] = stats["searched"] / pts
+                rec_o["search_time_share"] = stats["search_s"] / t_exh
+                rec_o["start_iterations"] = stats["steps"]
+            t0 = time.perf_counter()
+            al2 = A.align_single(rec, ones, gt, ones, config=c2f, scale=scale)
+            float(al2.rmse)
+            t_c2f = time.perf_counter() - t0
+            rows["jaxeval coarse-to-fine (pruned)"].append(t_c2f)
+            rec_o["coarse_to_fine"] = (float(al2.rmse), int(al2.start), t_c2f)
+            t0 = time.perf_counter()
+            ref = P.scipy_pipeline(np.asarray(rec), np.asarray(gt), float(scale), exh)
+            t_ref = time.perf_counter() - t0
+            rows["scipy float64 exhaustive (all cores)"].append(t_ref)
+            rec_o["reference"] = (ref["rmse"], ref["start"], t_ref)
+            rec_o["gap_exhaustive"] = (float(al.rmse) - ref["rmse"]) / ref["rmse"]
+            rec_o["gap_coarse_to_fine"] = (float(al2.rmse) - ref["rmse"]) / ref["rmse"]
+            rec_o["speedup_vs_reference"] = t_ref / t_exh
+            per_object.append(rec_o)
+            print(rec_o, flush=True)
+    return {"workload": "align", "points": args.points, "starts": args.starts, "max_iters": args.max_iters,
+            "unit": "seconds per object", "times": rows, "objects": per_object,
+            "reference": "scipy float64 exhaustive (all cores)"}
+
+
+def bench_align_steps(args) -> dict:
     from ..geometry import align as A
     from ..geometry import nn as NN
     from ..metrics import accuracy
@@ -350,7 +418,9 @@ def main(argv=None) -> None:
     ap.add_argument("--probe", default="noisy", help="align: its probe model")
     ap.add_argument("--starts", type=int, default=512)
     ap.add_argument("--batch", type=int, default=0, help="d1: items per launch (0: jaxeval.batching auto)")
-    ap.add_argument("--exhaustive", action="store_true", help="align: also time the exhaustive procedure")
+    ap.add_argument("--exhaustive", action="store_true", help="align --steps: also time the exhaustive procedure")
+    ap.add_argument("--steps", action="store_true", help="align: the former one-object kernel comparison")
+    ap.add_argument("--max-iters", type=int, default=100, help="align: the exhaustive procedure's iterations")
     ap.add_argument("--check-exhaustive", action="store_true", help="d1: every winner vs the exhaustive procedure")
     ap.add_argument("--exhaustive-batch", type=int, default=8)
     ap.add_argument("--ref-objects", type=int, default=2, help="d1: objects timed with the scipy reference")
