@@ -146,7 +146,8 @@ def bench_align(args) -> dict:
     exh = A.AlignConfig.exhaustive(args.starts, args.max_iters, 1e-5)
     c2f = A.AlignConfig(n_starts=args.starts)
     on_cpu = jax.default_backend() == "cpu"
-    rows = {k: [] for k in ("jaxeval exhaustive", "jaxeval coarse-to-fine (pruned)", "scipy float64 exhaustive (all cores)")}
+    rows = {k: [] for k in ("jaxeval exhaustive", "jaxeval coarse-to-fine (pruned)", "scipy float64 exhaustive (all cores)")
+            if not (args.no_reference and k.startswith("scipy"))}
     per_object = []
     for name in names:
         for probe in probes:
@@ -176,12 +177,22 @@ def bench_align(args) -> dict:
                 rec_o["searched_share"] = stats["searched"] / pts
                 rec_o["search_time_share"] = stats["search_s"] / t_exh
                 rec_o["start_iterations"] = stats["steps"]
-            t0 = time.perf_counter()
-            al2 = A.align_single(rec, ones, gt, ones, config=c2f, scale=scale)
-            float(al2.rmse)
-            t_c2f = time.perf_counter() - t0
+            if on_cpu:
+                t0 = time.perf_counter()
+                al2 = A.align_single(rec, ones, gt, ones, config=c2f, scale=scale)
+                float(al2.rmse)
+                t_c2f = time.perf_counter() - t0
+            else:
+                ccfg = c2f.resolved(traced=True)
+                f2 = jax.jit(lambda a, b, s: A.align_single(a, ones, b, ones, config=ccfg, scale=s))
+                t_c2f = statistics.median(_timeit(lambda: f2(rec, gt, scale), args.repeat))
+                al2 = f2(rec, gt, scale)
             rows["jaxeval coarse-to-fine (pruned)"].append(t_c2f)
             rec_o["coarse_to_fine"] = (float(al2.rmse), int(al2.start), t_c2f)
+            if args.no_reference:  # on a GPU host: the float64 reference is CPU work (minutes); skip it
+                per_object.append(rec_o)
+                print(rec_o, flush=True)
+                continue
             t0 = time.perf_counter()
             ref = P.scipy_pipeline(np.asarray(rec), np.asarray(gt), float(scale), exh)
             t_ref = time.perf_counter() - t0
@@ -420,6 +431,7 @@ def main(argv=None) -> None:
     ap.add_argument("--batch", type=int, default=0, help="d1: items per launch (0: jaxeval.batching auto)")
     ap.add_argument("--exhaustive", action="store_true", help="align --steps: also time the exhaustive procedure")
     ap.add_argument("--steps", action="store_true", help="align: the former one-object kernel comparison")
+    ap.add_argument("--no-reference", action="store_true", help="align: skip the float64 scipy reference")
     ap.add_argument("--max-iters", type=int, default=100, help="align: the exhaustive procedure's iterations")
     ap.add_argument("--check-exhaustive", action="store_true", help="d1: every winner vs the exhaustive procedure")
     ap.add_argument("--exhaustive-batch", type=int, default=8)
