@@ -172,6 +172,8 @@ def bench_align(args) -> dict:
                 al = f(rec, gt, scale)
             rows["jaxeval exhaustive"].append(t_exh)
             rec_o["exhaustive"] = (float(al.rmse), int(al.start), t_exh)
+            print(f"{name}/{probe} exhaustive: {t_exh:.1f} s, rmse {float(al.rmse):.6e}, start {int(al.start)}, {stats}",
+                  flush=True)
             if stats:
                 pts = stats["steps"] * int(ones.sum()) + args.starts * int(ones.sum())
                 rec_o["searched_share"] = stats["searched"] / pts
@@ -189,6 +191,8 @@ def bench_align(args) -> dict:
                 al2 = f2(rec, gt, scale)
             rows["jaxeval coarse-to-fine (pruned)"].append(t_c2f)
             rec_o["coarse_to_fine"] = (float(al2.rmse), int(al2.start), t_c2f)
+            print(f"{name}/{probe} coarse-to-fine: {t_c2f:.1f} s, rmse {float(al2.rmse):.6e}, start {int(al2.start)}",
+                  flush=True)
             if args.no_reference:  # on a GPU host: the float64 reference is CPU work (minutes); skip it
                 per_object.append(rec_o)
                 print(rec_o, flush=True)
