@@ -304,31 +304,39 @@ def _bucket(n: int, cap: int) -> int:
     return min(cap, b)
 
 
-def icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, stats=None):
+CACHE_K = 6  # host engine: nearest target points listed per source point at its last search
+
+
+def icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, stats=None,
+                        cache_k: int = CACHE_K, chunk: int = 32):
     """The exhaustive engine on the host (CPU): a k-d tree over the target built once; every iteration
     runs the jitted ``_fit`` / ``_rmse`` / ``_accept`` on the live starts only (compacted, padded to a
-    power of four), and searches again only the points that may have changed neighbour: each point
-    keeps the position of its last search and a margin (half the gap between its nearest and
-    second-nearest distances, ``HostKDTree.query_margin``); a point that moved less than its margin
-    keeps its neighbour (exact, triangle inequality), every other point is searched again.
-    Same arguments and returns as ``icp``; ``stats`` (a dict, optional) receives the counts of
-    point searches (``searched``), of skipped ones (``skipped``), start-iterations (``steps``) and
-    the seconds spent in the tree (``search_s``)."""
+    power of four), and searches the tree again only for points whose neighbour it cannot certify:
+    each point keeps the position of its last search, its ``cache_k`` nearest target points there and
+    the radius beyond which every other target point lies (``HostKDTree.query_k``); after a move by
+    delta, the best listed point is the exact nearest neighbour if it is closer than radius - delta
+    (triangle inequality), else the point is searched again. Same arguments and returns as ``icp``;
+    ``stats`` (a dict, optional) receives the counts of tree searches (``searched``), certified
+    skips (``skipped``), start-iterations (``steps``) and the seconds in the tree (``search_s``)."""
     import time
 
     s_, n = r0.shape[0], src.shape[0]
     tree = HostKDTree(tgt, tgt_mask)
+    tgt_np = np.asarray(tgt)
     valid = np.asarray(src_mask, bool)
+    nv = int(valid.sum())
     t_search = 0.0
     moved0 = np.asarray(_move_jit(src, r0, t0))
     t1 = time.perf_counter()
-    cur = np.zeros((s_, n), np.int32)
-    margin = np.full((s_, n), np.inf, np.float32)
-    i0, m0 = tree.query_margin(moved0[:, valid].reshape(-1, 3))
-    cur[:, valid], margin[:, valid] = i0.reshape(s_, -1), m0.reshape(s_, -1)
+    i0, rad0 = tree.query_k(moved0[:, valid].reshape(-1, 3), cache_k)
+    kk = i0.shape[1]
+    cache = np.zeros((s_, n, kk), np.int32)
+    radius = np.full((s_, n), np.inf, np.float32)
+    cache[:, valid], radius[:, valid] = i0.reshape(s_, nv, kk), rad0.reshape(s_, nv)
     t_search += time.perf_counter() - t1
+    cur = cache[:, :, 0].copy()
     qref = np.array(moved0)
-    searched, skipped, steps = int(valid.sum()) * s_, 0, 0
+    searched, skipped, steps = nv * s_, 0, 0
     r, t = np.array(r0), np.array(t0)
     rmse = np.array(_rmse_jit(moved0, tgt, jnp.asarray(cur), src_mask))
     idx = cur.copy()
@@ -342,19 +350,29 @@ def icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, re
         cap = _bucket(nl, s_)
         sel = np.concatenate([live, np.full(cap - nl, live[0])])
         r_new, t_new, moved = _fit_jit(src, src_mask, tgt, jnp.asarray(idx[sel]))
-        mv = np.asarray(moved)[:nl]
-        d2 = np.sum((mv - qref[live]) ** 2, -1)
-        need = valid[None, :] & ~(d2 < np.square(margin[live]))
-        ci, mg, qr = cur[live], margin[live], qref[live]
-        k = int(need.sum())
-        if k:
-            t1 = time.perf_counter()
-            ci[need], mg[need] = tree.query_margin(mv[need])
-            t_search += time.perf_counter() - t1
-            qr[need] = mv[need]
-        cur[live], margin[live], qref[live] = ci, mg, qr
-        searched += k
-        skipped += int(valid.sum()) * nl - k
+        mv_all = np.asarray(moved)
+        for c0 in range(0, nl, chunk):
+            rows = live[c0:c0 + chunk]
+            mv = mv_all[c0:c0 + len(rows)]
+            cand = cache[rows]  # [c, n, k]
+            cd2 = np.sum((mv[:, :, None, :] - tgt_np[cand]) ** 2, -1)
+            j = np.argmin(cd2, -1)
+            best = np.sqrt(np.take_along_axis(cd2, j[..., None], -1)[..., 0])
+            delta = np.sqrt(np.sum((mv - qref[rows]) ** 2, -1))
+            ci = np.take_along_axis(cand, j[..., None], -1)[..., 0]
+            need = valid[None, :] & ~(best + delta < radius[rows])
+            k = int(need.sum())
+            if k:
+                t1 = time.perf_counter()
+                ii, rr = tree.query_k(mv[need], cache_k)
+                t_search += time.perf_counter() - t1
+                ci[need] = ii[:, 0]
+                cand[need], qr, rd = ii, qref[rows], radius[rows]
+                qr[need], rd[need] = mv[need], rr
+                cache[rows], qref[rows], radius[rows] = cand, qr, rd
+            cur[rows] = ci
+            searched += k
+            skipped += nv * len(rows) - k
         steps += nl
         idx_new = jnp.asarray(cur[sel])
         rmse_new = _rmse_jit(moved, tgt, idx_new, src_mask)

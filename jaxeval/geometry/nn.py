@@ -84,6 +84,22 @@ class HostKDTree:
         _, i = self._tree.query(query)
         return self.valid[np.asarray(i, np.int64)].astype(np.int32)
 
+    def query_k(self, query, k: int):
+        """(idx [Q, k'] int32 of the k' = min(k, valid) nearest valid points, nearest first; radius [Q]
+        metres: the k'-th distance shrunk by a float32 safety term, inf when every valid point is
+        listed). Every valid point not listed is at least ``radius`` from the query, so a query moved
+        by delta whose best listed point is closer than ``radius - delta`` has that point as its
+        nearest neighbour (``align.icp_exhaustive_host``)."""
+        query = np.ascontiguousarray(query, dtype=self._dtype)
+        q = query.shape[0]
+        if self._tree is None:
+            return np.zeros((q, 1), np.int32), np.full(q, np.inf, np.float32)
+        kk = min(k, len(self.valid))
+        d, i = self._tree.query(query, k=kk)
+        d, i = np.asarray(d, np.float64).reshape(q, kk), np.asarray(i, np.int64).reshape(q, kk)
+        radius = d[:, -1] * (1.0 - 1e-5) - 1e-7 if kk < len(self.valid) else np.full(q, np.inf)
+        return self.valid[i].astype(np.int32), radius.astype(np.float32)
+
     def query_margin(self, query):
         """(idx [Q] int32, margin [Q] metres): the nearest valid point and half the gap between the
         nearest and second-nearest distances, shrunk by a float32 safety term. A query that then
