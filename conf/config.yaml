@@ -3,7 +3,7 @@ defaults:
   - dataset: default
   - model: default      # the probes + the RGB-D baseline (model=probes: probes only)
   - accuracy: default
-  - align: coarse_to_fine
+  - align: exhaustive     # the exact procedure (align=coarse_to_fine: the pruned approximation; profile=quick: align/quick)
   - collision: default
   - stability: default
   - occlusion: default
