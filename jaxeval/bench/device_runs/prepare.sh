@@ -10,7 +10,8 @@ mkdir -p .whl .gpu_d1
 P="--no-deps --only-binary=:all: --python-version 3.12 --implementation cp --platform manylinux_2_28_x86_64
    --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 --platform any -d .whl"
 for n in mujoco==4.0.1 mujoco-core==4.0.1 mujoco-mjx==3.17.0 glfw pyopengl trimesh python-fcl "manifold3d<4" pykdtree \
-         rtree hydra-core omegaconf==2.3.0 optax chex toolz absl-py etils tqdm pandas networkx pyyaml; do
+         rtree hydra-core omegaconf==2.3.0 optax chex toolz absl-py etils tqdm pandas networkx pyyaml \
+         psutil coacd statsmodels patsy; do
   python3 -m pip download -q $P "$n"
 done
 python3 -m pip wheel -q --no-deps -w .whl antlr4-python3-runtime==4.9.3  # hydra's parser: an sdist, built here
