@@ -29,6 +29,7 @@ PALM_HEIGHT = 0.0584  # m, flange to finger base
 PALM_HALF = (0.1025, 0.0315, PALM_HEIGHT / 2)  # m, half extents x (closing axis), y, z
 FINGER_HALF = (0.006, 0.010, None)  # thickness/2 (x), width/2 (y); length below
 FINGER_TIP_BEYOND_TCP = 0.008  # m
+HAND_MASS = 0.73  # kg (Panda hand with fingers, published)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,6 +111,46 @@ def boxes_collide(R, t, box_c, box_h, tris, face_mask, tile: int = 512):
     return acc
 
 
+def face_spheres(tris):
+    """tris [F, 3, 3] -> (centroids [F, 3], bounding radii [F]) for the broad phase of ``hand_collides``."""
+    c = jnp.mean(tris, -2)
+    return c, jnp.max(jnp.linalg.norm(tris - c[..., None, :], axis=-1), -1)
+
+
+@functools.partial(jax.jit, static_argnames=("k_max",))
+def hand_collides(R, t, box_c, box_h, tris, face_mask, k_max: int = 512):
+    """``boxes_collide`` with a broad phase: R [P, 3, 3], t [P, 3], box_c, box_h [K, 3], tris [F, 3, 3],
+    face_mask [F] -> (collides [P, K] bool, overflow [P, K] bool).
+
+    Per box: a triangle whose centroid lies inside the box collides (certain); a triangle whose
+    bounding sphere misses the box cannot; the rest (at most ``k_max`` per box and pose, gathered)
+    get the exact separating-axis test. ``overflow`` marks (pose, box) pairs with more than
+    ``k_max`` such triangles and no certain hit: their verdict is incomplete and the caller must
+    rerun them with ``boxes_collide`` (jaxeval.metrics.grasp does)."""
+    f = tris.shape[0]
+    cen, rad = face_spheres(tris)
+    centre = t[:, None, :] + jnp.einsum("pij,kj->pki", R, box_c)  # [P, K, 3]
+    w = jnp.einsum("pji,pkfj->pkfi", R, cen[None, None] - centre[:, :, None, :])  # [P, K, F, 3]
+    ex = jnp.maximum(jnp.abs(w) - box_h[None, :, None, :], 0.0)
+    near = jnp.sum(ex * ex, -1) <= (rad * rad)[None, None]
+    inside = jnp.all(jnp.abs(w) <= box_h[None, :, None, :], -1)
+    certain = jnp.any(inside & face_mask[None, None], -1)
+    cand = near & ~inside & face_mask[None, None]
+    count = jnp.sum(cand, -1)
+
+    def pick(c):
+        return jnp.nonzero(c, size=k_max, fill_value=f)[0]
+
+    idx = jax.vmap(jax.vmap(pick))(cand)  # [P, K, k_max]
+    valid = idx < f
+    tri = jnp.concatenate([tris, tris[:1]], 0)[idx]  # [P, K, k_max, 3, 3]
+    d = tri - centre[:, :, None, None, :]
+    wt = jnp.einsum("pji,pktvj->pktvi", R, d)
+    hit = jnp.any(_sat_sep(wt, box_h[None, :, None, :]) & valid, -1)
+    collides = certain | hit
+    return collides, (count > k_max) & ~collides
+
+
 # ----------------------------------------------------------------------------------------------
 # MuJoCo model of the shake test (host side: builds an MjModel; shake.py batches it in MJX)
 
@@ -118,7 +159,7 @@ class ShakeConfig:
     """Constants of the close-lift-shake test (hashable: part of jit static arguments)."""
 
     timestep: float = 0.002  # s
-    close_time: float = 0.4  # s, fingers close (gravity off: the object floats in the open hand)
+    close_time: float = 0.5  # s, fingers close (gravity off: the object floats in the open hand)
     lift_time: float = 0.4  # s, gravity on, hand lifts against it along -approach
     lift_speed: float = 0.1  # m/s
     shake_time: float = 2.0  # s, translate along the approach and rotate, reversing every half period
@@ -127,7 +168,7 @@ class ShakeConfig:
     shake_ang_speed: float = 1.5  # rad/s about the hand's y axis
     grip_force: float = 70.0  # N per finger (Panda continuous force)
     finger_kp: float = 10000.0  # N/m position servo gain (saturates at grip_force beyond 7 mm)
-    finger_damping: float = 40.0  # N s/m
+    finger_damping: float = 700.0  # N s/m: free closing speed grip_force / damping = 0.1 m/s (Panda: up to 0.1 m/s)
     finger_mass: float = 0.05  # kg
     friction: tuple[float, float, float] = (1.0, 0.005, 0.0001)
     condim: int = 3
@@ -136,8 +177,14 @@ class ShakeConfig:
     max_pieces: int = 4  # convex pieces per object (padded with 0.5 mm dummies inside piece 0)
     iterations: int = 4
     ls_iterations: int = 8
+    hold_damping: tuple[float, float] = (1000.0, 10.0)  # N s/m, N m s/rad on the object's free joint
+    # during the close only: the object is held as if resting on a support, released at the lift
+    weld_timeconst: float = 0.01  # s, wrist weld to the mocap target
+    impratio: float = 1.0
+    cone: str = "elliptic"  # elliptic: pyramidal lets a held object creep out
+    solref_timeconst: float = 0.02  # s, hand-object contacts (MuJoCo default; 0.004 made the 70 N squeeze jitter)
     min_gap: float = 0.001  # m: a finger gap at or below this at the end = nothing held
-    width_tol: float = 0.005  # m: libfranka grasp() epsilon; |closed width - planned width| above fails (None: off)
+    width_tol: float | None = 0.008  # m: libfranka grasp() epsilon (5 mm) + ~3 mm soft-contact penetration at 70 N; None: off
 
     @property
     def n_close(self) -> int:
@@ -159,27 +206,37 @@ class ShakeConfig:
 def hand_trajectory(cfg: ShakeConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The hand's mocap trajectory shared by every grasp: per step (pos [T, 3], quat wxyz [T, 4],
     gravity_on [T] bool). World = hand frame at t = 0 with gravity along +z (the approach points down,
-    the hand lifts along -z). Shake: velocity -/+ shake_speed along z and angular velocity
-    +/- shake_ang_speed about y, reversing every ``shake_half_period``; rotation about the TCP."""
+    the hand lifts along -z). Lift: velocity ramps as sin^2 to ``lift_speed`` and back over
+    ``lift_time``. Shake: velocity ``shake_speed sin(pi t / half_period)`` along -z and angular velocity
+    ``shake_ang_speed sin(pi t / half_period)`` about y (both reverse every ``shake_half_period``,
+    smoothly: a mocap body cannot follow a velocity step), rotating about the TCP."""
     dt = cfg.timestep
     T = cfg.n_steps
-    pos = np.zeros((T, 3))
-    ang = np.zeros(T)
-    z, a = 0.0, 0.0
-    for k in range(T):
-        tk = (k + 1) * dt
-        if k >= cfg.n_close and k < cfg.n_close + cfg.n_lift:
-            z -= cfg.lift_speed * dt
-        elif k >= cfg.n_close + cfg.n_lift:
-            ts = tk - (cfg.n_close + cfg.n_lift) * dt
-            sgn = 1.0 if int(np.floor((ts - 1e-9) / cfg.shake_half_period)) % 2 == 0 else -1.0
-            z -= sgn * cfg.shake_speed * dt
-            a += sgn * cfg.shake_ang_speed * dt
-        pos[k] = (0.0, 0.0, z)
-        ang[k] = a
+    k = np.arange(T)
+    tk = (k + 0.5) * dt
+    v = np.zeros(T)
+    w = np.zeros(T)
+    lift = (k >= cfg.n_close) & (k < cfg.n_close + cfg.n_lift)
+    tl = tk - cfg.n_close * dt
+    v[lift] = -2.0 * cfg.lift_speed * np.sin(np.pi * tl[lift] / max(cfg.lift_time, 1e-9)) ** 2
+    sh = k >= cfg.n_close + cfg.n_lift
+    ts = tk - (cfg.n_close + cfg.n_lift) * dt
+    v[sh] = -cfg.shake_speed * np.sin(np.pi * ts[sh] / cfg.shake_half_period)
+    w[sh] = cfg.shake_ang_speed * np.sin(np.pi * ts[sh] / cfg.shake_half_period)
+    z = np.cumsum(v) * dt
+    ang = np.cumsum(w) * dt
+    pos = np.stack([np.zeros(T), np.zeros(T), z], -1)
     quat = np.stack([np.cos(ang / 2), np.zeros(T), np.sin(ang / 2), np.zeros(T)], -1)
-    grav = np.arange(T) >= cfg.n_close
+    grav = k >= cfg.n_close  # also "released": the hold damping is off from here on
     return pos, quat, grav
+
+
+def hold_damping(mj, cfg: ShakeConfig) -> np.ndarray:
+    """dof_damping [nv] during the close: ``hold_damping`` on the object's free joint (last 6 dofs)."""
+    d = np.array(mj.dof_damping, np.float64)
+    d[-6:-3] = cfg.hold_damping[0]  # the object's free joint is the last joint (its dofs come last)
+    d[-3:] = cfg.hold_damping[1]
+    return d
 
 
 def build_shake_mjmodel(pieces, mass: float, com: np.ndarray, inertia: np.ndarray, cfg: ShakeConfig):
@@ -196,25 +253,54 @@ def build_shake_mjmodel(pieces, mass: float, com: np.ndarray, inertia: np.ndarra
     spec.option.iterations = cfg.iterations
     spec.option.ls_iterations = cfg.ls_iterations
     spec.option.gravity = [0.0, 0.0, 9.81]  # approach (+z) points down
+    # friction as a hard-ish constraint: MuJoCo's soft friction creeps under a sustained load (a held
+    # object slides out at the default impratio = 1 even far inside the friction cone)
+    spec.option.impratio = cfg.impratio
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC if cfg.cone == "elliptic" else mujoco.mjtCone.mjCONE_PYRAMIDAL
     geo = HandGeometry(MAX_OPENING)
     c, h = geo.boxes()
+    # the wrist: a mocap target and a dynamic hand body welded to it (a mocap body moved by
+    # teleporting gives its contacts no velocity, so friction would hold the object in place while
+    # the hand leaves); the hand's weight is compensated (gravcomp), as the arm's controller does
+    target = spec.worldbody.add_body()
+    target.name = "target"
+    target.mocap = True
     hand = spec.worldbody.add_body()
     hand.name = "hand"
-    hand.mocap = True
-    palm = hand.add_geom()
-    palm.type = mujoco.mjtGeom.mjGEOM_BOX
-    palm.size = list(h[0])
-    palm.pos = list(c[0])
-    for g in (palm,):
+    hand.add_freejoint()
+    hand.explicitinertial = True
+    hand.mass = HAND_MASS
+    hand.inertia = [2e-3, 1e-3, 2e-3]
+    hand.gravcomp = 1.0
+    eq = spec.add_equality()
+    eq.type = mujoco.mjtEq.mjEQ_WELD
+    eq.name1, eq.name2 = "hand", "target"
+    eq.objtype = mujoco.mjtObj.mjOBJ_BODY
+    eq.solref = [cfg.weld_timeconst, 1.0]
+
+    # MJX collides box-mesh through its general convex-convex path (as costly as mesh-mesh), but
+    # capsule-mesh cheaply: the shake model's palm and finger boxes are capsules (the free-space
+    # check (a) uses the exact boxes). Palm: one capsule along x of radius = half the palm height.
+    def style(g):
         g.contype, g.conaffinity = 1, 2
         g.friction = list(cfg.friction)
         g.condim = cfg.condim
+        g.solref = [cfg.solref_timeconst, 1.0]
+        g.solimp = [0.95, 0.99, 0.001, 0.5, 2.0]
+
+    palm = hand.add_geom()
+    palm.type = mujoco.mjtGeom.mjGEOM_CAPSULE
+    palm.size = [h[0][2], h[0][0] - h[0][2], 0.0]
+    palm.pos = list(c[0])
+    palm.quat = [np.sqrt(0.5), 0.0, np.sqrt(0.5), 0.0]  # capsule z axis -> hand x
+    style(palm)
     for k, sign in ((1, 1.0), (2, -1.0)):
         fb = hand.add_body()
         fb.name = f"finger{k}"
         fb.pos = list(c[k])
         fb.explicitinertial = True
         fb.mass = cfg.finger_mass
+        fb.gravcomp = 1.0
         fb.inertia = [1e-5, 1e-5, 1e-5]
         j = fb.add_joint()
         j.name = f"slide{k}"
@@ -222,13 +308,14 @@ def build_shake_mjmodel(pieces, mass: float, com: np.ndarray, inertia: np.ndarra
         j.axis = [sign, 0.0, 0.0]  # closing direction
         j.range = [0.0, MAX_OPENING / 2]
         j.limited = mujoco.mjtLimited.mjLIMITED_TRUE
-        j.damping = cfg.finger_damping
-        g = fb.add_geom()
-        g.type = mujoco.mjtGeom.mjGEOM_BOX
-        g.size = list(h[k])
-        g.contype, g.conaffinity = 1, 2
-        g.friction = list(cfg.friction)
-        g.condim = cfg.condim
+        j.damping = [cfg.finger_damping, 0.0, 0.0]
+        for yy in (-1.0, 1.0):  # two capsules along z, radius = half the finger thickness
+            g = fb.add_geom()
+            g.type = mujoco.mjtGeom.mjGEOM_CAPSULE
+            r = float(h[k][0])
+            g.size = [r, float(h[k][2]) - r, 0.0]
+            g.pos = [0.0, yy * (float(h[k][1]) - r), 0.0]
+            style(g)
         a = spec.add_actuator()
         a.name = f"act{k}"
         a.target = f"slide{k}"
@@ -260,4 +347,6 @@ def build_shake_mjmodel(pieces, mass: float, com: np.ndarray, inertia: np.ndarra
         g.friction = list(cfg.friction)
         g.condim = cfg.condim
         g.mass = 0.0
+        g.solref = [cfg.solref_timeconst, 1.0]
+        g.solimp = [0.95, 0.99, 0.001, 0.5, 2.0]
     return spec.compile()
