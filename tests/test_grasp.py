@@ -43,7 +43,7 @@ def _fcl_verdict(mesh, R, t):
     return out
 
 
-@pytest.mark.parametrize("name", ["025_mug", "006_mustard_bottle"])
+@pytest.mark.parametrize("name", ["025_mug", pytest.param("006_mustard_bottle", marks=pytest.mark.slow)])
 def test_hand_collision_matches_fcl(name):
     mesh = _mesh(name)
     rng = np.random.default_rng(0)
@@ -172,3 +172,45 @@ def test_mjx_shake_agrees_with_mujoco_c():
     dis = [(names[idx[j]], j, why_mjx[j], why_c[j]) for j in np.where(~agree)[0]]
     print(f"MJX vs MuJoCo C: {agree.sum()}/{len(agree)} agree; MJX held {ok_mjx.sum()}, C held {ok_c.sum()}; {dis}")
     assert agree.mean() >= 0.9, dis
+
+
+def _probe_items(names):
+    """GT control, oracle (the exact mesh under a similarity, moved back by it) and inflated (vertices
+    6 mm out along their normals: widths ~12 mm too wide) for each object."""
+    items = []
+    for n in names:
+        gt = _mesh(n)
+        S = np.eye(4)
+        S[:3, :3] = Rotation.from_rotvec([0.4, -0.2, 0.9]).as_matrix() * 1.7
+        S[:3, 3] = [0.3, -0.1, 0.2]
+        rec = gt.copy().apply_transform(np.linalg.inv(S))  # the model's own frame and scale
+        oracle = rec.copy().apply_transform(S)  # what the D1 similarity gives back
+        infl = trimesh.Trimesh(gt.vertices + 0.006 * gt.vertex_normals, gt.faces, process=False)
+        items += [G.GraspItem(G.GT_CONTROL, "ycb", None, n, gt, gt), G.GraspItem("oracle", "ycb", None, n, gt, oracle),
+                  G.GraspItem("inflated", "ycb", None, n, gt, infl)]
+    return items
+
+
+def _known_answers(names, min_n):
+    cfg = G.GraspConfig(n_samples=1000, n_rolls=8, max_grasps=10, max_candidates=40)
+    items = _probe_items(names)
+    rows = G.evaluate_items(items, cfg, seed=0, shake_on=False)
+    again = G.evaluate_items(items[:1], cfg, seed=0, shake_on=False)  # seeded and deterministic
+    assert [r["tcp"] for r in again] == [r["tcp"] for r in rows[:len(again)]]
+    sh = G.model_shares(rows)
+    print({m: (s["k"], s["n"], round(s["share"], 3)) for m, s in sh.items()})
+    ctrl, orc, inf = sh[G.GT_CONTROL], sh["oracle"], sh["inflated"]
+    assert ctrl["n"] >= min_n and ctrl["share"] >= 0.8
+    assert ctrl["ci_low"] <= orc["share"] <= ctrl["ci_high"]
+    assert inf["ci_high"] < ctrl["ci_low"]
+    assert {r["reason"] for r in rows if r["model"] == "inflated" and not r["success"]} & {"width"}
+
+
+def test_known_answers_gt_control_oracle_inflated():
+    """Checks (a) + (b) (the shake is compiled in the slow tier): control high, oracle = control, inflated low."""
+    _known_answers(["006_mustard_bottle"], 8)
+
+
+@pytest.mark.slow
+def test_known_answers_three_objects():
+    _known_answers(["006_mustard_bottle", "004_sugar_box", "010_potted_meat_can"], 25)

@@ -32,7 +32,8 @@ def _embree_first(mesh, o, d):
     return t, f
 
 
-@pytest.mark.parametrize("name", ["025_mug", "011_banana", "006_mustard_bottle"])
+@pytest.mark.parametrize("name", ["025_mug", pytest.param("011_banana", marks=pytest.mark.slow),
+                                  pytest.param("006_mustard_bottle", marks=pytest.mark.slow)])
 def test_first_hit_matches_embree(name):
     mesh = _mesh(name)
     rng = np.random.default_rng(1)

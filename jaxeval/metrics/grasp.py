@@ -8,7 +8,9 @@
 2. ``transfer``: grasps planned on the reconstruction (already in the ground-truth object frame, i.e.
    the reconstruction moved by its D1 similarity) checked on the ground truth: (a) the open hand does
    not collide with the ground truth; (b) rays from each open finger pad's centre along the closing
-   axis hit the ground truth, and both hit normals are within ``friction_deg`` of the axis;
+   axis hit the ground truth, both hit normals are within ``friction_deg`` of the axis, and the
+   width between the hits is within ``width_tol`` of the planned width (libfranka ``grasp()``
+   semantics: the fingers stop at the ground truth, a width off by more than epsilon fails);
    (c) the close-lift-shake test in MJX (``physics.shake``) on a convex decomposition of the ground
    truth, all grasps of all objects and models in one compiled kernel.
 3. rows of ``grasps.parquet``, per-object and per-model statistics (``stats_grasp``), and the Plugin.
@@ -28,7 +30,7 @@ import numpy as np
 
 log = logging.getLogger("jaxeval")
 
-REASONS = ("ok", "no_grasp", "collision", "no_contact", "normals", "shake_width", "shake_dropped",
+REASONS = ("ok", "no_grasp", "collision", "no_contact", "normals", "width", "shake_width", "shake_dropped",
            "shake_nonfinite", "gt_model_failed")
 
 
@@ -66,7 +68,8 @@ class GraspConfig:
     density: float = 1000.0
     maxhullvert: int = 32
     max_pieces: int = 4
-    width_tol: float | None = None  # off: soft contacts penetrate 5-13 mm at 70 N (see docs/grasp.md)
+    width_tol: float | None = 0.005  # m, check (b): |ground-truth contact width - planned width| (libfranka grasp() epsilon); None: off
+    shake_width_tol: float | None = None  # the same test on the simulated closed width (off: soft contacts penetrate 5-13 mm at 70 N)
     min_gap: float = 0.001
 
     def shake(self):
@@ -77,7 +80,7 @@ class GraspConfig:
                            shake_half_period=self.shake_half_period, shake_speed=self.shake_speed,
                            shake_ang_speed=self.shake_ang_speed, grip_force=self.grip_force,
                            friction=(float(self.friction), 0.005, 0.0001), density=self.density,
-                           maxhullvert=self.maxhullvert, max_pieces=self.max_pieces, width_tol=self.width_tol,
+                           maxhullvert=self.maxhullvert, max_pieces=self.max_pieces, width_tol=self.shake_width_tol,
                            min_gap=self.min_gap)
 
 
@@ -206,8 +209,8 @@ def sample_grasps(mesh, cfg: GraspConfig, key) -> dict[str, np.ndarray]:
 
 
 def contacts_on(R: np.ndarray, t: np.ndarray, mesh, cfg: GraspConfig) -> dict[str, np.ndarray]:
-    """Check (b) on ``mesh``: from each open finger pad's centre (TCP -/+ 40 mm along the axis) a ray
-    along the closing direction; contacts c1, c2 [G, 3], their distance ``gt_width`` [G], hit [G] and
+    """Check (b) on ``mesh``: ``t`` [G, 3] the planned contacts' midpoint; from each open finger pad
+    (midpoint -/+ 40 mm along the axis = R[:, :, 0]) a ray along the closing direction; contacts c1, c2 [G, 3], their distance ``gt_width`` [G], hit [G] and
     normals_ok [G] (both outward normals within friction_deg of the pushing direction)."""
     import jax.numpy as jnp
 
@@ -277,3 +280,259 @@ def shake_object(mesh, cfg: GraspConfig):
     except Exception as exc:  # noqa: BLE001
         return shake.ShakeObject("mass_failed", f"{type(exc).__name__}: {exc}"[:300]), ""
     return shake.build_object(pieces, mass, com, inertia, cfg.shake()), f"{how_p},mass_{how_m}"
+
+
+# ----------------------------------------------------------------------------------------------
+# transfer, rows and the plugin
+
+GT_CONTROL = "gt_control"
+GRASP_KEYS = ("model", "dataset", "scene_id", "object_id", "grasp")
+
+
+@dataclasses.dataclass
+class GraspItem:
+    """One (model, object) to evaluate: ``plan`` is the mesh grasps are planned on, already in the
+    ground-truth object frame (a reconstruction moved by its D1 similarity, or the ground truth itself
+    for the control); ``gt`` the ground truth (object frame). ``plan is None``: flagged, no grasps."""
+
+    model: str
+    dataset: str
+    scene_id: Any
+    object_id: str
+    gt: Any
+    plan: Any
+    status: str = "ok"
+
+
+def _gt_key(mesh) -> str:
+    h = hashlib.sha256(np.ascontiguousarray(np.asarray(mesh.vertices, np.float32)).tobytes())
+    h.update(np.ascontiguousarray(np.asarray(mesh.faces, np.int32)).tobytes())
+    return h.hexdigest()[:16]
+
+
+def evaluate_items(items: list[GraspItem], cfg: GraspConfig, seed: int = 0, shake_on: bool = True,
+                   shake_cache: dict | None = None) -> list[dict]:
+    """Every check for every item; one row per grasp, plus one row with ``grasp = -1`` and reason
+    ``no_grasp`` (or the item's status) for an item without any grasp (flagged, never dropped).
+    The shake runs once over all grasps that passed (a) and (b), all objects in one kernel."""
+    from ..physics import shake
+
+    cache = shake_cache if shake_cache is not None else {}
+    rows: list[dict] = []
+    pending = []  # (row index, gt key, R, t, planned width)
+    for it in items:
+        base = {"model": it.model, "dataset": it.dataset, "scene_id": it.scene_id, "object_id": it.object_id}
+        if it.plan is None or it.gt is None:
+            rows.append({**base, "grasp": -1, "status": it.status or "unaligned", "reason": it.status or "unaligned",
+                         "success": False})
+            continue
+        try:
+            g = sample_grasps(it.plan, cfg, _key(seed, it.model, it.dataset, it.scene_id, it.object_id))
+        except Exception as exc:  # noqa: BLE001 - flagged row, never a crash
+            rows.append({**base, "grasp": -1, "status": "sampling_failed", "reason": f"{type(exc).__name__}: {exc}"[:200],
+                         "success": False})
+            continue
+        if len(g["width"]) == 0:
+            rows.append({**base, "grasp": -1, "status": "ok", "reason": "no_grasp", "success": False,
+                         "n_candidates": g["n_candidates"], "n_tried": g["n_tried"]})
+            continue
+        tris, mask = _tris(it.gt)
+        col = collide_open_hand(g["R"], g["t"], *_pad_tris(tris, mask, _bucket(len(tris))), cfg)
+        con = contacts_on(g["R"], 0.5 * (g["p1"] + g["p2"]), it.gt, cfg)
+        key = _gt_key(it.gt)
+        for j in range(len(g["width"])):
+            r = {**base, "grasp": j, "status": "ok", "n_candidates": g["n_candidates"], "n_tried": g["n_tried"],
+                 "width": float(g["width"][j]), "roll": float(g["roll"][j]),
+                 "tcp": g["t"][j].tolist(), "rot": g["R"][j].reshape(-1).tolist(),
+                 "p1": g["p1"][j].tolist(), "p2": g["p2"][j].tolist(),
+                 "gt_c1": con["c1"][j].tolist(), "gt_c2": con["c2"][j].tolist(), "gt_width": float(con["gt_width"][j]),
+                 "collision_free": bool(~col[j].any()), "collision_palm": bool(col[j, 0]),
+                 "collision_fingers": bool(col[j, 1] | col[j, 2]),
+                 "contact": bool(con["hit"][j]), "normals_ok": bool(con["normals_ok"][j])}
+            if col[j].any():
+                r["reason"] = "collision"
+            elif not con["hit"][j]:
+                r["reason"] = "no_contact"
+            elif not con["normals_ok"][j]:
+                r["reason"] = "normals"
+            elif cfg.width_tol is not None and abs(con["gt_width"][j] - g["width"][j]) > cfg.width_tol:
+                r["reason"] = "width"
+            else:
+                r["reason"] = ""
+            r["success"] = r["reason"] == ""
+            rows.append(r)
+            if r["success"] and shake_on:
+                pending.append((len(rows) - 1, key, it.gt, g["R"][j], g["t"][j], float(g["width"][j])))
+    if pending:
+        sc = cfg.shake()
+        keys = []
+        for _, key, gt, *_ in pending:
+            if key not in cache:
+                cache[key] = shake_object(gt, cfg)
+            if key not in keys:
+                keys.append(key)
+        objs = [cache[k][0] for k in keys]
+        ok_objs = [o.status == "ok" for o in objs]
+        run = [p for p in pending if ok_objs[keys.index(p[1])]]
+        for p in pending:
+            if not ok_objs[keys.index(p[1])]:
+                rows[p[0]].update(reason="gt_model_failed", success=False, shake_status=cache[p[1]][0].reason)
+        if run:
+            idx = np.array([keys.index(p[1]) for p in run])
+            R = np.stack([p[3] for p in run])
+            t = np.stack([p[4] for p in run])
+            w = np.array([p[5] for p in run])
+            q0 = shake.initial_qpos(R, t, sc)
+            res = shake.simulate(objs, idx, q0, sc, chunk=cfg.chunk, models_per_chunk=cfg.models_per_chunk)
+            held, why = shake.verdict(res, w, sc)
+            for n, p in enumerate(run):
+                rows[p[0]].update(shake_gap_close=float(res["gap_close"][n]), shake_gap_end=float(res["gap_end"][n]),
+                                  shake_held=bool(held[n]), gt_pieces=cache[p[1]][1],
+                                  reason=str(why[n]), success=bool(held[n]))
+    for r in rows:
+        r["shake"] = bool(shake_on)
+    return rows
+
+
+def object_stats(rows: list[dict]) -> list[dict]:
+    """Per (model, dataset, scene, object): grasps sampled, successes, success rate (0 with no grasp),
+    has_grasp flag and the share's Wilson interval."""
+    from ..stats_grasp import share
+
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault((r["model"], r["dataset"], r["scene_id"], r["object_id"]), []).append(r)
+    out = []
+    for (m, d, s, o), rs in groups.items():
+        gs = [r for r in rs if r.get("grasp", -1) >= 0]
+        k = sum(bool(r["success"]) for r in gs)
+        sh = share(k, len(gs))
+        out.append({"model": m, "dataset": d, "scene_id": s, "object_id": o, "n_grasps": len(gs), "n_success": k,
+                    "success_rate": (k / len(gs)) if gs else 0.0, "has_grasp": bool(gs),
+                    "ci_low": sh["ci_low"], "ci_high": sh["ci_high"],
+                    "flag": "" if gs else (rs[0].get("reason") or "no_grasp")})
+    return out
+
+
+def model_shares(rows: list[dict]) -> dict[str, dict]:
+    """model -> share of successful grasps over all sampled grasps {k, n, share, ci_low, ci_high},
+    plus n_objects and n_objects_without_grasp."""
+    from ..stats_grasp import share
+
+    out = {}
+    for m in sorted({r["model"] for r in rows}):
+        rs = [r for r in rows if r["model"] == m]
+        gs = [r for r in rs if r.get("grasp", -1) >= 0]
+        objs = {(r["dataset"], r["scene_id"], r["object_id"]) for r in rs}
+        with_g = {(r["dataset"], r["scene_id"], r["object_id"]) for r in gs}
+        out[m] = {**share(sum(bool(r["success"]) for r in gs), len(gs)), "n_objects": len(objs),
+                  "n_objects_without_grasp": len(objs - with_g)}
+    return out
+
+
+class GraspMetric:
+    """Plugin ``grasp``: grasps planned on each aligned reconstruction (its D1 similarity moves it into
+    the ground-truth frame) and checked on the ground truth; the ground-truth control (grasps planned
+    on the ground truth) once per distinct ground-truth mesh, reported as model ``gt_control``.
+    Columns ``grasp_*`` on object rows; table ``grasps`` (one row per grasp, or one flagged row per
+    object without a grasp)."""
+
+    name = "grasp"
+    Config = GraspConfig
+    tables = {"grasps": GRASP_KEYS}
+
+    def __init__(self, cfg: GraspConfig, ctx=None):
+        self.cfg = cfg if isinstance(cfg, GraspConfig) else config_from_dict(dict(cfg))
+        self.seed = int(getattr(ctx, "seed", 0) or 0)
+        self.shake_on = bool(getattr(self.cfg, "enabled", True)) and self.cfg.shake_time > 0
+        self._controls_done: set = set()
+        self._shake_cache: dict = {}
+
+    def evaluate(self, scenes) -> dict[str, list[dict]]:
+        if not self.cfg.enabled:
+            return {}
+        items, owners = [], []
+        for sr in scenes:
+            model = getattr(sr.source, "name", str(sr.source))
+            for o in sr.objects:
+                obj = o.item.obj
+                ds = getattr(o.item.scene, "dataset", "") if hasattr(o.item, "scene") else ""
+                sid = getattr(o.item.scene, "scene_id", None) if hasattr(o.item, "scene") else None
+                oid = str(getattr(obj, "object_id", ""))
+                plan = None
+                status = o.row.get("status") or "failed"
+                if o.ok and o.rec is not None and o.gt is not None:
+                    try:
+                        plan = o.rec.copy().apply_transform(np.asarray(o.similarity, np.float64))
+                        status = "ok"
+                    except Exception as exc:  # noqa: BLE001
+                        status = f"transform_failed: {exc}"[:100]
+                items.append(GraspItem(model, str(ds), sid, oid, o.gt, plan, status))
+                owners.append(o)
+                gk = None if o.gt is None else _gt_key(o.gt)
+                if self.cfg.gt_control and gk is not None and gk not in self._controls_done:
+                    self._controls_done.add(gk)
+                    items.append(GraspItem(GT_CONTROL, str(ds), sid, oid, o.gt, o.gt, "ok"))
+                    owners.append(None)
+        try:
+            rows = evaluate_items(items, self.cfg, self.seed, self.shake_on, self._shake_cache)
+        except Exception as exc:  # noqa: BLE001 - never raise: status column on every object
+            log.exception("grasp evaluation failed")
+            for o in owners:
+                if o is not None:
+                    o.row["grasp_status"] = f"failed: {type(exc).__name__}"
+            return {}
+        stats = {(s["model"], s["dataset"], s["scene_id"], s["object_id"]): s for s in object_stats(rows)}
+        for it, o in zip(items, owners):
+            if o is None:
+                continue
+            s = stats.get((it.model, it.dataset, it.scene_id, it.object_id))
+            if s is None:
+                continue
+            o.row.update(grasp_status=s["flag"] or "ok", grasp_n=s["n_grasps"], grasp_success=s["n_success"],
+                         grasp_rate=s["success_rate"], grasp_has_grasp=s["has_grasp"], grasp_shake=self.shake_on)
+        return {"grasps": rows}
+
+    @staticmethod
+    def summary(t, cfg) -> str:
+        from ..stats_grasp import loess_band, pearson_chamfer_success
+
+        g = t.get("grasps") if hasattr(t, "get") else None
+        if g is None or len(g) == 0:
+            return ""
+        rows = g.to_dict("records")
+        sh = model_shares(rows)
+        ctrl = sh.get(GT_CONTROL)
+        lines = ["## Grasp transfer (PROTOCOL.md 7)", "",
+                 "| model | success | 95% CI | grasps | objects | objects without grasp |", "|---|---|---|---|---|---|"]
+        for m, s in sh.items():
+            lines.append(f"| {m} | {s['share']:.1%} | [{s['ci_low']:.1%}, {s['ci_high']:.1%}] | {s['n']} | "
+                         f"{s['n_objects']} | {s['n_objects_without_grasp']} |")
+        if ctrl is not None:
+            lines += ["", f"GT control (grasps planned on the ground truth): {ctrl['share']:.1%} "
+                          f"[{ctrl['ci_low']:.1%}, {ctrl['ci_high']:.1%}] of {ctrl['n']}."]
+        if not bool(g["shake"].all()):
+            lines += ["", "Shake test OFF at this setting: success = checks (a) collision-free and (b) contact normals only."]
+        obj = t.objects if hasattr(t, "objects") else None
+        if obj is not None and "cd" in getattr(obj, "columns", []):
+            os_ = [s for s in object_stats(rows) if s["model"] != GT_CONTROL]
+            cd = {(str(r.get("model")), str(r.get("object_id"))): r.get("cd") for r in obj.to_dict("records")}
+            x = np.array([cd.get((s["model"], s["object_id"]), np.nan) for s in os_], np.float64)
+            y = np.array([s["success_rate"] for s in os_])
+            hg = np.array([s["has_grasp"] for s in os_])
+            pr = pearson_chamfer_success(x, y, hg)
+            lines += ["", f"Chamfer vs grasp success per object: Pearson r = {pr['r_all']:.2f} (n = {pr['n_all']}), "
+                          f"r = {pr['r_valid']:.2f} without objects lacking a valid grasp (n = {pr['n_valid']})."]
+            lb = loess_band(x, y, n_boot=200)
+            if np.isfinite(lb["fit"]).any():
+                lines.append(f"LOESS (frac 2/3, 95% bootstrap band) over {lb['n']} objects: success "
+                             f"{np.nanmax(lb['fit']):.2f} at the lowest Chamfer, {lb['fit'][-1]:.2f} at the highest.")
+        return "\n".join(lines) + "\n"
+
+    @staticmethod
+    def verdict(t, cfg) -> dict[str, dict]:
+        g = t.get("grasps") if hasattr(t, "get") else None
+        if g is None or len(g) == 0:
+            return {}
+        sh = model_shares(g.to_dict("records"))
+        return {m: {"grasp": {k: s[k] for k in ("k", "n", "share", "ci_low", "ci_high")}} for m, s in sh.items()}
