@@ -214,3 +214,55 @@ def test_known_answers_gt_control_oracle_inflated():
 @pytest.mark.slow
 def test_known_answers_three_objects():
     _known_answers(["006_mustard_bottle", "004_sugar_box", "010_potted_meat_can"], 25)
+
+
+def test_grasp_statistics():
+    from jaxeval import stats_grasp as S
+
+    rng = np.random.default_rng(0)
+    x = rng.random(80) * 0.02
+    y = np.clip(1 - 60 * x + rng.normal(0, 0.05, 80), 0, 1)
+    hg = y > 0
+    pr = S.pearson_chamfer_success(x, y, hg)
+    assert pr["r_all"] == pytest.approx(np.corrcoef(x, y)[0, 1], abs=1e-12)
+    assert pr["r_valid"] == pytest.approx(np.corrcoef(x[hg], y[hg])[0, 1], abs=1e-12)
+    assert pr["n_all"] == 80 and pr["n_valid"] == int(hg.sum())
+    lb = S.loess_band(x, y, grid=np.linspace(0.002, 0.015, 8), n_boot=100)
+    true = np.clip(1 - 60 * lb["grid"], 0, 1)
+    assert np.all(lb["low"] <= lb["fit"] + 1e-9) and np.all(lb["fit"] <= lb["high"] + 1e-9)
+    assert np.max(np.abs(lb["fit"] - true)) < 0.08
+    s = S.share(7, 10)
+    assert s["ci_low"] == pytest.approx(0.3968, abs=1e-3) and s["ci_high"] == pytest.approx(0.8922, abs=1e-3)
+    assert np.isnan(S.share(0, 0)["share"])
+
+
+def test_plugin_rows_flags_and_summary():
+    """GraspMetric on runner-shaped records: an aligned exact reconstruction, a failed one (flagged row,
+    never dropped), the GT control once per ground truth; summary and verdict render."""
+    from types import SimpleNamespace as NS
+
+    import pandas as pd
+
+    gt = trimesh.creation.box((0.05, 0.04, 0.1))
+    gt.apply_transform(trimesh.transformations.rotation_matrix(0.3, [1, 1, 0]))
+    S = np.eye(4)
+    S[:3, 3] = [0.1, 0, 0]
+    rec = gt.copy().apply_transform(np.linalg.inv(S))
+    scene = NS(dataset="t", scene_id=0)
+    mk = lambda oid, ok: NS(item=NS(obj=NS(object_id=oid), scene=scene),  # noqa: E731
+                            row={"status": "ok" if ok else "failed", "model": "m", "object_id": oid, "cd": 0.001},
+                            gt=gt, rec=rec if ok else None, similarity=S if ok else None, ok=ok)
+    objs = [mk("a", True), mk("b", False)]
+    cfg = G.GraspConfig(n_samples=500, n_rolls=8, max_grasps=5, shake_time=0.0)
+    p = G.GraspMetric(cfg, NS(seed=0))
+    out = p.evaluate([NS(source=NS(name="m"), scene=scene, objects=objs)])
+    rows = out["grasps"]
+    assert {r["model"] for r in rows} == {"m", G.GT_CONTROL}
+    flagged = [r for r in rows if r["object_id"] == "b" and r["model"] == "m"]
+    assert len(flagged) == 1 and flagged[0]["grasp"] == -1 and not flagged[0]["success"]
+    assert objs[0].row["grasp_n"] >= 1 and objs[1].row["grasp_status"] != "ok"
+    t = NS(objects=pd.DataFrame([o.row for o in objs]), get=lambda name: pd.DataFrame(rows) if name == "grasps" else None)
+    md = G.GraspMetric.summary(t, cfg)
+    assert "gt_control" in md and "Shake test OFF" in md
+    v = G.GraspMetric.verdict(t, cfg)
+    assert v["m"]["grasp"]["n"] == objs[0].row["grasp_n"]

@@ -1,0 +1,37 @@
+# Grasp transfer (PROTOCOL.md 7): antipodal grasps planned on each aligned reconstruction, checked on the
+# ground truth with a Franka Panda hand; the GT control plans on the ground truth itself.
+# Lengths metres, angles degrees. jaxeval.metrics.grasp.GraspConfig holds the same fields.
+# These are the protocol's constants (profile=paper); profile=quick overrides the costly ones.
+enabled: true
+n_samples: 5000          # surface samples per mesh
+cone_deg: 11.25          # approach jitter about the inward normal (pi/16)
+depth_jitter: 0.005      # TCP offset along the approach, uniform in [-0.5, 0.5] cm
+max_width: 0.08          # Panda maximum opening
+friction_deg: 22.5       # friction cone half-angle (mu ~ 0.414), both contacts, planning and check (b)
+n_rolls: 50              # rolls about the grasp axis until the open hand is collision-free
+max_grasps: 10           # grasps per object
+max_candidates: 64       # valid antipodal candidates tried (in sample order) before giving up
+k_max: 512               # broad-phase triangles per hand box and pose (overflow reruns the exact dense test)
+width_tol: 0.005         # check (b): |GT contact width - planned width| (libfranka grasp() epsilon); null: off
+shake_width_tol: null    # the same on the simulated closed width (soft contacts penetrate: off)
+decomposition: coacd     # coacd | hull: convex pieces of the ground truth for the MJX shake
+coacd_threshold: 0.05
+gt_control: true
+chunk: 64                # grasps per MJX launch (fixed shape; 1024+ on a GPU)
+models_per_chunk: 16
+tile: 256                # faces per ray-kernel tile
+# close-lift-shake (MJX; physics/panda.py ShakeConfig)
+timestep: 0.002
+close_time: 0.5          # gravity off, the object held as on a support
+lift_time: 0.4
+lift_speed: 0.1
+shake_time: 2.0          # 0 turns the shake off (checks (a) and (b) only)
+shake_half_period: 0.5   # translation along the approach and rotation reverse every 0.5 s
+shake_speed: 0.2
+shake_ang_speed: 1.5
+grip_force: 70.0         # N per finger (Panda continuous force)
+friction: 1.0
+density: 1000.0
+maxhullvert: 32
+max_pieces: 4
+min_gap: 0.001

@@ -1,0 +1,2 @@
+# Grasp transfer off.
+enabled: false
