@@ -16,6 +16,8 @@ width_tol: 0.005         # check (b): |GT contact width - planned width| (libfra
 shake_width_tol: null    # the same on the simulated closed width (soft contacts penetrate: off)
 decomposition: coacd     # coacd | hull: convex pieces of the ground truth for the MJX shake
 coacd_threshold: 0.05
+coacd_resolution: 500      # CoACD's default 2000 took > 5 min on the real 16k-face mug; 500 takes ~30 s
+coacd_mcts_iterations: 20
 gt_control: true
 chunk: 64                # grasps per MJX launch (fixed shape; 1024+ on a GPU)
 models_per_chunk: 16

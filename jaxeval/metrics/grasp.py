@@ -50,6 +50,8 @@ class GraspConfig:
     k_max: int = 512  # broad-phase triangles per hand box and pose (overflow reruns the exact dense test)
     decomposition: str = "coacd"  # coacd | hull: convex pieces of the ground truth for MJX
     coacd_threshold: float = 0.05
+    coacd_resolution: int = 500  # CoACD sampling resolution (its default 2000 took > 5 min on the 16k-face mug)
+    coacd_mcts_iterations: int = 20
     gt_control: bool = True
     chunk: int = 64  # grasps per MJX launch
     models_per_chunk: int = 16
@@ -266,7 +268,9 @@ def convex_pieces(mesh, cfg: GraspConfig) -> tuple[list[tuple[np.ndarray, np.nda
 
     coacd.set_log_level("error")
     parts = coacd.run_coacd(coacd.Mesh(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)),
-                            threshold=cfg.coacd_threshold, max_convex_hull=cfg.max_pieces, seed=0)
+                            threshold=cfg.coacd_threshold, max_convex_hull=cfg.max_pieces, seed=0,
+                            preprocess_mode="off" if mesh.is_watertight else "auto", resolution=cfg.coacd_resolution,
+                            mcts_iterations=cfg.coacd_mcts_iterations, mcts_max_depth=2, mcts_nodes=10)
     return [(np.asarray(v), np.asarray(f)) for v, f in parts], f"coacd_{len(parts)}"
 
 
