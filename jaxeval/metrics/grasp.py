@@ -146,8 +146,9 @@ def collide_open_hand(R: np.ndarray, t: np.ndarray, tris: np.ndarray, mask: np.n
     for s in range(0, n, chunk):
         sl = slice(s, min(s + chunk, n))
         m = sl.stop - sl.start
-        Rp = np.repeat(R[sl][:1], chunk, 0)
-        tp = np.repeat(t[sl][:1], chunk, 0)
+        size = max(16, int(2 ** np.ceil(np.log2(m))))  # few fixed shapes, little padding
+        Rp = np.repeat(R[sl][:1], size, 0)
+        tp = np.repeat(t[sl][:1], size, 0)
         Rp[:m], tp[:m] = R[sl], t[sl]
         col, ov = panda.hand_collides(jnp.asarray(Rp, jnp.float32), jnp.asarray(tp, jnp.float32), jc, jh, jt, jm,
                                       k_max=cfg.k_max)
@@ -183,20 +184,37 @@ def sample_grasps(mesh, cfg: GraspConfig, key) -> dict[str, np.ndarray]:
     if len(tried) == 0:
         return empty
     kept, kept_roll = [], []
-    # candidates in blocks (sample order); all rolls of a block in one batch
-    block = max(1, 256 // cfg.n_rolls)
+    # candidates in blocks (sample order); rolls in rounds, each round testing only the candidates of
+    # the block still without a free roll, stopping once the first ``needed`` candidates in sample
+    # order are decided (same grasps as testing every roll of every candidate)
+    block = max(8, 2 * cfg.max_grasps)
     for s in range(0, len(tried), block):
         ids = tried[s:s + block]
-        rolls = c["roll0"][ids][:, None] + 2 * np.pi * np.arange(cfg.n_rolls)[None] / cfg.n_rolls
-        rep = lambda a: np.repeat(a[ids], cfg.n_rolls, 0)  # noqa: E731
-        R, t = raycast.grasp_frames(jnp.asarray(rep(c["p1"])), jnp.asarray(rep(c["p2"])), jnp.asarray(rep(c["axis"])),
-                                    jnp.asarray(rolls.reshape(-1)), jnp.asarray(rep(c["depth"])))
-        col = collide_open_hand(np.asarray(R), np.asarray(t), tris, mask, cfg).any(1).reshape(len(ids), cfg.n_rolls)
-        for j, i in enumerate(ids):
-            free = np.where(~col[j])[0]
-            if len(free):
-                kept.append(i)
-                kept_roll.append(rolls[j, free[0]])
+        needed = cfg.max_grasps - len(kept)
+        first = np.full(len(ids), -1)
+        open_ = np.arange(len(ids))
+        early = False
+        for r in range(cfg.n_rolls):
+            if len(open_) == 0:
+                break
+            sel = ids[open_]
+            roll = c["roll0"][sel] + 2 * np.pi * r / cfg.n_rolls
+            R, t = raycast.grasp_frames(jnp.asarray(c["p1"][sel]), jnp.asarray(c["p2"][sel]), jnp.asarray(c["axis"][sel]),
+                                        jnp.asarray(roll), jnp.asarray(c["depth"][sel]))
+            free = ~collide_open_hand(np.asarray(R), np.asarray(t), tris, mask, cfg).any(1)
+            first[open_[free]] = r
+            open_ = open_[~free]
+            # decided prefix: accepted candidates before the first undecided one
+            lead = open_[0] if len(open_) else len(ids)
+            if len(open_) and np.sum(first[:lead] >= 0) >= needed:
+                early = True
+                break
+        # without an early stop every candidate is decided (rolls exhausted: no free roll)
+        lead = open_[0] if (early and len(open_)) else len(ids)
+        for j in range(lead):
+            if first[j] >= 0:
+                kept.append(ids[j])
+                kept_roll.append(c["roll0"][ids[j]] + 2 * np.pi * first[j] / cfg.n_rolls)
         if len(kept) >= cfg.max_grasps:
             break
     kept, kept_roll = np.asarray(kept[:cfg.max_grasps], np.int64), np.asarray(kept_roll[:cfg.max_grasps])
