@@ -1,6 +1,6 @@
 # The paper's procedure, exact (PROTOCOL.md 3, the paper profile's default): every one of the 512 starts
 # iterated at full resolution to the convergence test (100 iterations, rel_tol 1e-5). Nothing is
-# pruned; converged starts leave the launch, so the cost follows the live starts (docs/alignment.md).
+# pruned; converged starts leave the launch, so the cost follows the live starts (README "Alignment").
 # CPU: k-d tree host engine (points whose neighbour cannot have changed are not searched again);
 # accelerators: the jittable compacted loop over the uniform-grid search (geometry/grid_nn.py).
 n_starts: 512

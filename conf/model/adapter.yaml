@@ -1,5 +1,5 @@
 # Any reconstruction model run inline: model=adapter model.target=pkg.module:Callable
-# The callable takes a jaxeval.adapters.protocol.View and returns meshes (docs/efficiency.md).
+# The callable takes a jaxeval.adapters.protocol.View and returns meshes (README "D5 efficiency").
 # A class is instantiated once with kwargs (model loading is not timed); a function gets kwargs bound.
 kind: adapter
 target: ???

@@ -1,5 +1,5 @@
 # The built-in weight-free RGB-D baseline (jaxeval.adapters.baseline.DepthExtrusion), run inline
-# through the adapter harness and timed (D5). docs/efficiency.md states its completion rule.
+# through the adapter harness and timed (D5). README "D5 efficiency" states its completion rule.
 kind: baseline
 name: baseline
 warmup: 1                 # untimed calls before the first timed one (compilation, caches)

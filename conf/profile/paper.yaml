@@ -2,7 +2,7 @@
 # The paper's protocol constants (PROTOCOL.md): 10,000 surface samples, ICP from 512 starts, every start
 # iterated at full resolution to convergence (conf/align/exhaustive.yaml: exact, nothing pruned).
 # align=coarse_to_fine is the faster, approximate schedule (it can lose the exhaustive winner on
-# near-symmetric shapes, docs/alignment.md). Minutes per object on a 2-core CPU; milliseconds on a GPU.
+# near-symmetric shapes, README "Alignment"). Minutes per object on a 2-core CPU; milliseconds on a GPU.
 defaults:
   - override /align: exhaustive
 profile_name: paper

@@ -7,7 +7,7 @@ fingertips); y = z x x. Published figures used: maximum opening 80 mm, palm (fla
 contact 104.1 mm, hand body 58.4 mm tall from the flange to the finger base, about 205 mm wide and
 63 mm deep, fingers about 54 mm long and 20 mm wide. The fingers are boxes (12 mm thick, 20 mm wide,
 53.7 mm long, reaching 8 mm beyond the TCP), the hand body one box. The model is an approximation
-of the real (rounded) hand, documented in docs/grasp.md.
+of the real (rounded) hand, documented in README "Grasp transfer".
 
 ``boxes_collide`` is the exact separating-axis test (13 axes: 3 box faces, the triangle normal, 9
 edge-edge crosses) of oriented boxes against a padded triangle soup, tiled over faces; like
