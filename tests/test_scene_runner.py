@@ -109,7 +109,8 @@ def test_scene_metrics_d3_d4_columns(scene_overrides, tmp_path) -> None:
     assert (res["d3_status"] == "ok").all() and (res["gt_d3_status"] == "ok").all()
     assert res["gt_d3_pass_5"].all() and not res["d3_excluded"].any()
     assert res.loc[res.model == "oracle", "d3_pass_5"].all()
-    assert res.loc[res.model == "rounded_base", "d3_pass_5"].mean() <= res.loc[res.model == "oracle", "d3_pass_5"].mean()
+    # the known answer of the rounded base (an 8 mm dome along gravity): some object rocks off its pose
+    assert not res.loc[res.model == "rounded_base", "d3_pass_5"].all(), res[["model", "object_id", "d3_pass_5"]]
     assert res["d4_status"].notna().all() and "occlusion_fraction" in res
     flagged = res["d4_evaluable"].fillna(False) == False  # noqa: E712
     assert res.loc[flagged, "d4_pass"].isna().all()

@@ -165,7 +165,15 @@ def test_rethreshold_reproduces_columns(cases):
         row = c["row"]
         for t in CFG.thresholds_deg:
             assert S.rethreshold(row, t, CFG.return_tol_deg) == row[f"d3_pass_{S.threshold_tag(t)}"]
-        assert S.rethreshold(row, CFG.max_threshold + 30, CFG.return_tol_deg) in (None, True, False)
+        # beyond the simulated threshold: n/a exactly when a candidate there was never rolled out
+        far = CFG.max_threshold + 30
+        unsimulated = any(t <= far and st is None for t, st in zip(row["d3_candidate_tilt_deg"],
+                                                                   row["d3_candidate_stable"]))
+        got = S.rethreshold(row, far, CFG.return_tol_deg)
+        assert (got is None) == unsimulated, (c["mesh"], c["pose"], got)
+        # a tighter return tolerance can only remove passes, never add one
+        for t in CFG.thresholds_deg:
+            assert not (S.rethreshold(row, t, 0.1) and not row[f"d3_pass_{S.threshold_tag(t)}"])
         assert len(row["d3_rollout_tilt_deg"]) == CFG.n_perturb * sum(
             1 for t in row["d3_candidate_tilt_deg"] if t <= CFG.max_threshold)
 
