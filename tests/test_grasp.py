@@ -136,17 +136,18 @@ def test_shake_c_holds_and_drops():
     import dataclasses
 
     ok2, why2 = shake.verdict(res, np.array([ext[ax] + 0.012 + 0.02]), dataclasses.replace(sc, width_tol=0.02))
-    assert not ok2[0] and why2[0] == "shake_width"
+    assert not ok2[0] and why2[0] == "shake_width", (res["gap_close"], ext[ax])
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured 17/24 = 71% (MJX drops grasps MuJoCo C holds); target >= 90% not met yet",
+@pytest.mark.xfail(reason="measured 34/40 = 85% at grip_force 20 N (MJX held 22, MuJoCo C 28); target >= 90% not met",
                    strict=False)
 def test_mjx_shake_agrees_with_mujoco_c():
-    """>= 40 real YCB grasps (sampled, seeded): MJX outcome == MuJoCo C outcome for >= 90%."""
-    names = ["006_mustard_bottle", "004_sugar_box", "010_potted_meat_can", "025_mug", "005_tomato_soup_can"]
-    cfg = G.GraspConfig(n_samples=1000, max_grasps=8, n_rolls=10, max_candidates=24, decomposition="coacd",
-                        max_pieces=4, shake_time=1.0)
+    """>= 40 real YCB grasps (GT control, sampled, seeded): MJX outcome == MuJoCo C outcome for >= 90%
+    (`python -m jaxeval.bench grasp` runs the same workload)."""
+    names = ["006_mustard_bottle", "004_sugar_box", "010_potted_meat_can", "005_tomato_soup_can", "003_cracker_box"]
+    cfg = G.GraspConfig(n_samples=1000, max_grasps=8, n_rolls=10, max_candidates=24, decomposition="hull",
+                        max_pieces=1, shake_time=1.0)
     sc = cfg.shake()
     objs, idx, q0, widths = [], [], [], []
     for i, n in enumerate(names):

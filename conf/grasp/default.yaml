@@ -31,7 +31,7 @@ shake_time: 2.0          # 0 turns the shake off (checks (a) and (b) only)
 shake_half_period: 0.5   # translation along the approach and rotation reverse every 0.5 s
 shake_speed: 0.2
 shake_ang_speed: 1.5
-grip_force: 70.0         # N per finger (Panda continuous force)
+grip_force: 20.0         # N per finger; the Panda can do 70 N, but at 70 N the soft contacts squeeze objects out (docs/grasp.md)
 friction: 1.0
 density: 1000.0
 maxhullvert: 32

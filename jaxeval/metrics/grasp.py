@@ -65,7 +65,7 @@ class GraspConfig:
     shake_half_period: float = 0.5
     shake_speed: float = 0.2
     shake_ang_speed: float = 1.5
-    grip_force: float = 70.0
+    grip_force: float = 20.0  # N per finger: at 70 N (Panda continuous) MuJoCo soft contacts squeeze objects out (docs/grasp.md)
     friction: float = 1.0
     density: float = 1000.0
     maxhullvert: int = 32

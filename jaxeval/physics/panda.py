@@ -168,7 +168,7 @@ class ShakeConfig:
     shake_ang_speed: float = 1.5  # rad/s about the hand's y axis
     grip_force: float = 70.0  # N per finger (Panda continuous force)
     finger_kp: float = 10000.0  # N/m position servo gain (saturates at grip_force beyond 7 mm)
-    finger_damping: float = 700.0  # N s/m: free closing speed grip_force / damping = 0.1 m/s (Panda: up to 0.1 m/s)
+    finger_speed: float = 0.1  # m/s free closing speed (Panda: up to 0.1 m/s): joint damping = grip_force / finger_speed
     finger_mass: float = 0.05  # kg
     friction: tuple[float, float, float] = (1.0, 0.005, 0.0001)
     condim: int = 3
@@ -308,7 +308,7 @@ def build_shake_mjmodel(pieces, mass: float, com: np.ndarray, inertia: np.ndarra
         j.axis = [sign, 0.0, 0.0]  # closing direction
         j.range = [0.0, MAX_OPENING / 2]
         j.limited = mujoco.mjtLimited.mjLIMITED_TRUE
-        j.damping = [cfg.finger_damping, 0.0, 0.0]
+        j.damping = [cfg.grip_force / cfg.finger_speed, 0.0, 0.0]
         for yy in (-1.0, 1.0):  # two capsules along z, radius = half the finger thickness
             g = fb.add_geom()
             g.type = mujoco.mjtGeom.mjGEOM_CAPSULE
