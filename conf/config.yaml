@@ -7,6 +7,7 @@ defaults:
   - collision: default
   - stability: default
   - occlusion: default
+  - grasp: default
   - scene: default
   - efficiency: default
   - _self_

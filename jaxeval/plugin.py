@@ -32,6 +32,7 @@ PLUGINS: dict[str, str] = {
     "collision": "jaxeval.metrics.collision:CollisionPlugin",
     "stability": "jaxeval.metrics.stability:StabilityPlugin",
     "occlusion": "jaxeval.metrics.occlusion:OcclusionPlugin",
+    "grasp": "jaxeval.metrics.grasp:GraspMetric",
     "scene": "jaxeval.metrics.scene:ScenePlugin",
     "efficiency": "jaxeval.metrics.efficiency:EfficiencyPlugin",
 }

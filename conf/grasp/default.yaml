@@ -3,6 +3,7 @@
 # Lengths metres, angles degrees. jaxeval.metrics.grasp.GraspConfig holds the same fields.
 # These are the protocol's constants (profile=paper); profile=quick overrides the costly ones.
 enabled: true
+models: []                 # models whose reconstructions get grasps (empty: every model)
 n_samples: 5000          # surface samples per mesh
 cone_deg: 11.25          # approach jitter about the inward normal (pi/16)
 depth_jitter: 0.005      # TCP offset along the approach, uniform in [-0.5, 0.5] cm
@@ -31,7 +32,7 @@ shake_time: 2.0          # 0 turns the shake off (checks (a) and (b) only)
 shake_half_period: 0.5   # translation along the approach and rotation reverse every 0.5 s
 shake_speed: 0.2
 shake_ang_speed: 1.5
-grip_force: 20.0         # N per finger; the Panda can do 70 N, but at 70 N the soft contacts squeeze objects out (docs/grasp.md)
+grip_force: 20.0         # N per finger; the Panda can do 70 N, but at 70 N the soft contacts squeeze objects out (README "Grasp transfer")
 friction: 1.0
 density: 1000.0
 maxhullvert: 32

@@ -16,3 +16,12 @@ occlusion:                 # a lighter masked-ICP schedule (tests/test_scene_run
   refine_iters: 15
 scene:                     # scene level: fewer samples per object pair
   pair_points: 2000
+grasp:                     # antipodal grasps on a few models, checks (a) collision and (b) contacts/width only:
+  models: [oracle, inflated, baseline]   # the MJX shake's compile does not fit a CPU demo (shake_time 0)
+  n_samples: 1000
+  n_rolls: 8
+  max_grasps: 5
+  max_candidates: 24
+  shake_time: 0.0
+  decomposition: hull
+  max_pieces: 1

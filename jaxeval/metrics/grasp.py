@@ -39,6 +39,7 @@ class GraspConfig:
     """Every constant of the grasp group (conf/grasp/default.yaml). Lengths metres, angles degrees."""
 
     enabled: bool = True
+    models: tuple[str, ...] = ()  # models whose reconstructions get grasps (empty: every model); others: grasp_status not_selected
     n_samples: int = 5000  # surface samples per mesh
     cone_deg: float = 11.25  # approach jitter about the inward normal (pi / 16)
     depth_jitter: float = 0.005  # m, TCP offset along the approach, uniform in [-, +]
@@ -65,7 +66,7 @@ class GraspConfig:
     shake_half_period: float = 0.5
     shake_speed: float = 0.2
     shake_ang_speed: float = 1.5
-    grip_force: float = 20.0  # N per finger: at 70 N (Panda continuous) MuJoCo soft contacts squeeze objects out (docs/grasp.md)
+    grip_force: float = 20.0  # N per finger: at 70 N (Panda continuous) MuJoCo soft contacts squeeze objects out (README "Grasp transfer")
     friction: float = 1.0
     density: float = 1000.0
     maxhullvert: int = 32
@@ -476,6 +477,10 @@ class GraspMetric:
         items, owners = [], []
         for sr in scenes:
             model = getattr(sr.source, "name", str(sr.source))
+            if self.cfg.models and model not in self.cfg.models:
+                for o in sr.objects:
+                    o.row["grasp_status"] = "not_selected"
+                continue
             for o in sr.objects:
                 obj = o.item.obj
                 ds = getattr(o.item.scene, "dataset", "") if hasattr(o.item, "scene") else ""
