@@ -98,18 +98,29 @@ def test_d1_d4_rethreshold_match_stored_verdicts(loaded):
 
 
 def test_existing_views_agree_with_the_run_verdict_table(loaded):
-    """At each run's own thresholds, the report's jaxeval views equal jaxeval.report.verdicts."""
-    from jaxeval.report.verdicts import verdict_table
+    """At each run's own thresholds, the report's views equal the plugins' own verdict cells (the run's
+    verdict table): D1 over all objects, D2 over scenes with pairs (the paper's view: the run reports
+    scenes without pairs as n/a), D3 at 5/20 degrees, D4's per-object share."""
+    from jaxeval.metrics.accuracy import AccuracyConfig, AccuracyPlugin
+    from jaxeval.metrics.collision import CollisionPlugin, D2Config
+    from jaxeval.metrics.occlusion import OcclusionConfig, OcclusionPlugin
+    from jaxeval.metrics.stability import D3Config, StabilityPlugin
+    from jaxeval.plugin import Tables
+    from jaxeval.report.verdicts import merge
 
     v = paper.verdicts(loaded, paper.ReportConfig())
     for _, run in loaded.runs.iterrows():
         o = loaded.objects[loaded.objects["run"] == run["run"]]
         sc = loaded.get("scenes")
-        ref = {r["model"]: r for r in verdict_table(o, sc[sc["run"] == run["run"]], run["metric.d1_threshold_mm"] / 1000)}
+        t = Tables(o, {"scenes": sc[sc["run"] == run["run"]]})
+        cells = [AccuracyPlugin.verdict(t, AccuracyConfig(threshold_mm=float(run["metric.d1_threshold_mm"]))),
+                 CollisionPlugin.verdict(t, D2Config()), StabilityPlugin.verdict(t, D3Config()),
+                 OcclusionPlugin.verdict(t, OcclusionConfig())]
+        ref = {r["model"]: r for r in merge(cells, sorted(o["model"].unique()))}
         for _, r in v[v["point"] == run["point"]].iterrows():
             want = ref[r["model"]]
             assert (r["D1_all_k"], r["D1_all_n"]) == (want["D1"]["k"], want["D1"]["n"])
-            assert (r["D2_all_k"], r["D2_all_n"]) == (want["D2"]["k"], want["D2"]["n"])
+            assert (r["D2_paper_k"], r["D2_paper_n"]) == (want["D2"]["k"], want["D2"]["n"])
             for t in ("5", "20"):
                 assert (r[f"D3_{t}deg_k"], r[f"D3_{t}deg_n"]) == (want[f"D3 @{t} deg"]["k"], want[f"D3 @{t} deg"]["n"])
             assert (r["D4_share_k"], r["D4_share_n"]) == (want["D4"]["k"], want["D4"]["n"])

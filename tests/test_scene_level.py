@@ -122,8 +122,8 @@ def run(frame, tmp_path_factory):
             return ds.gt_mesh(oid)
 
     plugin = ScenePlugin(SCENE_CFG, RunContext(seed=0, d1=D1))
-    ev = Evaluator(One(), sources, D1, metrics=[plugin], progress=False, batch_size=1)
-    rows, tables = ev.run_chunk_all(ev.work())
+    ev = Evaluator(One(), sources, D1, plugins=[plugin], progress=False, batch_size=1)
+    rows, tables = ev.run_chunk(ev.groups())
     import pandas as pd
 
     return dict(rows=pd.DataFrame(rows), level=pd.DataFrame(tables["scene_level"]),
