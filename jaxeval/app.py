@@ -52,7 +52,18 @@ def _split_overrides(name: str) -> list[str]:
     return out + [cur] if cur else out
 
 
-def short_dirname(name: str, limit: int = 100) -> str:
+def _swept_keys() -> set[str]:
+    """Keys the command line sweeps (``key=a,b``), readable first in run-directory names."""
+    out = set()
+    for a in sys.argv[1:]:
+        if "=" in a and not a.startswith("-"):
+            k, v = a.split("=", 1)
+            if len(_split_overrides(v)) > 1:
+                out.add(k.lstrip("+~"))
+    return out
+
+
+def short_dirname(name: str, limit: int = 150) -> str:
     """Run-directory name from Hydra's override string: kept as is when short; else the overrides that
     fit are kept readable (shortest first, so swept values like ``model=oracle`` survive a long
     ``align.stages=[...]``), the rest replaced by a count, and a hash of the whole string makes the
@@ -63,7 +74,8 @@ def short_dirname(name: str, limit: int = 100) -> str:
     digest = hashlib.sha1(name.encode()).hexdigest()[:10]
     items = [i.replace("/", "_") for i in _split_overrides(name)]
     keep, used = set(), 0
-    for k in sorted(range(len(items)), key=lambda k: len(items[k])):
+    swept = _swept_keys()
+    for k in sorted(range(len(items)), key=lambda k: (items[k].split("=", 1)[0] not in swept, len(items[k]))):
         if used + len(items[k]) + 1 > limit - 24:
             break
         keep.add(k)

@@ -84,7 +84,7 @@ def cases(ycb):
 
 @pytest.fixture(scope="module")
 def evaluated(cases):
-    cfg = C.D2Config(pair_distance_m=0.05)  # 5 cm: the separated pair is tested too
+    cfg = C.D2Config(pair_distance_mm=50.0)  # 5 cm: the separated pair is tested too
     scenes = [C.SceneMeshes({"model": "copy", "scene_id": k}, [a, b], [a, b], ["a", "b"]) for k, (a, b, _, _) in
               cases.items()]
     pairs, srows = C.evaluate_scenes(scenes, cfg)
@@ -149,7 +149,9 @@ def test_pair_selection_and_model_vs_control(cases, ycb):
     assert abs(bad["penetration_depth_m"] - 0.005 - 1e-4) < 5e-4
     assert lost["status"] == "missing_recon" and lost["collision"] is None and not lost["gt_collision"]
     s = {(r["model"], r["scene_id"]): r for r in srows}
-    assert s[("good", "far")]["n_pairs"] == 0 and s[("good", "far")]["d2_pass"]  # 2 cm apart: no pair
+    # 2 cm apart: no pair, so no D2 verdict (n/a with its reason), never a pass
+    assert s[("good", "far")]["n_pairs"] == 0 and s[("good", "far")]["d2_pass"] is None
+    assert s[("good", "far")]["d2_na_reason"] == "no_pairs"
     assert s[("lost", "s")]["status"] == "incomplete" and not s[("lost", "s")]["d2_pass"]
     assert s[("bad", "s")]["collision"] and not s[("bad", "s")]["gt_collision"]
     summary = {r["model"]: r for r in C.summarise(srows)}
@@ -158,7 +160,9 @@ def test_pair_selection_and_model_vs_control(cases, ycb):
     lo, hi = summary["good"]["d2_ci_low"], summary["good"]["d2_ci_high"]
     from jaxeval.stats import wilson_interval
 
-    assert (lo, hi) == wilson_interval(0, 2) and lo == 0.0 < hi
+    # "good" has two scenes, one without a pair: that one has no verdict and is counted apart
+    assert summary["good"]["n_scenes"] == 2 and summary["good"]["n_scenes_no_pairs"] == 1
+    assert (lo, hi) == wilson_interval(0, 1) and lo == 0.0 < hi
     assert summary["good"]["gt_collide_share"] == 0.0
     # a second call for another model reuses the cached GT: no new GT geometry, same control
     pairs2, _ = C.evaluate_scenes([C.SceneMeshes({"model": "bad2", "scene_id": "s"}, [cracker, touching],
@@ -294,7 +298,7 @@ def test_fcl_process_pool_gives_the_in_process_verdicts(cases, evaluated):
     a second call reuses the workers' BVHs, and a mesh FCL cannot take gives a failed row, no crash."""
     from jaxeval.metrics import fcl_pool as FP
 
-    cfg = C.D2Config(pair_distance_m=0.05, processes=2)
+    cfg = C.D2Config(pair_distance_mm=50.0, processes=2)
     scenes = [C.SceneMeshes({"model": "copy", "scene_id": k}, [a, b], [a, b], ["a", "b"]) for k, (a, b, _, _) in
               cases.items()]
     pool = FP.get_pool(2)

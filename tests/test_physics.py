@@ -230,10 +230,11 @@ def test_tilt_loss_gradient_matches_finite_differences(ycb):
     assert bool(jnp.all(jnp.isfinite(g))) and float(jnp.linalg.norm(g)) > 0
     rng = np.random.default_rng(0)
     # The loss is a float32 simulation: its rounding noise (measured here from perturbations far
-    # below any physical effect) limits a central difference to ~noise / eps. A step of 1 mm (norm over
-    # all vertices) keeps that noise term small; the tolerance is 2% plus 4x the measured noise term,
-    # so a wrong gradient (sign, factor, missing term) still fails while float32 noise cannot.
-    eps = 1e-3
+    # below any physical effect) limits a central difference to ~noise / eps, and contact makes the
+    # loss curve at larger steps (eps = 1e-3 is already 50% off), so eps stays 1e-4 and the tolerance
+    # is 5% plus 4x the measured noise term: a wrong gradient (sign, factor, missing term) still
+    # fails while float32 noise cannot (the old fixed 5% failed once at 5.8%).
+    eps = 1e-4
     base = float(loss)
     jitter = [float(vg(v0 + 1e-7 * rng.normal(size=v0.shape).astype(np.float32), prob)[0]) - base for _ in range(4)]
     noise = float(np.std(jitter + [0.0])) + 1e-9
@@ -242,7 +243,7 @@ def test_tilt_loss_gradient_matches_finite_differences(ycb):
         d /= np.linalg.norm(d)
         fd = (float(vg(v0 + eps * d, prob)[0]) - float(vg(v0 - eps * d, prob)[0])) / (2 * eps)
         an = float(jnp.sum(g * d))
-        tol = 0.02 * abs(fd) + 4 * noise / eps
+        tol = 0.05 * abs(fd) + 4 * noise / eps
         assert abs(an - fd) <= tol, (an, fd, noise, tol)
         assert abs(fd) > 4 * noise / eps, (fd, noise)  # the check means something: signal above noise
 

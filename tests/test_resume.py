@@ -108,6 +108,13 @@ def test_changed_inputs_recompute_exactly_their_groups(root, tmp_path, monkeypat
     assert rep["reused"] == 1 and rep["computed"] == 1 and rep["dropped"] >= 1
     fresh, _ = _run(root, tmp_path / "fresh2")
     pd.testing.assert_frame_equal(_sorted(fourth), _sorted(fresh))
-    # the D2 tables follow the same plan
+    # the D2 tables follow the same plan; these scenes' objects are 20 cm apart: no GT pair, so D2 has
+    # no verdict (n/a with its reason), never a pass, and the summary says so
     scenes = pd.read_parquet(run / "scenes.parquet")
     assert set(scenes["scene_id"]) == {"b", "c"}
+    assert (scenes["n_pairs"] == 0).all() and scenes["d2_pass"].isna().all()
+    assert (scenes["d2_na_reason"] == "no_pairs").all()
+    md = (run / "summary.md").read_text()
+    verdicts = md[md.index("## Verdicts"):]
+    verdict_row = next(line for line in verdicts.splitlines() if line.startswith("| m |"))
+    assert "n/a (2 not evaluable)" in verdict_row, verdict_row

@@ -561,4 +561,7 @@ def test_run_directory_names_stay_short():
     assert short_dirname("model=oracle,seed=1") == "model=oracle,seed=1"
     long = "align.stages=[" + ",".join("{n_source:64,n_target:256,max_iters:10,keep:4}" for _ in range(8)) + "]"
     a, b = short_dirname(long), short_dirname(long + "x")
-    assert len(a) <= 100 and a != b and "/" not in short_dirname("dataset.root=/a/b")
+    assert len(a) <= 150 and a != b and "/" not in short_dirname("dataset.root=/a/b")
+    # a long constant override never hides the short (swept) values
+    name = short_dirname(long + ",model=oracle,seed=1")
+    assert name.startswith("model=oracle,seed=1,+1-") and len(name) <= 150
