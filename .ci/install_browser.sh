@@ -11,5 +11,5 @@ if ! command -v chromium >/dev/null 2>&1 || ! command -v chromedriver >/dev/null
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends chromium chromium-driver
 fi
 "$PY" -c "import selenium" 2>/dev/null || "$PY" -m pip install -q "selenium>=4.10"
-chromium --version
-chromedriver --version
+chromium --version 2>/dev/null || true   # its launcher script prints a shell warning on some machines
+chromedriver --version || true
