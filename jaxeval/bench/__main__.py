@@ -160,16 +160,22 @@ def bench_align(args) -> dict:
             ones = jnp.ones(rec.shape[0], bool)
             rec_o = {"object": f"{name}/{probe}"}
             stats = {}
-            if on_cpu:  # eager: the host engine (k-d tree), timed once (compiles are a few seconds)
-                t0 = time.perf_counter()
-                al = A.align_single(rec, ones, gt, ones, config=exh, scale=scale, stats=stats)
-                float(al.rmse)
-                t_exh = time.perf_counter() - t0
-            else:
-                acfg = exh.resolved(traced=True)
-                f = jax.jit(lambda a, b, s: A.align_single(a, ones, b, ones, config=acfg, scale=s))
-                t_exh = statistics.median(_timeit(lambda: f(rec, gt, scale), args.repeat))
-                al = f(rec, gt, scale)
+
+            def run_one(cfg, stats=None):
+                """(alignment, seconds): eager on a CPU (the host engine, timed once: compiles are a
+                few seconds), jitted and median-timed on an accelerator."""
+                if on_cpu:
+                    t0 = time.perf_counter()
+                    extra = {} if stats is None else {"stats": stats}
+                    out = A.align_single(rec, ones, gt, ones, config=cfg, scale=scale, **extra)
+                    float(out.rmse)
+                    return out, time.perf_counter() - t0
+                rcfg = cfg.resolved(traced=True)
+                f = jax.jit(lambda a, b, s: A.align_single(a, ones, b, ones, config=rcfg, scale=s))
+                t = statistics.median(_timeit(lambda: f(rec, gt, scale), args.repeat))
+                return f(rec, gt, scale), t
+
+            al, t_exh = run_one(exh, stats)
             rows["jaxeval exhaustive"].append(t_exh)
             rec_o["exhaustive"] = (float(al.rmse), int(al.start), t_exh)
             print(f"{name}/{probe} exhaustive: {t_exh:.1f} s, rmse {float(al.rmse):.6e}, start {int(al.start)}, {stats}",
@@ -179,16 +185,7 @@ def bench_align(args) -> dict:
                 rec_o["searched_share"] = stats["searched"] / pts
                 rec_o["search_time_share"] = stats["search_s"] / t_exh
                 rec_o["start_iterations"] = stats["steps"]
-            if on_cpu:
-                t0 = time.perf_counter()
-                al2 = A.align_single(rec, ones, gt, ones, config=c2f, scale=scale)
-                float(al2.rmse)
-                t_c2f = time.perf_counter() - t0
-            else:
-                ccfg = c2f.resolved(traced=True)
-                f2 = jax.jit(lambda a, b, s: A.align_single(a, ones, b, ones, config=ccfg, scale=s))
-                t_c2f = statistics.median(_timeit(lambda: f2(rec, gt, scale), args.repeat))
-                al2 = f2(rec, gt, scale)
+            al2, t_c2f = run_one(c2f)
             rows["jaxeval coarse-to-fine (pruned)"].append(t_c2f)
             rec_o["coarse_to_fine"] = (float(al2.rmse), int(al2.start), t_c2f)
             print(f"{name}/{probe} coarse-to-fine: {t_c2f:.1f} s, rmse {float(al2.rmse):.6e}, start {int(al2.start)}",

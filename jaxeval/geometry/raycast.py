@@ -27,7 +27,9 @@ from .sampling import sample_surface_single
 DEFAULT_TILE = 256
 
 
-def _pad_tiles(tris, face_mask, tile: int):
+def pad_tiles(tris, face_mask, tile: int):
+    """tris [F, 3, 3], face_mask [F] -> ([T, tile, 3, 3], [T, tile], T): padded with masked copies of
+    the first triangle to a whole number of tiles (fixed shapes for a scan over tiles)."""
     f = tris.shape[0]
     n_t = -(-f // tile)
     pad = n_t * tile - f
@@ -71,7 +73,7 @@ def first_hit(origins, dirs, tris, face_mask, t_min=0.0, t_max=jnp.inf, tile: in
     face_mask: [F] bool -> (t [R] (inf where nothing is hit in (t_min, t_max)), face [R] int32, -1 on a miss).
 
     Two-sided: a triangle is hit from either side. Determinant threshold 1e-12 (m^2 scale edges)."""
-    tt, mm, n_t = _pad_tiles(tris, face_mask, tile)
+    tt, mm, n_t = pad_tiles(tris, face_mask, tile)
     r = origins.shape[0]
 
     def body(carry, x):

@@ -318,6 +318,27 @@ def _check_convex(convex) -> None:
         raise ValueError("MJX hull has zero-area faces (non-finite face normals)")
 
 
+def read_leaves(mj, sources, hull_of) -> list[np.ndarray]:
+    """Model leaves in a template's order, read straight from the MjModel ``mj``: ``sources`` are the
+    template's (keys, dtype, shape); a ``_impl.mesh_convex`` leaf comes from ``hull_of(keys)``, the
+    padded hull (``pad_convex``) of that mesh."""
+    leaves = []
+    for keys, dtype, shape in sources:
+        if keys[0] == "_impl" and keys[1] == "mesh_convex":
+            v = getattr(hull_of(keys), keys[3])
+        elif keys[0] in ("opt", "stat"):
+            v = getattr(getattr(mj, keys[0]), keys[-1])
+        elif len(keys) == 1:
+            v = getattr(mj, keys[0])
+        else:
+            raise KeyError(keys)
+        v = np.asarray(v)
+        if v.size != int(np.prod(shape)):
+            raise ValueError(f"leaf {keys}: {v.shape} does not fit the template's {shape}")
+        leaves.append(v.reshape(shape).astype(dtype, copy=False))
+    return leaves
+
+
 def fast_leaves(mj, cfg: SimConfig) -> tuple[list[np.ndarray], object]:
     """``canonical_leaves`` without ``put_model``'s per-shape device transfers: every leaf read
     straight from the MjModel (what put_model copies) plus MJX's own hull processing
@@ -329,20 +350,7 @@ def fast_leaves(mj, cfg: SimConfig) -> tuple[list[np.ndarray], object]:
     convex = ConvexMesh(*[np.asarray(getattr(convex, f)) for f in ("vert", "face", "face_normal", "edge", "edge_face_normal")])
     _check_convex(convex)
     padded = pad_convex(convex, cfg)
-    leaves = []
-    for keys, dtype, shape in _leaf_sources(cfg):
-        if keys[0] == "_impl" and keys[1] == "mesh_convex":
-            v = getattr(padded, keys[3])
-        elif keys[0] in ("opt", "stat"):
-            v = getattr(getattr(mj, keys[0]), keys[-1])
-        elif len(keys) == 1:
-            v = getattr(mj, keys[0])
-        else:
-            raise KeyError(keys)
-        v = np.asarray(v)
-        if v.size != int(np.prod(shape)):
-            raise ValueError(f"leaf {keys}: {v.shape} does not fit the template's {shape}")
-        leaves.append(v.reshape(shape).astype(dtype, copy=False))
+    leaves = read_leaves(mj, _leaf_sources(cfg), lambda keys: padded)
     return leaves, convex
 
 
@@ -457,6 +465,27 @@ def build_object(mesh: trimesh.Trimesh, cfg: SimConfig, fast: bool = True) -> Ob
         return ObjectModel("degenerate", f"hull: {type(exc).__name__}: {exc}"[:300], mm.flags)
     return ObjectModel("ok", "", mm.flags, leaves, hv, hn, hd, np.asarray(mj.body_ipos[1], np.float64).copy(),
                        float(mj.body_mass[1]), pos, mat)
+
+
+def model_chunks(obj_index: np.ndarray, qpos0: np.ndarray, chunk: int, models_per_chunk: int):
+    """Fixed-size launches over items that each use one of several canonical models: consecutive
+    slices of ``chunk`` items, split in halves until a slice uses at most ``models_per_chunk``
+    distinct models. Yields (items [k], distinct models [u], local model index [chunk] int32, qpos
+    [chunk, nq] padded by repeating the first item)."""
+    n = len(obj_index)
+    work = [np.arange(s, min(s + chunk, n)) for s in range(0, n, chunk)]
+    while work:
+        sl = work.pop(0)
+        uniq, local = np.unique(obj_index[sl], return_inverse=True)
+        if len(uniq) > models_per_chunk:
+            half = len(sl) // 2
+            work[:0] = [sl[:half], sl[half:]]
+            continue
+        idx = np.zeros(chunk, np.int32)
+        idx[:len(sl)] = local
+        q = np.repeat(qpos0[sl[:1]], chunk, axis=0)
+        q[:len(sl)] = qpos0[sl]
+        yield sl, uniq, idx, q
 
 
 def stack_leaves(objs: Sequence[ObjectModel], n: int) -> list[np.ndarray]:

@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..geometry.raycast import pad_tiles
+
 MAX_OPENING = 0.080  # m, between the finger pads
 PALM_TO_CONTACT = 0.1041  # m, flange to the fingertip contact (TCP)
 PALM_HEIGHT = 0.0584  # m, flange to finger base
@@ -89,14 +91,7 @@ def _sat_sep(w, h):
 def boxes_collide(R, t, box_c, box_h, tris, face_mask, tile: int = 512):
     """Hand poses R [P, 3, 3], t [P, 3] (hand -> mesh frame), boxes box_c, box_h [K, 3] (hand frame),
     tris [F, 3, 3] metres, face_mask [F] -> collides [P, K] bool (box k of pose p touches a triangle)."""
-    f = tris.shape[0]
-    n_t = -(-f // tile)
-    pad = n_t * tile - f
-    if pad:
-        tris = jnp.concatenate([tris, jnp.broadcast_to(tris[:1], (pad, 3, 3))], 0)
-        face_mask = jnp.concatenate([face_mask, jnp.zeros((pad,), bool)], 0)
-    tt = tris.reshape(n_t, tile, 3, 3)
-    mm = face_mask.reshape(n_t, tile)
+    tt, mm, n_t = pad_tiles(tris, face_mask, tile)
     # box k of pose p: centre t + R c_k, axes R (columns)
     centre = t[:, None, :] + jnp.einsum("pij,kj->pki", R, box_c)  # [P, K, 3]
 

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .mjx_model import ObjectModel, SimConfig, stack_leaves, template
+from .mjx_model import ObjectModel, SimConfig, model_chunks, stack_leaves, template
 
 from ..geometry.rotations import quat_to_matrix
 
@@ -141,22 +141,7 @@ def simulate(objs: Sequence[ObjectModel], obj_index: np.ndarray, qpos0: np.ndarr
     data0 = _data0(cfg)
     steps = int(n_steps if n_steps is not None else cfg.n_steps)
     pending = []
-    starts = list(range(0, n, chunk))
-    work = []
-    for s in starts:
-        sl = np.arange(s, min(s + chunk, n))
-        work.append(sl)
-    while work:
-        sl = work.pop(0)
-        uniq, local = np.unique(obj_index[sl], return_inverse=True)
-        if len(uniq) > m_size:  # too many distinct models for one chunk: split it
-            half = len(sl) // 2
-            work[:0] = [sl[:half], sl[half:]]
-            continue
-        idx = np.zeros(chunk, np.int32)
-        idx[: len(sl)] = local
-        q = np.repeat(qpos0[sl[:1]], chunk, axis=0)
-        q[: len(sl)] = qpos0[sl]
+    for sl, uniq, idx, q in model_chunks(obj_index, qpos0, chunk, m_size):
         leaves = stack_leaves([objs[u] for u in uniq], m_size)
         out = rollout_kernel(leaves, jnp.asarray(idx), jnp.asarray(q), data0, treedef=treedef, n_steps=steps)
         pending.append((sl, out))

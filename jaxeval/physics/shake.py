@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import panda
-from .mjx_model import SimConfig, _MJX_LOCK, _check_convex, pad_convex
+from .mjx_model import SimConfig, _MJX_LOCK, _check_convex, pad_convex, read_leaves
 from .rollout import mat_to_quat
 
 DUMMY_SIZE = 0.0005  # m
@@ -113,21 +113,7 @@ def model_leaves(mj, cfg: panda.ShakeConfig) -> list[np.ndarray]:
         c = ConvexMesh(*[np.asarray(getattr(c, f)) for f in ("vert", "face", "face_normal", "edge", "edge_face_normal")])
         _check_convex(c)
         padded.append(pad_convex(c, sc))
-    leaves = []
-    for keys, dtype, shape in template(cfg)[1]:
-        if keys[0] == "_impl" and keys[1] == "mesh_convex":
-            v = getattr(padded[keys[2]], keys[3])
-        elif keys[0] in ("opt", "stat"):
-            v = getattr(getattr(mj, keys[0]), keys[-1])
-        elif len(keys) == 1:
-            v = getattr(mj, keys[0])
-        else:
-            raise KeyError(keys)
-        v = np.asarray(v)
-        if v.size != int(np.prod(shape)):
-            raise ValueError(f"leaf {keys}: {v.shape} does not fit the template's {shape}")
-        leaves.append(v.reshape(shape).astype(dtype, copy=False))
-    return leaves
+    return read_leaves(mj, template(cfg)[1], lambda keys: padded[keys[2]])
 
 
 def build_object(pieces: Sequence[tuple[np.ndarray, np.ndarray]], mass: float, com: np.ndarray,
@@ -215,7 +201,7 @@ def simulate(objs: Sequence[ShakeObject], obj_index: np.ndarray, qpos0: np.ndarr
     finite [G]."""
     from mujoco import mjx
 
-    from .mjx_model import stack_leaves
+    from .mjx_model import model_chunks, stack_leaves
 
     obj_index = np.asarray(obj_index, np.int64)
     n = len(obj_index)
@@ -226,19 +212,8 @@ def simulate(objs: Sequence[ShakeObject], obj_index: np.ndarray, qpos0: np.ndarr
     treedef, _, tmpl, adr = template(cfg)
     data0 = mjx.make_data(tmpl)
     mp, mq, go = (jnp.asarray(x) for x in _traj(cfg))
-    work = [np.arange(s, min(s + chunk, n)) for s in range(0, n, chunk)]
     pending = []
-    while work:
-        sl = work.pop(0)
-        uniq, local = np.unique(obj_index[sl], return_inverse=True)
-        if len(uniq) > models_per_chunk:
-            half = len(sl) // 2
-            work[:0] = [sl[:half], sl[half:]]
-            continue
-        idx = np.zeros(chunk, np.int32)
-        idx[:len(sl)] = local
-        q = np.repeat(qpos0[sl[:1]], chunk, axis=0)
-        q[:len(sl)] = qpos0[sl]
+    for sl, uniq, idx, q in model_chunks(obj_index, qpos0, chunk, models_per_chunk):
         leaves = stack_leaves([objs[u] for u in uniq], models_per_chunk)
         res = shake_kernel(leaves, jnp.asarray(idx), jnp.asarray(q, jnp.float32), data0, mp, mq, go,
                            treedef=treedef, n_close=cfg.n_close, hold=tuple(cfg.hold_damping))
