@@ -134,9 +134,9 @@ def _skipped(settings, tables: Tables, plugins) -> dict[str, str]:
     for p in plugins:
         cells = type(p).verdict(tables, settings.groups[p.name])
         if cells and all(not c.get("n") for m in cells.values() for c in m.values()):
-            na = sorted({str(v) for col in tables.objects.columns if col.endswith("_status") and
-                         col.startswith(("d2", "d3", "d4", p.name)) for v in tables.objects[col].dropna().unique()
-                         if str(v) != "ok"})
+            col = getattr(p, "status_column", None)  # the plugin's own per-object status, if it writes one
+            na = sorted({str(v) for v in tables.objects[col].dropna().unique() if str(v) != "ok"}) \
+                if col in tables.objects.columns else []
             out[p.name] = "nothing evaluable" + (f" ({', '.join(na)})" if na else "")
         elif not cells and p.name != "accuracy" and not type(p).summary(tables, settings.groups[p.name]):
             out[p.name] = "nothing evaluable in this dataset (no scenes, camera or pairs)"

@@ -8,7 +8,6 @@ the chunk atomically. The runner knows no plugin by name.
 """
 from __future__ import annotations
 
-import itertools
 import logging
 import time
 from typing import Callable, Sequence
@@ -165,9 +164,3 @@ class Evaluator:
         log.info("groups reused %d, computed %d, dropped (not in this run) %d", self.report["reused"], self.report["computed"],
                  self.report["dropped"])
         return df
-
-
-def chunked(iterable, n):
-    it = iter(iterable)
-    while batch := list(itertools.islice(it, n)):
-        yield batch

@@ -96,10 +96,9 @@ def _select(frames: list[pd.DataFrame], order: dict[str, int], keys: tuple[str, 
     df = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=[*keys, GROUP])
     if len(df):
         # one copy per group (a group is computed once; a copy can only come from an older shard)
-        first_shard = df.groupby(GROUP, sort=False).ngroup()
-        df = df.assign(_o=df[GROUP].astype(str).map(order), _g=first_shard)
+        df = df.assign(_o=df[GROUP].astype(str).map(order))
         df = df.drop_duplicates(subset=[k for k in keys if k in df.columns], keep="first")
-        df = df.sort_values(["_o"], kind="stable").drop(columns=["_o", "_g"]).reset_index(drop=True)
+        df = df.sort_values(["_o"], kind="stable").drop(columns=["_o"]).reset_index(drop=True)
     first = [c for c in (*keys, "status", "reason", "flags") if c in df.columns]
     df = df[first + sorted(c for c in df.columns if c not in first)]
     dup = df.duplicated(subset=[k for k in keys if k in df.columns], keep=False) if len(df) else None

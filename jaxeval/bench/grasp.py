@@ -82,7 +82,6 @@ def bench(args) -> dict:
         outs = pool.map(_c_worker, [j[0] for j in jobs])
     t_c = time.perf_counter() - t0
     rc = {"gap_close": np.zeros(n), "gap_end": np.zeros(n), "finite": np.zeros(n, bool)}
-    off, pos = 0, 0
     starts = np.cumsum([0] + [len(a[5]) for a in c_args])
     k = 0
     for oi, a in enumerate(c_args):

@@ -32,12 +32,11 @@ through the index (callers recompute distances, ``nn.sq_dist_to``).
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
 
-from .nn import DEFAULT_TILE, HI
+from .nn import DEFAULT_TILE
 
 FAR = 1.0e6  # coordinate of the padding point (metres): never the nearest of a real query
 

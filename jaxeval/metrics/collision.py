@@ -48,6 +48,7 @@ import trimesh
 from ..geometry import winding as W
 from ..types import bucket_size, pow2_at_least
 from ..config import field
+from ..validate import mesh_problem
 from . import fcl_pool as FP
 
 # ----------------------------------------------------------------------------- config
@@ -131,20 +132,13 @@ def place(mesh: trimesh.Trimesh, pose: np.ndarray, scale: float = 1.0, rotation:
 
 
 def _mesh_problem(mesh) -> str | None:
+    """Why a mesh cannot take part in a pair (the row's reason), else None: ``validate.mesh_problem``,
+    plus objects that are not triangle meshes at all."""
     try:
-        v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces)
-    except Exception as exc:  # not a mesh at all
+        got = mesh_problem(mesh)
+    except Exception as exc:  # not a mesh at all (no vertices/faces, faces not [F, 3])
         return f"not a triangle mesh: {type(exc).__name__}"
-    if len(v) == 0 or len(f) == 0:
-        return f"empty mesh ({len(v)} vertices, {len(f)} faces)"
-    if f.ndim != 2 or f.shape[1] != 3 or f.min() < 0 or f.max() >= len(v):
-        return "face indices out of range"
-    if not np.all(np.isfinite(v)):
-        return "NaN or infinite vertices"
-    tri = v[f]
-    if not np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).any():
-        return "zero surface area"
-    return None
+    return None if got is None else got[1]
 
 
 def _bvh(vertices: np.ndarray, faces: np.ndarray):
@@ -661,6 +655,7 @@ class CollisionPlugin:
     A scene without pairs has no D2 verdict (``d2_pass`` null, ``d2_na_reason`` no_pairs)."""
 
     name = "collision"
+    status_column = "d2_status"  # why an object has no verdict (n/a reasons in the summary)
     Config = D2Config
     tables = {"pairs": ("model", "dataset", "scene_id", "index_a", "index_b"),
               "scenes": ("model", "dataset", "scene_id")}

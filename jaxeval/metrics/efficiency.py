@@ -54,6 +54,7 @@ class EfficiencyPlugin:
     """D5: per scene, the reconstruction time and peak memories of models that report timings."""
 
     name = "efficiency"
+    status_column = "d5_status"  # why an object has no verdict (n/a reasons in the summary)
     Config = EfficiencyConfig
     tables = {"timing": ("model", "dataset", "scene_id", "call_index")}
 

@@ -461,6 +461,7 @@ class GraspMetric:
     object without a grasp)."""
 
     name = "grasp"
+    status_column = "grasp_status"  # why an object has no verdict (n/a reasons in the summary)
     Config = GraspConfig
     tables = {"grasps": GRASP_KEYS}
 

@@ -359,6 +359,7 @@ class OcclusionPlugin:
     ``d4_pass``: counted as n/a, never as a pass."""
 
     name = "occlusion"
+    status_column = "d4_status"  # why an object has no verdict (n/a reasons in the summary)
     Config = OcclusionConfig
     tables: dict = {}
 

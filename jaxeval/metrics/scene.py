@@ -248,6 +248,7 @@ class ScenePlugin:
     row per (model, scene) with the ``scene_*`` columns, table ``scene_pairs`` one row per object pair."""
 
     name = "scene"
+    status_column = "scene_status"  # why an object has no verdict (n/a reasons in the summary)
     Config = SceneConfig
     tables: ClassVar[dict[str, tuple[str, ...]]] = {"scene_level": SCENE_KEYS, "scene_pairs": PAIR_KEYS}
 

@@ -428,6 +428,7 @@ class StabilityPlugin:
     pose (stacked, leaning) are simulated but flagged ``d3_excluded`` (PROTOCOL.md 5)."""
 
     name = "stability"
+    status_column = "d3_status"  # why an object has no verdict (n/a reasons in the summary)
     Config = D3Config
     tables: dict = {}
 
