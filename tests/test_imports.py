@@ -12,7 +12,7 @@ KERNELS = ["geometry/sampling.py", "geometry/chamfer.py", "geometry/rotations.py
            "geometry/render.py", "geometry/nn_pallas.py", "geometry/masked_kernels.py", "physics/rollout.py", "physics/leaves.py",
            "physics/sim_config.py", "metrics/collision_kernels.py", "types.py"]
 # host modules: trimesh / FCL / manifold3d work and MuJoCo model building, which no kernel module imports
-HOST = ["physics/mjx_model.py", "physics/mass.py", "metrics/collision_host.py", "metrics/fcl_pool.py"]
+HOST = ["physics/mjx_model.py", "physics/mass.py", "physics/rollout_host.py", "metrics/collision_host.py", "metrics/fcl_pool.py"]
 HOST_ONLY = ("trimesh", "pandas", "pyarrow", "hydra", "omegaconf", "fcl", "manifold3d", "tqdm", "jaxeval.runner",
              "jaxeval.app", "jaxeval.store", "jaxeval.prepare", "jaxeval.datasets", "jaxeval.report",
              "jaxeval.metrics")

@@ -116,7 +116,7 @@ def test_canonical_rollouts_match_mujoco_c(objects):
     settle back, some topple). A template with a simple body would mask the inertia couplings."""
     import mujoco
 
-    from jaxeval.physics import rollout as RO
+    from jaxeval.physics import rollout_host as RO
 
     names = ["006_mustard_bottle", "025_mug", "011_banana", "035_power_drill"]
     objs = [objects[n] for n in names]

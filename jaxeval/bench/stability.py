@@ -39,7 +39,7 @@ def build_workload(models: Path, n_objects: int, seed: int = 0):
 
     from jaxeval.datasets.probes import FlatBaseRemoved, Noisy
     from jaxeval.metrics import stability as S
-    from jaxeval.physics import rollout as RO
+    from jaxeval.physics import rollout_host as RO
 
     from jaxeval.bench.protocol import load_models
 
@@ -134,7 +134,7 @@ def mujoco_c_agreement(states: np.ndarray, real: list[int], plan: dict, cands: l
     Returns per-rollout return agreement, per-object verdict agreement over all thresholds, the
     disagreeing objects and the largest final-tilt difference of rollouts both engines call returned."""
     from jaxeval.metrics import stability as S
-    from jaxeval.physics import rollout as RO
+    from jaxeval.physics import rollout_host as RO
 
     if len(real) == 0:
         return {"agreement": float("nan"), "rollout_agreement": float("nan")}

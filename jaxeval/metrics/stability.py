@@ -39,7 +39,7 @@ from ..keys import mesh_digest
 from ..types import pow2_at_least
 from ..physics import hull as H
 from ..physics import mjx_model as MM
-from ..physics import rollout as RO
+from ..physics import rollout_host as RO
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,7 +175,7 @@ def _fail_row(status: str, reason: str, flags: list[str], cfg: D3Config) -> dict
 
 def plan_rollouts(objs_ok: Sequence[MM.ObjectModel], cands: Sequence[dict], cfg: D3Config) -> dict:
     """Rollouts for the candidates within the largest threshold: object-major, then candidate, then
-    azimuth (each object's block padded to a multiple of 8, see ``rollout.simulate``). Returns
+    azimuth (each object's block padded to a multiple of 8, see ``rollout_host.simulate``). Returns
     ``obj [R]`` (index into objs_ok), ``up [R, 3]`` (candidate up, object frame), ``qpos0 [R, 7]`` and
     ``slots`` (per rollout ``(object, candidate position)`` or None for padding)."""
     tmax = cfg.max_threshold

@@ -1,6 +1,6 @@
 """Physics for D3 stability: constants (``sim_config``), mass model (``mass``, host), MuJoCo models
 and canonical padded MJX models (``mjx_model``, host; their device-side layout ``leaves``),
-resting-pose candidates over padded hulls (``hull``), batched MJX rollouts (``rollout``),
+resting-pose candidates over padded hulls (``hull``), batched MJX rollouts (``rollout`` the kernel, ``rollout_host`` initial states and launch chunks),
 short-horizon tilt loss (``loss``). Importing this package does not import MuJoCo; the submodules do
 when used."""
 

@@ -26,7 +26,7 @@ import numpy as np
 import trimesh
 
 from . import mjx_model as MM
-from . import rollout as RO
+from . import rollout_host as RO
 
 _PATCH_LOCK = threading.RLock()
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from . import panda
 from .mjx_model import SimConfig, _MJX_LOCK, _check_convex, pad_convex, read_leaves
-from .rollout import mat_to_quat
+from .rollout_host import mat_to_quat
 
 DUMMY_SIZE = 0.0005  # m
 
