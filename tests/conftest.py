@@ -33,6 +33,22 @@ def ycb_mesh_path(name: str) -> Path:
     return SHARED / "ycb_models" / name / "nontextured.ply"
 
 
+# Test modules by measured cost, heaviest first (seconds summed over each module's tests in a fresh-clone
+# `.ci/run --durations`, session 7). xdist's `--dist loadfile` hands whole modules to its workers in
+# collection order (`.ci/run` passes `--no-loadscope-reorder`, which keeps that order instead of sorting
+# by test count), so starting the long modules first keeps one long module from running alone at the end.
+HEAVY_FIRST = ["test_scene_runner", "test_occlusion", "test_collision", "test_physics", "test_masked_exact",
+               "test_runner", "test_accuracy", "test_grasp", "test_align_exact", "test_scenes", "test_scene_level",
+               "test_grid_nn", "test_geometry", "test_visibility", "test_stability", "test_resume", "test_notebooks",
+               "test_report"]
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    order = {item: n for n, item in enumerate(items)}
+    items.sort(key=lambda it: (rank.get(Path(str(it.fspath)).stem, len(rank)), order[it]))
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     if not SHARED.is_dir():

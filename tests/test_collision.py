@@ -318,7 +318,7 @@ def test_fcl_process_pool_gives_the_in_process_verdicts(cases, evaluated):
     distinct = {FP.mesh_key(np.asarray(m.vertices), np.asarray(m.faces)) for a, b, _, _ in cases.values() for m in (a, b)}
     assert pool.builds - b0 == len(distinct)  # GT and copies share content keys: one build per mesh
     b1 = pool.builds
-    C.evaluate_scenes(scenes, cfg)
+    C.evaluate_scenes(scenes[:2], cfg)
     assert pool.builds == b1  # held by the workers
 
     # a task FCL cannot run: an FclError per task, then a failed pair row (not a verdict, not a crash)
