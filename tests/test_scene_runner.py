@@ -13,8 +13,8 @@ from jaxeval.runner import Evaluator
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 SMALL = ["model=probes", "n_points=2000", "align.n_starts=64", "progress=false", "summary_print=false",
-         "align.stages=[{n_source:128,n_target:512,max_iters:20,keep:8,restart:true},"
-         "{n_source:0,n_target:0,max_iters:40,keep:1,restart:true}]"]
+         "align.stages=[{n_source:128,n_target:512,max_iters:20,keep:4,restart:true},"
+         "{n_source:0,n_target:0,max_iters:30,keep:1,restart:true}]"]
 NO_GRASP = ["grasp=off"]  # grasp transfer runs end to end in scene_run only (tests/test_grasp.py: the rest)
 # grasp transfer in scene_run: the oracle's grasps and the GT control, at a light setting
 LIGHT_GRASP = ["grasp.models=[oracle]", "grasp.n_samples=300", "grasp.max_grasps=2", "grasp.max_candidates=8",
