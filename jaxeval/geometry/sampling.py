@@ -1,6 +1,8 @@
 """Surface sampling: area-weighted uniform samples and farthest-point subsampling (PROTOCOL.md 1)."""
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -45,11 +47,13 @@ def sample_surface(keys, vertices, faces, face_mask, n: int = DEFAULT_N_POINTS):
     return jax.vmap(lambda k, v, f, m: sample_surface_single(k, v, f, m, n))(keys, vertices, faces, face_mask)
 
 
-def farthest_point_sampling(points, mask, n: int, start: int = 0):
+@functools.partial(jax.jit, static_argnames=("n",))
+def farthest_point_sampling(points, mask, n: int, start=0):
     """Greedy farthest-point subsampling of one padded cloud. points: [N, 3], mask: [N] -> idx [n] int32.
 
     Starts at ``start`` (an index of a valid point); padded points are never chosen unless fewer than
-    n points are valid (then the choice repeats)."""
+    n points are valid (then the choice repeats). Jitted (``n`` static): called eagerly, as the host
+    ICP loops do, it compiles once per shape (an eager ``fori_loop`` recompiled on every call)."""
     big = jnp.asarray(jnp.inf, points.dtype)
     d0 = jnp.where(mask, big, -1.0)
 

@@ -168,6 +168,23 @@ def collide_open_hand(R: np.ndarray, t: np.ndarray, tris: np.ndarray, mask: np.n
     return out
 
 
+def _frames(c: dict, sel: np.ndarray, roll: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """``raycast.grasp_frames`` of candidates ``sel`` at ``roll`` [len(sel)], called at a multiple of
+    ``size`` rows (padding repeats the first row; every row is computed on its own, so the result is
+    the unpadded call's): its eager ops compile for one shape instead of one per block of survivors
+    -> R [len(sel), 3, 3], t [len(sel), 3] numpy."""
+    import jax.numpy as jnp
+
+    from ..geometry import raycast
+
+    m = len(sel)
+    pad = np.concatenate([np.arange(m), np.zeros(-m % size, np.int64)])
+    rows = np.asarray(sel)[pad]
+    R, t = raycast.grasp_frames(jnp.asarray(c["p1"][rows]), jnp.asarray(c["p2"][rows]), jnp.asarray(c["axis"][rows]),
+                                jnp.asarray(np.asarray(roll)[pad]), jnp.asarray(c["depth"][rows]))
+    return np.asarray(R)[:m], np.asarray(t)[:m]
+
+
 def sample_grasps(mesh, cfg: GraspConfig, key) -> dict[str, np.ndarray]:
     """Antipodal grasps on ``mesh`` (metres, its own frame). Returns arrays over the kept grasps
     (at most ``max_grasps``): R [G, 3, 3] and t [G, 3] (hand -> mesh frame), p1, p2, axis [G, 3],
@@ -205,9 +222,8 @@ def sample_grasps(mesh, cfg: GraspConfig, key) -> dict[str, np.ndarray]:
                 break
             sel = ids[open_]
             roll = c["roll0"][sel] + 2 * np.pi * r / cfg.n_rolls
-            R, t = raycast.grasp_frames(jnp.asarray(c["p1"][sel]), jnp.asarray(c["p2"][sel]), jnp.asarray(c["axis"][sel]),
-                                        jnp.asarray(roll), jnp.asarray(c["depth"][sel]))
-            free = ~collide_open_hand(np.asarray(R), np.asarray(t), tris, mask, cfg).any(1)
+            R, t = _frames(c, sel, roll, block)
+            free = ~collide_open_hand(R, t, tris, mask, cfg).any(1)
             first[open_[free]] = r
             open_ = open_[~free]
             # decided prefix: accepted candidates before the first undecided one
@@ -226,8 +242,7 @@ def sample_grasps(mesh, cfg: GraspConfig, key) -> dict[str, np.ndarray]:
     kept, kept_roll = np.asarray(kept[:cfg.max_grasps], np.int64), np.asarray(kept_roll[:cfg.max_grasps])
     if len(kept) == 0:
         return empty
-    R, t = raycast.grasp_frames(jnp.asarray(c["p1"][kept]), jnp.asarray(c["p2"][kept]), jnp.asarray(c["axis"][kept]),
-                                jnp.asarray(kept_roll, jnp.float32), jnp.asarray(c["depth"][kept]))
+    R, t = _frames(c, kept, kept_roll.astype(np.float32), block)
     return {"R": np.asarray(R, np.float64), "t": np.asarray(t, np.float64), "p1": c["p1"][kept].astype(np.float64),
             "p2": c["p2"][kept].astype(np.float64), "axis": c["axis"][kept].astype(np.float64),
             "width": c["width"][kept].astype(np.float64), "roll": kept_roll.astype(np.float64),

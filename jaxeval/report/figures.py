@@ -47,6 +47,10 @@ class OverlayMetric:
         if not todo:
             return {}
         self.dir.mkdir(parents=True, exist_ok=True)
+        # every (model, scene) of the chunk in one render_scenes call per image size: one window choice
+        # and one padding bucket, so one compile instead of one per group (the labels depend on
+        # neither: render_scenes splits triangles to the window, and padded faces are masked)
+        batches: dict[tuple[int, int], list] = {}
         for sr in todo:
             sc = sr.scene
             w, h = (int(round(x * self.scale)) for x in sc.image_size)
@@ -59,12 +63,18 @@ class OverlayMetric:
             keep = [i for i, m in enumerate(meshes) if m is not None]
             if not keep:
                 continue
-            _, labels, _ = render_scenes([[meshes[i] for i in keep]], [[poses[i] for i in keep]],
-                                         scale_intrinsics(sc.K, self.scale), (w, h), object_mask=[[mask[i] for i in keep]])
-            remap = np.zeros(len(keep) + 1, np.int32)
-            remap[1:] = np.asarray(keep) + 1
-            np.savez_compressed(self.dir / f"{_safe(sc.dataset)}__{_safe(sc.scene_id)}__{_safe(sr.source.name)}.npz",
-                                labels=remap[labels[0]].astype(np.uint16))
+            batches.setdefault((w, h), []).append((sr, keep, [meshes[i] for i in keep], [poses[i] for i in keep],
+                                                   [mask[i] for i in keep]))
+        for (w, h), batch in batches.items():
+            _, labels, _ = render_scenes([b[2] for b in batch], [b[3] for b in batch],
+                                         np.stack([scale_intrinsics(b[0].scene.K, self.scale) for b in batch]), (w, h),
+                                         object_mask=[b[4] for b in batch])
+            for (sr, keep, *_), lab in zip(batch, labels):
+                sc = sr.scene
+                remap = np.zeros(len(keep) + 1, np.int32)
+                remap[1:] = np.asarray(keep) + 1
+                np.savez_compressed(self.dir / f"{_safe(sc.dataset)}__{_safe(sc.scene_id)}__{_safe(sr.source.name)}.npz",
+                                    labels=remap[lab].astype(np.uint16))
         return {}
 
 
