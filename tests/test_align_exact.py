@@ -60,9 +60,12 @@ def test_exhaustive_winner_matches_float64_reference_paper_size(ycb, name):
 
 
 def test_device_engines_equal_host_engine(ycb):
-    """The jittable compacted loop (tiled brute force, uniform grid) and the host engine's pykdtree path
-    give every start the result of the host engine (numba k-d tree with certified re-use): same
-    procedure, same exact neighbours."""
+    """The jittable compacted loop (tiled brute force, uniform grid) gives every start the result of
+    the host engine's pykdtree path (the same float32 jitted step, the same exact neighbours); the
+    default host engine (numba k-d tree with certified re-use, float64 Kabsch sums and RMSE) gives
+    every start the float64 scipy reference's RMSE and iteration count, and the float32 engines'
+    RMSEs within float32 rounding (their iteration counts may differ by one where a start's decrease
+    sits within rounding of the convergence test)."""
     g, r, s = _case(ycb, "011_banana", "noisy", 400)
     src = jnp.asarray(s * (r - r.mean(0)))
     tgt = jnp.asarray(g - g.mean(0))
@@ -72,13 +75,16 @@ def test_device_engines_equal_host_engine(ycb):
     stats = {}
     host = A.icp_exhaustive_host(src, m, tgt, m, r0, t0, 60, REL_TOL, stats=stats)
     assert stats["skipped"] > 0 and stats["searched"] > 0 and stats["nodes"] > stats["searched"]
+    *_, ref_rmse, ref_iters = align_exhaustive_batched_ref(r, g, s, 12, 60, REL_TOL)
+    np.testing.assert_allclose(np.asarray(host[2]), ref_rmse, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(host[3]), ref_iters)
     tree = A.icp_exhaustive_host(src, m, tgt, m, r0, t0, 60, REL_TOL, search="tree")
     np.testing.assert_allclose(np.asarray(tree[2]), np.asarray(host[2]), rtol=1e-5)
-    np.testing.assert_array_equal(np.asarray(tree[3]), np.asarray(host[3]))
+    assert np.max(np.abs(np.asarray(tree[3]) - np.asarray(host[3]))) <= 1
     for nn in ("brute", "grid"):
         dev = jax.jit(lambda a, b, nn=nn: A.icp_exhaustive_device(a, m, b, m, r0, t0, 60, REL_TOL, nn, block=5))(src, tgt)
-        np.testing.assert_allclose(np.asarray(dev[2]), np.asarray(host[2]), rtol=1e-5, err_msg=nn)
-        np.testing.assert_array_equal(np.asarray(dev[3]), np.asarray(host[3]), err_msg=nn)
+        np.testing.assert_allclose(np.asarray(dev[2]), np.asarray(tree[2]), rtol=1e-5, err_msg=nn)
+        np.testing.assert_array_equal(np.asarray(dev[3]), np.asarray(tree[3]), err_msg=nn)
     assert len(set(np.asarray(host[3]).tolist())) > 1  # starts converge at different iterations
 
 

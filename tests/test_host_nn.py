@@ -75,3 +75,33 @@ def test_ties_duplicates_and_degenerate_references():
         np.testing.assert_array_equal(out.reshape(-1), _brute(few, np.array([True, True, False]), q))
     none = host_nn.WarmKNN(few, np.zeros(3, bool), 2, 200)
     np.testing.assert_array_equal(none.step(q, np.arange(2), ones, seeded=False), 0)
+
+
+def test_host_icp_step_matches_float64_numpy(ycb):
+    """HostICP (numba: float64 Kabsch sums + batched SVD, the moved points, the RMSE) against the
+    float64 numpy Kabsch of tests/reference.py on a real YCB cloud: random correspondences, live
+    rows in any order, a reflection case, masked source points (weight 0, excluded from the RMSE)."""
+    from reference import kabsch_batch_ref
+
+    pts, _ = jaxeval.sample_surface(jaxeval.mesh_batch([ycb("025_mug")]), jax.random.key(1), n=800)
+    g = np.asarray(pts.points[0], np.float32)
+    g = g - g.mean(0)
+    rng = np.random.default_rng(2)
+    src = (g[rng.permutation(800)[:300]] @ _rot(0.4, [1, 2, 3]).T.astype(np.float32) + 0.01).astype(np.float32)
+    mask = np.ones(300, bool)
+    mask[::7] = False
+    idx = rng.integers(0, 800, (5, 300)).astype(np.int32)
+    idx[3] = np.arange(300)  # the correspondence of a mirrored copy: Kabsch must not reflect
+    g[:300] = src * np.float32([1, 1, -1])
+    step = host_nn.HostICP(src, mask, g.astype(np.float64))
+    rows = np.array([4, 0, 3])
+    r, t = step.fit(idx, rows)
+    rr, tr = kabsch_batch_ref(src[mask].astype(np.float64), g.astype(np.float64)[idx[rows]][:, mask])
+    np.testing.assert_allclose(r, rr, atol=2e-6)
+    np.testing.assert_allclose(t, tr, atol=2e-7)
+    np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-5)
+    moved = step.move(r, t)
+    np.testing.assert_allclose(moved, np.einsum("sij,nj->sni", r.astype(np.float64), src) + t[:, None], atol=1e-7)
+    rm = step.rmse(moved, idx[rows])
+    d2 = np.sum((moved.astype(np.float64) - g.astype(np.float64)[idx[rows]]) ** 2, -1)
+    np.testing.assert_allclose(rm, np.sqrt(d2[:, mask].mean(1)), rtol=1e-12)

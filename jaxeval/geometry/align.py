@@ -329,7 +329,7 @@ def _coincident(idx_live: np.ndarray, rmse_live: np.ndarray, w: np.ndarray) -> i
 
 
 def icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, stats=None,
-                        search: str = "auto", chunk: int = 64, k: int = CACHE_K):
+                        search: str = "auto", chunk: int = 512, k: int = CACHE_K):
     """The exhaustive engine on the host (CPU). Every iteration runs the jitted ``_fit`` (Kabsch, the
     moved points) and ``_rmse`` on the live starts only, ``chunk`` starts per launch (the last launch
     padded to a power of two), and the accept / convergence test of ``_accept`` in float32 numpy.
@@ -358,15 +358,15 @@ def icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, re
     valid = np.asarray(src_mask, bool)
     t_all = time.perf_counter()
     knn = host_nn.WarmKNN(tgt, tgt_mask, s_, n, k)
-    moved0 = _move_jit(src, r0, t0)
+    step = host_nn.HostICP(np.asarray(src), valid, knn.tgt)
+    r, t = np.array(r0, np.float32), np.array(t0, np.float32)
+    moved = step.move(r, t)
     t1 = time.perf_counter()
-    idx = knn.step(np.asarray(moved0), np.arange(s_), valid, seeded=False)
+    idx = knn.step(moved, np.arange(s_), valid, seeded=False)
     t_search = time.perf_counter() - t1
-    rmse = np.array(_rmse_jit(moved0, tgt, jnp.asarray(idx), src_mask))
-    r, t = np.array(r0), np.array(t0)
+    rmse = step.rmse(moved, idx)
     done = np.zeros(s_, bool)
     iters = np.zeros(s_, np.int32)
-    tol = np.float32(rel_tol)
     steps = coincident = 0
     w = np.random.default_rng(0).integers(1, 2 ** 62, n) if stats is not None else None
     trace, searched_before = [], knn.stats["searched"]
@@ -378,21 +378,18 @@ def icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, re
             coincident += _coincident(idx[live], rmse[live], w)
         for c0 in range(0, len(live), chunk):
             rows = live[c0:c0 + chunk]
-            m = len(rows)
-            sel = np.concatenate([rows, np.full(_pow2(m) - m, rows[0])])
-            r_new, t_new, moved = _fit_jit(src, src_mask, tgt, jnp.asarray(idx[sel]))
-            mv = np.asarray(moved)
+            r_new, t_new = step.fit(idx, rows)
+            moved = step.move(r_new, t_new)
             t1 = time.perf_counter()
-            cur = knn.step(mv[:m], rows, valid)
+            cur = knn.step(moved, rows, valid)
             t_search += time.perf_counter() - t1
-            rmse_new = np.asarray(_rmse_jit(moved, tgt, jnp.asarray(cur[np.where(np.arange(len(sel)) < m, np.arange(len(sel)), 0)]),
-                                            src_mask))[:m]
-            # _accept in float32 numpy (the same operations)
+            rmse_new = step.rmse(moved, cur)
+            # _accept (float64 RMSE)
             old = rmse[rows]
             accept = rmse_new <= old
-            converged = (old - rmse_new) <= tol * old
+            converged = (old - rmse_new) <= rel_tol * old
             ok = rows[accept]
-            r[ok], t[ok] = np.asarray(r_new)[:m][accept], np.asarray(t_new)[:m][accept]
+            r[ok], t[ok] = r_new[accept], t_new[accept]
             idx[ok], rmse[ok] = cur[accept], rmse_new[accept]
             iters[ok] += 1
             done[rows[~accept | converged]] = True
@@ -402,7 +399,7 @@ def icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, re
     if stats is not None:
         stats.update(knn.stats, per_iteration=trace, steps=steps, coincident=coincident, search_s=t_search,
                      step_s=time.perf_counter() - t_all - t_search)
-    return jnp.asarray(r), jnp.asarray(t), jnp.asarray(rmse), jnp.asarray(iters)
+    return jnp.asarray(r), jnp.asarray(t), jnp.asarray(rmse.astype(np.float32)), jnp.asarray(iters)
 
 
 def _icp_exhaustive_host_tree(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, stats=None,

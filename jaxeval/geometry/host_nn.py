@@ -42,7 +42,7 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
     AVAILABLE = False
 
 K_LIST = 6  # target points listed per (start, point)
-LEAF = 16  # points per k-d tree leaf
+LEAF = 32  # points per k-d tree leaf (16: 35% more nodes visited, ~8% slower on the bowl)
 CHUNK = 512  # queries per parallel work item
 STACK = 128  # k-d tree traversal stack (depth of a median tree of 2^31 points: 31)
 PAD = 1e-12  # relative float64 safety margin of the certificate
@@ -112,6 +112,7 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
     for c in numba.prange(n_chunks):
         hd = np.empty(k, np.float64)  # the k best (d2, id), sorted
         hi = np.empty(k, np.int32)
+        dlist = np.empty(k, np.float64)  # the listed points' d2 at q
         stack = np.empty(STACK, np.int32)
         sdist = np.empty(STACK, np.float64)
         n_s = 0
@@ -121,20 +122,40 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
             i = f - ll * n
             s = rows[ll]
             if not src_valid[i]:
-                out[ll, i] = cache[s, i, 0] if seeded else 0
+                out[ll, i] = 0
                 continue
             qx = np.float64(moved[ll, i, 0])
             qy = np.float64(moved[ll, i, 1])
             qz = np.float64(moved[ll, i, 2])
-            # the k (d2, id) heap, from the list (seeded) or empty
-            m = 0
-            if seeded:
+            # 1. the list of the last search: its best point (lowest (d2, id)) is certified when
+            # best + delta < radius (module docstring); the heap is sorted only if a search follows
+            has = seeded and radius[s, i] >= 0.0  # radius < 0: no list yet
+            if has:
+                bd = np.inf
+                bj = 2147483647
                 for a in range(k):
                     j = cache[s, i, a]
                     ex = qx - tgt[j, 0]
                     ey = qy - tgt[j, 1]
                     ez = qz - tgt[j, 2]
                     d = ex * ex + ey * ey + ez * ez
+                    dlist[a] = d
+                    if d < bd or (d == bd and j < bj):
+                        bd = d
+                        bj = j
+                ex = qx - qref[s, i, 0]
+                ey = qy - qref[s, i, 1]
+                ez = qz - qref[s, i, 2]
+                delta = math.sqrt(ex * ex + ey * ey + ez * ez)
+                if (math.sqrt(bd) + delta) * (1.0 + PAD) + 1e-300 < radius[s, i]:
+                    out[ll, i] = bj
+                    continue
+            # 2. the k (d2, id) heap for the search, from the list or empty
+            m = 0
+            if has:
+                for a in range(k):
+                    j = cache[s, i, a]
+                    d = dlist[a]
                     b = m  # insertion into the sorted heap (lexicographic on (d2, id))
                     while b > 0 and (hd[b - 1] > d or (hd[b - 1] == d and hi[b - 1] > j)):
                         hd[b] = hd[b - 1]
@@ -143,15 +164,6 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
                     hd[b] = d
                     hi[b] = j
                     m += 1
-                ex = qx - qref[s, i, 0]
-                ey = qy - qref[s, i, 1]
-                ez = qz - qref[s, i, 2]
-                delta = math.sqrt(ex * ex + ey * ey + ez * ez)
-                best = math.sqrt(hd[0])
-                rad = radius[s, i]
-                if (best + delta) * (1.0 + PAD) + 1e-300 < rad:
-                    out[ll, i] = hi[0]
-                    continue
             else:
                 for a in range(k):
                     hd[a] = np.inf
@@ -255,6 +267,145 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
     return cnt_s.sum(), cnt_v.sum()
 
 
+def _cross_py(sc, w, wsum, tgt, idx, rows, h, ct):
+    """Kabsch sums of the live starts (compiled by numba, parallel over starts; float64): sc [N, 3]
+    f64 weighted-centred source (w (src - cs)), w [N] f64 weights, wsum their sum (>= 1e-12), tgt
+    [M, 3] f64, idx [S, N] i32 correspondences, rows [L] i64 -> ct [L, 3] the weighted target
+    centroid and h [L, 3, 3] = sum_i sc_i (tgt[idx_i] - ct)^T (``align.kabsch``'s h)."""
+    n = sc.shape[0]
+    for ll in numba.prange(rows.shape[0]):
+        s = rows[ll]
+        c0 = 0.0
+        c1 = 0.0
+        c2 = 0.0
+        for i in range(n):
+            j = idx[s, i]
+            c0 += w[i] * tgt[j, 0]
+            c1 += w[i] * tgt[j, 1]
+            c2 += w[i] * tgt[j, 2]
+        c0 /= wsum
+        c1 /= wsum
+        c2 /= wsum
+        ct[ll, 0] = c0
+        ct[ll, 1] = c1
+        ct[ll, 2] = c2
+        a00 = a01 = a02 = a10 = a11 = a12 = a20 = a21 = a22 = 0.0
+        for i in range(n):
+            j = idx[s, i]
+            y0 = tgt[j, 0] - c0
+            y1 = tgt[j, 1] - c1
+            y2 = tgt[j, 2] - c2
+            x0 = sc[i, 0]
+            x1 = sc[i, 1]
+            x2 = sc[i, 2]
+            a00 += x0 * y0
+            a01 += x0 * y1
+            a02 += x0 * y2
+            a10 += x1 * y0
+            a11 += x1 * y1
+            a12 += x1 * y2
+            a20 += x2 * y0
+            a21 += x2 * y1
+            a22 += x2 * y2
+        h[ll, 0, 0] = a00
+        h[ll, 0, 1] = a01
+        h[ll, 0, 2] = a02
+        h[ll, 1, 0] = a10
+        h[ll, 1, 1] = a11
+        h[ll, 1, 2] = a12
+        h[ll, 2, 0] = a20
+        h[ll, 2, 1] = a21
+        h[ll, 2, 2] = a22
+
+
+def _move_py(src, r, t, out):
+    """out [L, N, 3] f32 = r [L, 3, 3] f32 @ src [N, 3] f32 + t [L, 3] f32, evaluated in float64 and
+    rounded once (compiled by numba, parallel over starts)."""
+    n = src.shape[0]
+    for ll in numba.prange(r.shape[0]):
+        r00, r01, r02 = np.float64(r[ll, 0, 0]), np.float64(r[ll, 0, 1]), np.float64(r[ll, 0, 2])
+        r10, r11, r12 = np.float64(r[ll, 1, 0]), np.float64(r[ll, 1, 1]), np.float64(r[ll, 1, 2])
+        r20, r21, r22 = np.float64(r[ll, 2, 0]), np.float64(r[ll, 2, 1]), np.float64(r[ll, 2, 2])
+        t0, t1, t2 = np.float64(t[ll, 0]), np.float64(t[ll, 1]), np.float64(t[ll, 2])
+        for i in range(n):
+            x0 = np.float64(src[i, 0])
+            x1 = np.float64(src[i, 1])
+            x2 = np.float64(src[i, 2])
+            out[ll, i, 0] = r00 * x0 + r01 * x1 + r02 * x2 + t0
+            out[ll, i, 1] = r10 * x0 + r11 * x1 + r12 * x2 + t1
+            out[ll, i, 2] = r20 * x0 + r21 * x1 + r22 * x2 + t2
+
+
+def _rmse_py(moved, tgt, idx, w, wsum, out):
+    """out [L] f64 = sqrt(sum_i w_i |moved[l, i] - tgt[idx[l, i]]|^2 / wsum) (``align._rmse``, float64;
+    compiled by numba, parallel over starts); moved [L, N, 3] f32, idx [L, N] i32."""
+    n = moved.shape[1]
+    for ll in numba.prange(moved.shape[0]):
+        acc = 0.0
+        for i in range(n):
+            j = idx[ll, i]
+            ex = np.float64(moved[ll, i, 0]) - tgt[j, 0]
+            ey = np.float64(moved[ll, i, 1]) - tgt[j, 1]
+            ez = np.float64(moved[ll, i, 2]) - tgt[j, 2]
+            acc += w[i] * (ex * ex + ey * ey + ez * ez)
+        out[ll] = math.sqrt(acc / wsum)
+
+
+_ICP = None
+
+
+def _icp_kernels():
+    global _ICP
+    if _ICP is None:
+        jit = numba.njit(parallel=True, cache=True, nogil=True)
+        _ICP = (jit(_cross_py), jit(_move_py), jit(_rmse_py))
+    return _ICP
+
+
+class HostICP:
+    """The arithmetic of one ICP step on the host for the live starts (numba, float64 sums):
+    ``fit(idx, rows) -> (r [L, 3, 3] f32, t [L, 3] f32)`` (``align.kabsch`` of every live start from
+    its correspondences: float64 centroids and cross-covariance, batched float64 SVD, reflection
+    fixed), ``move(r, t) -> [L, N, 3] f32`` and ``rmse(moved, idx) -> [L] f64`` (``align._rmse``).
+    src [N, 3] f32 metres with mask [N]; tgt [M, 3] f32 (its float64 copy from ``WarmKNN.tgt``)."""
+
+    def __init__(self, src, src_mask, tgt64):
+        self.src = np.ascontiguousarray(src, np.float32)
+        self.w = np.asarray(src_mask, bool).astype(np.float64)
+        self.wsum = max(float(self.w.sum()), 1e-12)
+        s64 = self.src.astype(np.float64)
+        self.cs = (s64 * self.w[:, None]).sum(0) / self.wsum
+        self.sc = np.ascontiguousarray((s64 - self.cs) * self.w[:, None])
+        self.tgt = tgt64
+        self.rmse_wsum = max(float(self.w.sum()), 1.0)
+
+    def fit(self, idx, rows):
+        cross, _, _ = _icp_kernels()
+        n_l = len(rows)
+        h = np.empty((n_l, 3, 3))
+        ct = np.empty((n_l, 3))
+        cross(self.sc, self.w, self.wsum, self.tgt, idx, np.asarray(rows, np.int64), h, ct)
+        u, _, vt = np.linalg.svd(h)
+        v = np.swapaxes(vt, 1, 2)
+        d = np.sign(np.linalg.det(v @ np.swapaxes(u, 1, 2)))
+        d[d == 0] = 1.0
+        r = (v * np.stack([np.ones_like(d), np.ones_like(d), d], 1)[:, None, :]) @ np.swapaxes(u, 1, 2)
+        t = ct - r @ self.cs
+        return r.astype(np.float32), t.astype(np.float32)
+
+    def move(self, r, t):
+        _, move, _ = _icp_kernels()
+        out = np.empty((len(r), self.src.shape[0], 3), np.float32)
+        move(self.src, np.ascontiguousarray(r, np.float32), np.ascontiguousarray(t, np.float32), out)
+        return out
+
+    def rmse(self, moved, idx):
+        _, _, rmse = _icp_kernels()
+        out = np.empty(len(moved))
+        rmse(moved, self.tgt, np.ascontiguousarray(idx, np.int32), self.w, self.rmse_wsum, out)
+        return out
+
+
 _STEP = None
 
 
@@ -292,7 +443,7 @@ class WarmKNN:
                      (valid[perm] if len(valid) else np.zeros(1, np.int64)).astype(np.int32))
         self.cache = np.zeros((n_starts, n_points, self.k), np.int32)
         self.qref = np.zeros((n_starts, n_points, 3), np.float32)
-        self.radius = np.zeros((n_starts, n_points), np.float64)
+        self.radius = np.full((n_starts, n_points), -1.0, np.float64)  # < 0: no list yet
         self.stats = {"searched": 0, "skipped": 0, "nodes": 0, "queries": 0}
 
     def step(self, moved, rows, src_valid, seeded: bool = True) -> np.ndarray:
