@@ -105,3 +105,26 @@ def test_host_icp_step_matches_float64_numpy(ycb):
     rm = step.rmse(moved, idx[rows])
     d2 = np.sum((moved.astype(np.float64) - g.astype(np.float64)[idx[rows]]) ** 2, -1)
     np.testing.assert_allclose(rm, np.sqrt(d2[:, mask].mean(1)), rtol=1e-12)
+
+
+def test_certificates_at_the_margin_near_and_far(ycb):
+    """Queries from on the surface to 8 cm away, moving by steps near their certificate margins
+    (the listed radius is the bound that the search proved for every unlisted point, so moves just
+    below it are certified and just above it searched): every answer is the brute-force answer."""
+    pts, _ = jaxeval.sample_surface(jaxeval.mesh_batch([ycb("025_mug")]), jax.random.key(3), n=2000)
+    g = np.asarray(pts.points[0], np.float32)
+    g = g - g.mean(0)
+    rng = np.random.default_rng(4)
+    base = g[rng.integers(0, 2000, 800)]
+    off = rng.normal(size=(800, 3))
+    q0 = (base + off / np.linalg.norm(off, axis=1, keepdims=True) * rng.uniform(0, 0.08, (800, 1))).astype(np.float32)
+    knn = host_nn.WarmKNN(g, np.ones(2000, bool), 2, 800)
+    ones = np.ones(800, bool)
+    q = np.stack([q0, q0[::-1]])
+    for it in range(10):
+        out = knn.step(q, np.arange(2), ones, seeded=it > 0)
+        np.testing.assert_array_equal(out.reshape(-1), _brute(g, np.ones(2000, bool), q))
+        step = rng.normal(size=q.shape) * (10.0 ** rng.uniform(-5.5, -3, (2, 800, 1)))
+        q = (q + step).astype(np.float32)
+    st = knn.stats  # both paths after the first iteration (1,600 unseeded searches)
+    assert st["skipped"] > 0.5 * st["queries"] and st["searched"] > 1600 + 0.03 * st["queries"]

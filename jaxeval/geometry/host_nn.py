@@ -92,7 +92,7 @@ def build_tree(pts: np.ndarray, leaf: int = LEAF):
 
 
 def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, region, left, right, parent, axis,
-             split, tstart, tend, px, pid, out):
+             split, tstart, tend, px, pid, pxs, maxleaf, out):
     """The kernel (compiled by numba; module docstring). moved [L, N, 3] f32; rows [L] i64; src_valid
     [N] bool; cache [S, N, k] i32, qref [S, N, 3] f32, radius [S, N] f64 (read and refreshed in
     place); seeded: use the lists (False: first search); tgt [M, 3] f64 padded target; the tree
@@ -113,6 +113,7 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
         hd = np.empty(k, np.float64)  # the k best (d2, id), sorted
         hi = np.empty(k, np.int32)
         dlist = np.empty(k, np.float64)  # the listed points' d2 at q
+        dbuf = np.empty(maxleaf, np.float64)  # one leaf's d2
         stack = np.empty(STACK, np.int32)
         sdist = np.empty(STACK, np.float64)
         n_s = 0
@@ -182,22 +183,29 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
             top = 1
             stack[0] = node
             sdist[0] = 0.0
+            beyond = np.inf  # a lower bound on the d2 of every unlisted point (pruned, rejected, evicted)
             while True:
                 while top > 0:
                     top -= 1
                     node = stack[top]
                     if sdist[top] > hd[k - 1]:
+                        beyond = min(beyond, sdist[top])
                         continue
                     n_v += 1
                     lc = left[node]
                     if lc < 0:
-                        for p in range(tstart[node], tend[node]):
-                            ex = qx - px[p, 0]
-                            ey = qy - px[p, 1]
-                            ez = qz - px[p, 2]
-                            d = ex * ex + ey * ey + ez * ez
+                        p0 = tstart[node]
+                        p1 = tend[node]
+                        for p in range(p0, p1):  # the leaf's d2 first (one vectorisable loop, SoA)
+                            ex = qx - pxs[0, p]
+                            ey = qy - pxs[1, p]
+                            ez = qz - pxs[2, p]
+                            dbuf[p - p0] = ex * ex + ey * ey + ez * ez
+                        for p in range(p0, p1):
+                            d = dbuf[p - p0]
                             j = pid[p]
                             if d > hd[k - 1] or (d == hd[k - 1] and j >= hi[k - 1]):
+                                beyond = min(beyond, d)
                                 continue
                             dup = False
                             for a in range(k):
@@ -206,6 +214,7 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
                                     break
                             if dup:
                                 continue
+                            beyond = min(beyond, hd[k - 1])  # the evicted k-th (inf: an empty slot)
                             b = k - 1
                             while b > 0 and (hd[b - 1] > d or (hd[b - 1] == d and hi[b - 1] > j)):
                                 hd[b] = hd[b - 1]
@@ -233,16 +242,21 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
                             stack[top] = far
                             sdist[top] = dfar
                             top += 1
+                        else:
+                            beyond = min(beyond, dfar)
                         if dnear <= lim:
                             stack[top] = near
                             sdist[top] = dnear
                             top += 1
+                        else:
+                            beyond = min(beyond, dnear)
                 if cur == 0:
                     break
                 lim = hd[k - 1]
                 gap = min(qx - region[cur, 0], region[cur, 3] - qx, qy - region[cur, 1], region[cur, 4] - qy,
                           qz - region[cur, 2], region[cur, 5] - qz)
                 if gap > 0.0 and gap * gap > lim:  # every point outside the region is farther
+                    beyond = min(beyond, gap * gap)
                     break
                 par = parent[cur]
                 sib = right[par] if left[par] == cur else left[par]
@@ -254,13 +268,16 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
                     stack[0] = sib
                     sdist[0] = dsib
                     top = 1
+                else:
+                    beyond = min(beyond, dsib)
                 cur = par
             for a in range(k):
                 cache[s, i, a] = hi[a]
             qref[s, i, 0] = moved[ll, i, 0]
             qref[s, i, 1] = moved[ll, i, 1]
             qref[s, i, 2] = moved[ll, i, 2]
-            radius[s, i] = math.sqrt(hd[k - 1]) if k < px.shape[0] else np.inf
+            # every unlisted point is at least sqrt(beyond) >= the k-th distance from q (inf: none)
+            radius[s, i] = math.sqrt(beyond)
             out[ll, i] = hi[0]
         cnt_s[c] = n_s
         cnt_v[c] = n_v
@@ -440,7 +457,8 @@ class WarmKNN:
         self.k = max(1, min(k, len(valid)))
         *tree, perm = build_tree(pts, leaf)
         self.tree = (*tree, np.ascontiguousarray(pts[perm]),
-                     (valid[perm] if len(valid) else np.zeros(1, np.int64)).astype(np.int32))
+                     (valid[perm] if len(valid) else np.zeros(1, np.int64)).astype(np.int32),
+                     np.ascontiguousarray(pts[perm].T), int(np.max((tree[-1] - tree[-2])[tree[2] < 0])))
         self.cache = np.zeros((n_starts, n_points, self.k), np.int32)
         self.qref = np.zeros((n_starts, n_points, 3), np.float32)
         self.radius = np.full((n_starts, n_points), -1.0, np.float64)  # < 0: no list yet
