@@ -359,7 +359,7 @@ def icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, re
     t_all = time.perf_counter()
     knn = host_nn.WarmKNN(tgt, tgt_mask, s_, n, k)
     step = host_nn.HostICP(np.asarray(src), valid, knn.tgt)
-    r, t = np.array(r0, np.float32), np.array(t0, np.float32)
+    r, t = np.array(r0, np.float64), np.array(t0, np.float64)
     moved = step.move(r, t)
     t1 = time.perf_counter()
     idx = knn.step(moved, np.arange(s_), valid, seeded=False)
@@ -399,7 +399,8 @@ def icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, re
     if stats is not None:
         stats.update(knn.stats, per_iteration=trace, steps=steps, coincident=coincident, search_s=t_search,
                      step_s=time.perf_counter() - t_all - t_search)
-    return jnp.asarray(r), jnp.asarray(t), jnp.asarray(rmse.astype(np.float32)), jnp.asarray(iters)
+    f32 = lambda x: jnp.asarray(x.astype(np.float32))
+    return f32(r), f32(t), f32(rmse), jnp.asarray(iters)
 
 
 def _icp_exhaustive_host_tree(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, stats=None,

@@ -23,8 +23,8 @@ The first iteration (no list yet) runs the same search unseeded. The kernels are
 (``parallel=True`` over chunks of points, ``cache=True``) on first use; without numba installed
 ``AVAILABLE`` is False and ``align.icp_exhaustive_host`` falls back to pykdtree.
 
-Shapes: target [M, 3] metres (float32) with mask [M]; moved [L, N, 3] float32 for the live starts
-``rows`` [L] (indices into the state's S starts); state arrays [S, N, k] int32, [S, N, 3] float32,
+Shapes: target [M, 3] metres (float32) with mask [M]; moved [L, N, 3] float64 for the live starts
+``rows`` [L] (indices into the state's S starts); state arrays [S, N, k] int32, [S, N, 3] float64,
 [S, N] float64; results [L, N] int32 indices into the padded target.
 """
 from __future__ import annotations
@@ -93,8 +93,8 @@ def build_tree(pts: np.ndarray, leaf: int = LEAF):
 
 def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, region, left, right, parent, axis,
              split, tstart, tend, px, pid, pxs, maxleaf, out):
-    """The kernel (compiled by numba; module docstring). moved [L, N, 3] f32; rows [L] i64; src_valid
-    [N] bool; cache [S, N, k] i32, qref [S, N, 3] f32, radius [S, N] f64 (read and refreshed in
+    """The kernel (compiled by numba; module docstring). moved [L, N, 3] f64; rows [L] i64; src_valid
+    [N] bool; cache [S, N, k] i32, qref [S, N, 3] f64, radius [S, N] f64 (read and refreshed in
     place); seeded: use the lists (False: first search); tgt [M, 3] f64 padded target; the tree
     (``build_tree`` over the valid points, px = their coordinates in leaf order, pid = their target
     indices) -> out [L, N] i32. Returns (searched, nodes visited).
@@ -273,9 +273,9 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
                 cur = par
             for a in range(k):
                 cache[s, i, a] = hi[a]
-            qref[s, i, 0] = moved[ll, i, 0]
-            qref[s, i, 1] = moved[ll, i, 1]
-            qref[s, i, 2] = moved[ll, i, 2]
+            qref[s, i, 0] = qx
+            qref[s, i, 1] = qy
+            qref[s, i, 2] = qz
             # every unlisted point is at least sqrt(beyond) >= the k-th distance from q (inf: none)
             radius[s, i] = math.sqrt(beyond)
             out[ll, i] = hi[0]
@@ -336,8 +336,8 @@ def _cross_py(sc, w, wsum, tgt, idx, rows, h, ct):
 
 
 def _move_py(src, r, t, out):
-    """out [L, N, 3] f32 = r [L, 3, 3] f32 @ src [N, 3] f32 + t [L, 3] f32, evaluated in float64 and
-    rounded once (compiled by numba, parallel over starts)."""
+    """out [L, N, 3] f64 = r [L, 3, 3] f64 @ src [N, 3] (f64 of the f32 source) + t [L, 3] f64
+    (compiled by numba, parallel over starts)."""
     n = src.shape[0]
     for ll in numba.prange(r.shape[0]):
         r00, r01, r02 = np.float64(r[ll, 0, 0]), np.float64(r[ll, 0, 1]), np.float64(r[ll, 0, 2])
@@ -355,7 +355,7 @@ def _move_py(src, r, t, out):
 
 def _rmse_py(moved, tgt, idx, w, wsum, out):
     """out [L] f64 = sqrt(sum_i w_i |moved[l, i] - tgt[idx[l, i]]|^2 / wsum) (``align._rmse``, float64;
-    compiled by numba, parallel over starts); moved [L, N, 3] f32, idx [L, N] i32."""
+    compiled by numba, parallel over starts); moved [L, N, 3] f64, idx [L, N] i32."""
     n = moved.shape[1]
     for ll in numba.prange(moved.shape[0]):
         acc = 0.0
@@ -381,9 +381,10 @@ def _icp_kernels():
 
 class HostICP:
     """The arithmetic of one ICP step on the host for the live starts (numba, float64 sums):
-    ``fit(idx, rows) -> (r [L, 3, 3] f32, t [L, 3] f32)`` (``align.kabsch`` of every live start from
-    its correspondences: float64 centroids and cross-covariance, batched float64 SVD, reflection
-    fixed), ``move(r, t) -> [L, N, 3] f32`` and ``rmse(moved, idx) -> [L] f64`` (``align._rmse``).
+    ``fit(idx, rows) -> (r [L, 3, 3], t [L, 3])`` (``align.kabsch`` of every live start from its
+    correspondences: float64 centroids and cross-covariance, batched float64 SVD, reflection fixed),
+    ``move(r, t) -> [L, N, 3]`` and ``rmse(moved, idx) -> [L]`` (``align._rmse``), all float64 (the
+    float64 scipy reference's arithmetic on the float32 inputs).
     src [N, 3] f32 metres with mask [N]; tgt [M, 3] f32 (its float64 copy from ``WarmKNN.tgt``)."""
 
     def __init__(self, src, src_mask, tgt64):
@@ -397,6 +398,7 @@ class HostICP:
         self.rmse_wsum = max(float(self.w.sum()), 1.0)
 
     def fit(self, idx, rows):
+        """-> (r [L, 3, 3], t [L, 3]) float64."""
         cross, _, _ = _icp_kernels()
         n_l = len(rows)
         h = np.empty((n_l, 3, 3))
@@ -408,12 +410,13 @@ class HostICP:
         d[d == 0] = 1.0
         r = (v * np.stack([np.ones_like(d), np.ones_like(d), d], 1)[:, None, :]) @ np.swapaxes(u, 1, 2)
         t = ct - r @ self.cs
-        return r.astype(np.float32), t.astype(np.float32)
+        return r, t
 
     def move(self, r, t):
+        """r [L, 3, 3], t [L, 3] -> [L, N, 3] float64."""
         _, move, _ = _icp_kernels()
-        out = np.empty((len(r), self.src.shape[0], 3), np.float32)
-        move(self.src, np.ascontiguousarray(r, np.float32), np.ascontiguousarray(t, np.float32), out)
+        out = np.empty((len(r), self.src.shape[0], 3), np.float64)
+        move(self.src, np.ascontiguousarray(r, np.float64), np.ascontiguousarray(t, np.float64), out)
         return out
 
     def rmse(self, moved, idx):
@@ -460,13 +463,14 @@ class WarmKNN:
                      (valid[perm] if len(valid) else np.zeros(1, np.int64)).astype(np.int32),
                      np.ascontiguousarray(pts[perm].T), int(np.max((tree[-1] - tree[-2])[tree[2] < 0])))
         self.cache = np.zeros((n_starts, n_points, self.k), np.int32)
-        self.qref = np.zeros((n_starts, n_points, 3), np.float32)
+        self.qref = np.zeros((n_starts, n_points, 3), np.float64)
         self.radius = np.full((n_starts, n_points), -1.0, np.float64)  # < 0: no list yet
         self.stats = {"searched": 0, "skipped": 0, "nodes": 0, "queries": 0}
 
     def step(self, moved, rows, src_valid, seeded: bool = True) -> np.ndarray:
-        """moved [L, N, 3] float32 (the live starts ``rows`` [L], in that order) -> idx [L, N] int32."""
-        moved, rows, valid = (_readonly(moved, np.float32), _readonly(rows, np.int64), _readonly(src_valid, np.bool_))
+        """moved [L, N, 3] float64 or float32 (the live starts ``rows`` [L], in that order; searched as
+        float64) -> idx [L, N] int32."""
+        moved, rows, valid = (_readonly(moved, np.float64), _readonly(rows, np.int64), _readonly(src_valid, np.bool_))
         n_l, n = moved.shape[:2]
         if self.empty:
             return np.zeros((n_l, n), np.int32)
