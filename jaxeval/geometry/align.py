@@ -306,13 +306,6 @@ def _bucket(n: int, cap: int) -> int:
 CACHE_K = 6  # host engine: nearest target points listed per source point at its last search
 
 
-def _pow2(n: int) -> int:
-    b = 1
-    while b < n:
-        b *= 2
-    return b
-
-
 def _coincident(idx_live: np.ndarray, rmse_live: np.ndarray, w: np.ndarray) -> int:
     """Live starts whose state (correspondences idx [L, N] and RMSE) is bitwise that of another live
     start at the same iteration (identical state: identical future; a diagnostic of how often exact
@@ -330,9 +323,10 @@ def _coincident(idx_live: np.ndarray, rmse_live: np.ndarray, w: np.ndarray) -> i
 
 def icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, stats=None,
                         search: str = "auto", chunk: int = 512, k: int = CACHE_K):
-    """The exhaustive engine on the host (CPU). Every iteration runs the jitted ``_fit`` (Kabsch, the
-    moved points) and ``_rmse`` on the live starts only, ``chunk`` starts per launch (the last launch
-    padded to a power of two), and the accept / convergence test of ``_accept`` in float32 numpy.
+    """The exhaustive engine on the host (CPU). Every iteration runs the ICP step (Kabsch, the moved
+    points, the RMSE, the accept / convergence test of ``_accept``) on the live starts only, ``chunk``
+    starts per launch, in float64 numba kernels (``host_nn.HostICP``: the float64 reference's
+    arithmetic on the float32 inputs; returns are float32 like the other engines').
     The nearest neighbours come from ``host_nn.WarmKNN`` (``search="knn"``, numba; the default when
     numba is installed): a k-d tree built once per target, and per (start, point) a list of its
     ``k`` nearest target points at its last search, re-used without a search while the move since

@@ -3,8 +3,9 @@
 Built once per target cloud (``WarmKNN``); every ICP iteration asks for the nearest target point of
 every moved source point of the live starts (``WarmKNN.step``). Each (start, point) keeps, from its
 last search, the query position ``qref``, its ``k`` nearest target points (the *list*) and the
-radius ``R`` (the k-th nearest distance): every target point not listed is at least ``R`` from
-``qref``. Exact by construction:
+radius ``R``: every target point not listed is at least ``R`` from ``qref`` (the bound the
+search proved: the nearest pruned box, rejected or evicted point, or the gap to the region where its
+climb stopped; at least the k-th nearest distance). Exact by construction:
 
 - **Certified re-use.** After the point moves to ``q`` (by ``delta = |q - qref|``), the best listed
   point b is the nearest neighbour of q when ``|q - b| + delta < R``: every unlisted point x has
@@ -13,8 +14,8 @@ radius ``R`` (the k-th nearest distance): every target point not listed is at le
 - **Seeded search.** Otherwise a k-nearest search in the k-d tree, seeded with the listed points
   at their distances from q (they bound the k-th distance from above, so the descent prunes every
   node farther than that), refreshes the list, ``R`` and ``qref``.
-- **Float64, one tie rule.** Distances are evaluated in float64 from the float32 coordinates by one
-  formula in both paths, nodes are pruned only when their box is strictly farther than the current
+- **Float64, one tie rule.** Distances are evaluated in float64 (float64 queries, the float32 target
+  coordinates widened) by one formula in both paths, nodes are pruned only when their box is strictly farther than the current
   k-th distance (monotone rounding: a box is never farther than a point inside it), and exact ties
   go to the lowest target index; so the answer is the same function of (q, target) whichever path
   gave it and whatever the seed: the exact nearest valid target point.
