@@ -109,6 +109,22 @@ def test_scene_kill_and_resume_keeps_all_tables(scene_overrides, tmp_path, monke
         pd.testing.assert_frame_equal(a, b, check_exact=False, rtol=1e-6)
 
 
+def test_scene_metrics_d3_columns(scene_overrides, tmp_path) -> None:
+    """D3 through the runner on one scene: columns for model and control, the ground truth stable,
+    the rounded base less so (D4's columns and flagged rows: test_d4_rows_flagged_not_dropped)."""
+    over = scene_overrides + ["dataset.n_scenes=1", "model.names=[oracle,rounded_base]", "collision=off",
+                              "figures.enabled=false", "occlusion=off"] + NO_GRASP
+    evaluate(_cfg(over), tmp_path / "run")
+    res = pd.read_parquet(tmp_path / "run" / "results.parquet")
+    assert (res["d3_status"] == "ok").all() and (res["gt_d3_status"] == "ok").all()
+    assert res["gt_d3_pass_5"].all() and not res["d3_excluded"].any()
+    assert res.loc[res.model == "oracle", "d3_pass_5"].all()
+    # the known answer of the rounded base (an 8 mm dome along gravity): some object rocks off its pose
+    assert not res.loc[res.model == "rounded_base", "d3_pass_5"].all(), res[["model", "object_id", "d3_pass_5"]]
+    md = (tmp_path / "run" / "summary.md").read_text()
+    assert "D3 stability" in md and "D3 @5 deg GT control" in md
+
+
 def test_d4_rows_flagged_not_dropped(scene_run) -> None:
     """Every object has a D4 status; rows D4 cannot judge are flagged with no verdict, never dropped."""
     res = pd.read_parquet(scene_run / "results.parquet")
@@ -139,29 +155,18 @@ def test_d4_oracle_meets_and_visible_only_fails_on_default_scenes(scene_run) -> 
 
 
 def test_real_ycbv_frames_through_every_scene_metric(tmp_path, shared_data) -> None:
-    """The two real YCB-Video frames end to end (D1, D2, D3; light settings) for the oracle and the
-    rounded-base probe: the annotated sugar box and potted meat can interpenetrate (GT control collides
-    in frame 000002), the SPAM can stacked on the sugar box is excluded from D3, every other
-    ground-truth object is stable at 5 degrees, so is the oracle, and the rounded base (an 8 mm dome
-    along gravity) rocks some object off its pose; D3's columns and summary lines for model and control."""
+    """The two real YCB-Video frames end to end (D1, D2, D3; light settings): the annotated sugar box
+    and potted meat can interpenetrate (GT control collides in frame 000002), the SPAM can stacked on
+    the sugar box is excluded from D3, every other ground-truth object is stable at 5 degrees."""
     over = ["n_points=1000", "align=exhaustive", "align.n_starts=16", "align.stages.0.max_iters=20",
             "progress=false", "summary_print=false", "dataset=ycbv", f"dataset.root={shared_data / 'ycbv_frames'}",
-            f"dataset.models_root={shared_data / 'ycb_models'}", "model=probes", "model.names=[oracle,rounded_base]",
-            "occlusion=off", "figures.enabled=false"] + NO_GRASP
+            f"dataset.models_root={shared_data / 'ycb_models'}", "model=oracle", "occlusion=off",
+            "figures.enabled=false"] + NO_GRASP
     evaluate(_cfg(over), tmp_path / "run")
-    scenes = pd.read_parquet(tmp_path / "run" / "scenes.parquet")
-    gt = scenes[scenes.model == "oracle"].set_index("scene_id")
-    assert not gt.loc["000001", "gt_collision"] and gt.loc["000002", "gt_collision"]
+    scenes = pd.read_parquet(tmp_path / "run" / "scenes.parquet").set_index("scene_id")
+    assert not scenes.loc["000001", "gt_collision"] and scenes.loc["000002", "gt_collision"]
     res = pd.read_parquet(tmp_path / "run" / "results.parquet")
-    assert set(res["model"]) == {"oracle", "rounded_base"}
     excluded = res[res["d3_excluded"]]
-    assert set(excluded["object_id"]) == {"010_potted_meat_can"}, res[["model", "object_id", "d3_table_reason"]]
-    assert (excluded["d3_table_reason"] == "above_table").all()
-    kept = res[~res["d3_excluded"]]
-    assert (kept["d3_status"] == "ok").all() and (kept["gt_d3_status"] == "ok").all()
-    assert kept["gt_d3_pass_5"].all()
-    assert kept.loc[kept.model == "oracle", "d3_pass_5"].all()
-    rb = kept.loc[kept.model == "rounded_base", "d3_pass_5"]
-    assert len(rb) and not rb.all(), kept[["model", "object_id", "d3_pass_5"]]
-    md = (tmp_path / "run" / "summary.md").read_text()
-    assert "D3 stability" in md and "D3 @5 deg GT control" in md
+    assert list(excluded["object_id"]) == ["010_potted_meat_can"], res[["object_id", "d3_table_reason"]]
+    assert excluded["d3_table_reason"].iloc[0] == "above_table"
+    assert res.loc[~res["d3_excluded"], "gt_d3_pass_5"].all()
