@@ -49,6 +49,32 @@ STACK = 128  # k-d tree traversal stack (depth of a median tree of 2^31 points: 
 PAD = 1e-12  # relative float64 safety margin of the certificate
 
 
+def _box_d2_py(box, node, qx, qy, qz):
+    """Squared distance from q to node's bounding box [6] (0 inside)."""
+    gx = max(box[node, 0] - qx, qx - box[node, 3], 0.0)
+    gy = max(box[node, 1] - qy, qy - box[node, 4], 0.0)
+    gz = max(box[node, 2] - qz, qz - box[node, 5], 0.0)
+    return gx * gx + gy * gy + gz * gz
+
+
+def _heap_insert_py(hd, hi, b, d, j):
+    """Insert (d2, id) into the pair list hd/hi sorted lexicographically on (d2, id), shifting the
+    entries before slot ``b`` up by one until the order holds (slot b is free or is evicted)."""
+    while b > 0 and (hd[b - 1] > d or (hd[b - 1] == d and hi[b - 1] > j)):
+        hd[b] = hd[b - 1]
+        hi[b] = hi[b - 1]
+        b -= 1
+    hd[b] = d
+    hi[b] = j
+
+
+if AVAILABLE:  # inlined into the kernel, which numba compiles on first use
+    _box_d2 = numba.njit(inline="always", cache=True)(_box_d2_py)
+    _heap_insert = numba.njit(inline="always", cache=True)(_heap_insert_py)
+else:  # pragma: no cover
+    _box_d2, _heap_insert = _box_d2_py, _heap_insert_py
+
+
 def build_tree(pts: np.ndarray, leaf: int = LEAF):
     """Median-split k-d tree of pts [V, 3] float64 (split on the widest axis of the node's tight
     box, at the first coordinate of the upper half). Returns (box [T, 6] f64 tight lo/hi, region
@@ -156,15 +182,7 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
             m = 0
             if has:
                 for a in range(k):
-                    j = cache[s, i, a]
-                    d = dlist[a]
-                    b = m  # insertion into the sorted heap (lexicographic on (d2, id))
-                    while b > 0 and (hd[b - 1] > d or (hd[b - 1] == d and hi[b - 1] > j)):
-                        hd[b] = hd[b - 1]
-                        hi[b] = hi[b - 1]
-                        b -= 1
-                    hd[b] = d
-                    hi[b] = j
+                    _heap_insert(hd, hi, m, dlist[a], cache[s, i, a])
                     m += 1
             else:
                 for a in range(k):
@@ -216,23 +234,11 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
                             if dup:
                                 continue
                             beyond = min(beyond, hd[k - 1])  # the evicted k-th (inf: an empty slot)
-                            b = k - 1
-                            while b > 0 and (hd[b - 1] > d or (hd[b - 1] == d and hi[b - 1] > j)):
-                                hd[b] = hd[b - 1]
-                                hi[b] = hi[b - 1]
-                                b -= 1
-                            hd[b] = d
-                            hi[b] = j
+                            _heap_insert(hd, hi, k - 1, d, j)
                     else:
                         rc = right[node]
-                        gx = max(box[lc, 0] - qx, qx - box[lc, 3], 0.0)
-                        gy = max(box[lc, 1] - qy, qy - box[lc, 4], 0.0)
-                        gz = max(box[lc, 2] - qz, qz - box[lc, 5], 0.0)
-                        dl = gx * gx + gy * gy + gz * gz
-                        gx = max(box[rc, 0] - qx, qx - box[rc, 3], 0.0)
-                        gy = max(box[rc, 1] - qy, qy - box[rc, 4], 0.0)
-                        gz = max(box[rc, 2] - qz, qz - box[rc, 5], 0.0)
-                        dr = gx * gx + gy * gy + gz * gz
+                        dl = _box_d2(box, lc, qx, qy, qz)
+                        dr = _box_d2(box, rc, qx, qy, qz)
                         lim = hd[k - 1]
                         # push the farther child first so that the nearer one is popped first
                         if dl <= dr:
@@ -261,10 +267,7 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
                     break
                 par = parent[cur]
                 sib = right[par] if left[par] == cur else left[par]
-                gx = max(box[sib, 0] - qx, qx - box[sib, 3], 0.0)
-                gy = max(box[sib, 1] - qy, qy - box[sib, 4], 0.0)
-                gz = max(box[sib, 2] - qz, qz - box[sib, 5], 0.0)
-                dsib = gx * gx + gy * gy + gz * gz
+                dsib = _box_d2(box, sib, qx, qy, qz)
                 if dsib <= lim:
                     stack[0] = sib
                     sdist[0] = dsib
