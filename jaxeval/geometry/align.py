@@ -22,6 +22,7 @@ check against the exhaustive float64 procedure (every start, full clouds, exact 
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -321,8 +322,38 @@ def _coincident(idx_live: np.ndarray, rmse_live: np.ndarray, w: np.ndarray) -> i
     return dup
 
 
+PARALLEL_MIN = 1 << 20  # host engine: (start, point) queries per launch below which its kernels use one thread
+
+
+@contextlib.contextmanager
+def _host_threads(work: int):
+    """One numba thread for launches of fewer than ``PARALLEL_MIN`` queries (the coarse stages, CI
+    sizes): there the thread team's wake-up costs more than it saves, and on a loaded box (JAX's own
+    threads, other processes) OpenMP's spinning workers made the quick profile's ICP 9x slower
+    (3 YCB objects, 64 starts x 2,000 points: 9.5 s on 2 threads, 1.1 s on one, load 1.7)."""
+    from . import host_nn
+
+    if not host_nn.AVAILABLE or work >= PARALLEL_MIN:
+        yield
+        return
+    before = host_nn.numba.get_num_threads()
+    host_nn.numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        host_nn.numba.set_num_threads(before)
+
+
 def icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, stats=None,
                         search: str = "auto", chunk: int = 512, k: int = CACHE_K):
+    """See ``_icp_exhaustive_host``; the numba kernels run on one thread below ``PARALLEL_MIN``
+    queries per launch (``_host_threads``)."""
+    with _host_threads(min(chunk, r0.shape[0]) * src.shape[0]):
+        return _icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters, rel_tol, stats, search, chunk, k)
+
+
+def _icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, stats=None,
+                         search: str = "auto", chunk: int = 512, k: int = CACHE_K):
     """The exhaustive engine on the host (CPU). Every iteration runs the ICP step (Kabsch, the moved
     points, the RMSE, the accept / convergence test of ``_accept``) on the live starts only, ``chunk``
     starts per launch, in float64 numba kernels (``host_nn.HostICP``: the float64 reference's
@@ -623,8 +654,11 @@ def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=
         ps, pm = _subset(src, rec_mask, stage.n_source)
         pt, tm = _subset(tgt, gt_mask, stage.n_target)
         tol = config.rel_tol if stage.rel_tol is None else stage.rel_tol
-        r, t, rmse, iters = icp(ps, pm, pt, tm, r, t, stage.max_iters, tol, config.tile,
-                                config.nn_method, config.loop)
+        if config.loop == "host":  # the exact host engine's step (numba, float64) on this stage's subsets
+            r, t, rmse, iters = icp_exhaustive_host(ps, pm, pt, tm, r, t, stage.max_iters, tol)
+        else:
+            r, t, rmse, iters = icp(ps, pm, pt, tm, r, t, stage.max_iters, tol, config.tile,
+                                    config.nn_method, config.loop)
         sel = select_candidates(rmse, r, stage.keep, dedupe)
         r, t, rmse, iters, start_ids = r[sel], t[sel], rmse[sel], iters[sel], start_ids[sel]
     last = config.stages[-1]
