@@ -48,7 +48,9 @@ class Evaluator:
     # ------------------------------------------------------------------ planning
 
     def groups(self) -> list[tuple[str, list[WorkItem]]]:
-        """Every (model, scene) group with its content key, models outermost."""
+        """Every (model, scene) group with its content key, scenes outermost: the models of one scene are
+        consecutive, so per-scene ground-truth work (D4's objects rendered alone, D3/D2 GT controls,
+        the scene-level GT union) is done once per scene and shared by every model."""
         scenes = list(self.dataset.scenes())
         gt_digest: dict[str, str] = {}
 
@@ -61,8 +63,8 @@ class Evaluator:
             return gt_digest[object_id]
 
         out = []
-        for src in self.sources:
-            for sc in scenes:
+        for sc in scenes:
+            for src in self.sources:
                 items = [WorkItem(src, sc, ob) for ob in sc.objects]
                 key = group_key(self.config_hash, src, sc, [digest(o.object_id) for o in sc.objects])
                 out.append((key, items))
