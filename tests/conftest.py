@@ -6,6 +6,23 @@ from pathlib import Path
 
 import pytest
 
+
+def _one_core_per_worker() -> None:
+    """The CI box has 2 cores and `.ci/run` starts 2 xdist workers: each worker's process gets one
+    core, so its thread pools are kept to one thread (set before jax and pykdtree load; an explicit
+    environment wins). Measured on test_occlusion + test_physics under load 3: 184 s wall / 168 s
+    user with the libraries' defaults, 155 s / 139 s with pykdtree's OpenMP (OMP_NUM_THREADS) and
+    XLA's Eigen pool single-threaded: oversubscribed pools spin instead of working. The numba host
+    engine already runs small launches on one thread (``align._host_threads``)."""
+    import os
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_multi_thread_eigen" not in flags:
+        os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_multi_thread_eigen=false").strip()
+
+
+_one_core_per_worker()
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # tests/reference.py
