@@ -351,7 +351,7 @@ def icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, re
     s_, n = r0.shape[0], src.shape[0]
     valid = np.asarray(src_mask, bool)
     t_all = time.perf_counter()
-    knn = host_nn.WarmKNN(tgt, tgt_mask, s_, n, k)
+    knn = host_nn.WarmKNN(tgt, tgt_mask, s_, n, k, order=host_nn.query_order(np.asarray(src)))
     step = host_nn.HostICP(np.asarray(src), valid, knn.tgt)
     r, t = np.array(r0, np.float64), np.array(t0, np.float64)
     moved = step.move(r, t)

@@ -118,8 +118,8 @@ def build_tree(pts: np.ndarray, leaf: int = LEAF):
             i32(st), i32(en), perm)
 
 
-def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, region, left, right, parent, axis,
-             split, tstart, tend, px, pid, pxs, maxleaf, out):
+def _step_py(moved, rows, src_valid, order, cache, qref, radius, seeded, tgt, box, region, left, right, parent,
+             axis, split, tstart, tend, px, pid, pxs, maxleaf, out):
     """The kernel (compiled by numba; module docstring). moved [L, N, 3] f64; rows [L] i64; src_valid
     [N] bool; cache [S, N, k] i32, qref [S, N, 3] f64, radius [S, N] f64 (read and refreshed in
     place); seeded: use the lists (False: first search); tgt [M, 3] f64 padded target; the tree
@@ -147,7 +147,8 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
         n_v = 0
         for f in range(c * CHUNK, min(nq, (c + 1) * CHUNK)):
             ll = f // n
-            i = f - ll * n
+            e = f - ll * n  # the state's slot; the source point is order[e]
+            i = order[e]
             s = rows[ll]
             if not src_valid[i]:
                 out[ll, i] = 0
@@ -157,12 +158,12 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
             qz = np.float64(moved[ll, i, 2])
             # 1. the list of the last search: its best point (lowest (d2, id)) is certified when
             # best + delta < radius (module docstring); the heap is sorted only if a search follows
-            has = seeded and radius[s, i] >= 0.0  # radius < 0: no list yet
+            has = seeded and radius[s, e] >= 0.0  # radius < 0: no list yet
             if has:
                 bd = np.inf
                 bj = 2147483647
                 for a in range(k):
-                    j = cache[s, i, a]
+                    j = cache[s, e, a]
                     ex = qx - tgt[j, 0]
                     ey = qy - tgt[j, 1]
                     ez = qz - tgt[j, 2]
@@ -171,18 +172,18 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
                     if d < bd or (d == bd and j < bj):
                         bd = d
                         bj = j
-                ex = qx - qref[s, i, 0]
-                ey = qy - qref[s, i, 1]
-                ez = qz - qref[s, i, 2]
+                ex = qx - qref[s, e, 0]
+                ey = qy - qref[s, e, 1]
+                ez = qz - qref[s, e, 2]
                 delta = math.sqrt(ex * ex + ey * ey + ez * ez)
-                if (math.sqrt(bd) + delta) * (1.0 + PAD) + 1e-300 < radius[s, i]:
+                if (math.sqrt(bd) + delta) * (1.0 + PAD) + 1e-300 < radius[s, e]:
                     out[ll, i] = bj
                     continue
             # 2. the k (d2, id) heap for the search, from the list or empty
             m = 0
             if has:
                 for a in range(k):
-                    _heap_insert(hd, hi, m, dlist[a], cache[s, i, a])
+                    _heap_insert(hd, hi, m, dlist[a], cache[s, e, a])
                     m += 1
             else:
                 for a in range(k):
@@ -215,11 +216,17 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
                     if lc < 0:
                         p0 = tstart[node]
                         p1 = tend[node]
+                        dmin = np.inf
                         for p in range(p0, p1):  # the leaf's d2 first (one vectorisable loop, SoA)
                             ex = qx - pxs[0, p]
                             ey = qy - pxs[1, p]
                             ez = qz - pxs[2, p]
-                            dbuf[p - p0] = ex * ex + ey * ey + ez * ez
+                            d = ex * ex + ey * ey + ez * ez
+                            dbuf[p - p0] = d
+                            dmin = min(dmin, d)
+                        if dmin > hd[k - 1]:  # every point of the leaf rejected (the usual case)
+                            beyond = min(beyond, dmin)
+                            continue
                         for p in range(p0, p1):
                             d = dbuf[p - p0]
                             j = pid[p]
@@ -276,12 +283,12 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
                     beyond = min(beyond, dsib)
                 cur = par
             for a in range(k):
-                cache[s, i, a] = hi[a]
-            qref[s, i, 0] = qx
-            qref[s, i, 1] = qy
-            qref[s, i, 2] = qz
+                cache[s, e, a] = hi[a]
+            qref[s, e, 0] = qx
+            qref[s, e, 1] = qy
+            qref[s, e, 2] = qz
             # every unlisted point is at least sqrt(beyond) >= the k-th distance from q (inf: none)
-            radius[s, i] = math.sqrt(beyond)
+            radius[s, e] = math.sqrt(beyond)
             out[ll, i] = hi[0]
         cnt_s[c] = n_s
         cnt_v[c] = n_v
@@ -454,7 +461,8 @@ class WarmKNN:
     ``stats``: ``searched`` (tree searches), ``skipped`` (certified re-uses), ``nodes`` (tree nodes
     visited), ``queries``."""
 
-    def __init__(self, ref, ref_mask, n_starts: int, n_points: int, k: int = K_LIST, leaf: int = LEAF):
+    def __init__(self, ref, ref_mask, n_starts: int, n_points: int, k: int = K_LIST, leaf: int = LEAF,
+                 order=None):
         ref = np.asarray(ref, np.float32)
         mask = np.asarray(ref_mask, bool)
         self.tgt = np.ascontiguousarray(ref, np.float64)
@@ -466,6 +474,12 @@ class WarmKNN:
         self.tree = (*tree, np.ascontiguousarray(pts[perm]),
                      (valid[perm] if len(valid) else np.zeros(1, np.int64)).astype(np.int32),
                      np.ascontiguousarray(pts[perm].T), int(np.max((tree[-1] - tree[-2])[tree[2] < 0])))
+        # the order in which a start's source points are searched (a permutation of [N]; the state
+        # arrays are stored in it): spatially coherent (``query_order``) so that consecutive searches
+        # walk the same tree nodes and leaves (cache hits); the answers do not depend on it
+        self.order = (np.arange(n_points) if order is None else np.asarray(order)).astype(np.int64)
+        if sorted(self.order.tolist()) != list(range(n_points)):
+            raise ValueError("order must be a permutation of the source points")
         self.cache = np.zeros((n_starts, n_points, self.k), np.int32)
         self.qref = np.zeros((n_starts, n_points, 3), np.float64)
         self.radius = np.full((n_starts, n_points), -1.0, np.float64)  # < 0: no list yet
@@ -479,7 +493,7 @@ class WarmKNN:
         if self.empty:
             return np.zeros((n_l, n), np.int32)
         out = np.empty((n_l, n), np.int32)
-        searched, nodes = _kernel()(moved, rows, valid, self.cache, self.qref, self.radius, bool(seeded), self.tgt,
+        searched, nodes = _kernel()(moved, rows, valid, self.order, self.cache, self.qref, self.radius, bool(seeded), self.tgt,
                                     *self.tree, out)
         nv = int(valid.sum()) * n_l
         self.stats["searched"] += int(searched)
@@ -487,3 +501,17 @@ class WarmKNN:
         self.stats["nodes"] += int(nodes)
         self.stats["queries"] += nv
         return out
+
+    def load_state(self, cache, qref, radius):
+        """Set the lists from arrays in source-point order ([S, N, k], [S, N, 3], [S, N]; benchmarks)."""
+        self.cache[:], self.qref[:], self.radius[:] = cache[:, self.order], qref[:, self.order], radius[:, self.order]
+
+
+def query_order(points, leaf: int = LEAF) -> np.ndarray:
+    """A spatially coherent order [N] int64 of points [N, 3]: the leaf order of their own median k-d
+    tree (``build_tree``), so that neighbours in the order are neighbours in space (also after any
+    rigid motion of the cloud)."""
+    pts = np.asarray(points, np.float64)
+    if len(pts) == 0:
+        return np.zeros(0, np.int64)
+    return np.asarray(build_tree(pts, leaf)[-1], np.int64)
