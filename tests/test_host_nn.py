@@ -128,3 +128,28 @@ def test_certificates_at_the_margin_near_and_far(ycb):
         q = (q + step).astype(np.float32)
     st = knn.stats  # both paths after the first iteration (1,600 unseeded searches)
     assert st["skipped"] > 0.5 * st["queries"] and st["searched"] > 1600 + 0.03 * st["queries"]
+
+
+def test_query_order_changes_no_answer():
+    """The searches in a spatially coherent slot order (``query_order``: the source's own k-d leaf
+    order, the lists stored per slot) with some source points invalid give the brute-force answers,
+    in source order, on a procedural noisy torus moving under a rigid motion; a non-permutation is
+    refused."""
+    rng = np.random.default_rng(5)
+    u, v = rng.uniform(0, 2 * np.pi, (2, 1200))
+    tor = np.stack([(0.06 + 0.02 * np.cos(v)) * np.cos(u), (0.06 + 0.02 * np.cos(v)) * np.sin(u), 0.02 * np.sin(v)], 1)
+    tgt = (tor + rng.normal(scale=3e-4, size=tor.shape)).astype(np.float32)
+    src = tgt[rng.permutation(1200)[:400]] + np.float32(0.001)
+    order = host_nn.query_order(src)
+    assert sorted(order.tolist()) == list(range(400)) and not np.array_equal(order, np.arange(400))
+    valid = np.ones(400, bool)
+    valid[::9] = False
+    knn = host_nn.WarmKNN(tgt, np.ones(1200, bool), 2, 400, order=order)
+    for it in range(6):
+        moved = np.stack([src @ _rot(0.3 * 0.6 ** it * (s + 1), [0, 1, s]).T + 0.004 * 0.5 ** it for s in range(2)])
+        out = knn.step(moved, np.arange(2), valid, seeded=it > 0)
+        ref = _brute(tgt, np.ones(1200, bool), moved).reshape(2, -1)
+        np.testing.assert_array_equal(out[:, valid], ref[:, valid], err_msg=f"iteration {it}")
+    assert knn.stats["skipped"] > 0 and knn.stats["searched"] > 0
+    with pytest.raises(ValueError):
+        host_nn.WarmKNN(tgt, np.ones(1200, bool), 2, 400, order=np.zeros(400, int))

@@ -20,13 +20,19 @@ climb stopped; at least the k-th nearest distance). Exact by construction:
   go to the lowest target index; so the answer is the same function of (q, target) whichever path
   gave it and whatever the seed: the exact nearest valid target point.
 
-The first iteration (no list yet) runs the same search unseeded. The kernels are compiled by numba
-(``parallel=True`` over chunks of points, ``cache=True``) on first use; without numba installed
-``AVAILABLE`` is False and ``align.icp_exhaustive_host`` falls back to pykdtree.
+The first iteration (no list yet) runs the same search unseeded. Each start's points are searched
+in a spatially coherent order (``query_order``: the source cloud's own k-d leaf order, kept under
+any rigid motion; the per-point state is stored in that order), so consecutive searches walk the
+same nodes and leaves (cache hits); a leaf none of whose points beats the current k-th distance is
+left after its one distance loop. Neither changes any answer. The kernels are compiled by numba
+(``parallel=True`` over chunks of points handed out dynamically, ``cache=True``) on first use;
+without numba installed ``AVAILABLE`` is False and ``align.icp_exhaustive_host`` falls back to
+pykdtree.
 
 Shapes: target [M, 3] metres (float32) with mask [M]; moved [L, N, 3] float64 for the live starts
 ``rows`` [L] (indices into the state's S starts); state arrays [S, N, k] int32, [S, N, 3] float64,
-[S, N] float64; results [L, N] int32 indices into the padded target.
+[S, N] float64 (per slot: slot e holds source point ``order[e]``); results [L, N] int32 indices
+into the padded target, in source order.
 """
 from __future__ import annotations
 
@@ -493,8 +499,9 @@ class WarmKNN:
         if self.empty:
             return np.zeros((n_l, n), np.int32)
         out = np.empty((n_l, n), np.int32)
-        searched, nodes = _kernel()(moved, rows, valid, self.order, self.cache, self.qref, self.radius, bool(seeded), self.tgt,
-                                    *self.tree, out)
+        with numba.parallel_chunksize(1):  # chunks handed out dynamically: no thread idles on a costly half
+            searched, nodes = _kernel()(moved, rows, valid, self.order, self.cache, self.qref, self.radius, bool(seeded),
+                                        self.tgt, *self.tree, out)
         nv = int(valid.sum()) * n_l
         self.stats["searched"] += int(searched)
         self.stats["skipped"] += nv - int(searched)
