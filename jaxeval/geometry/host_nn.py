@@ -63,6 +63,15 @@ def _box_d2_py(box, node, qx, qy, qz):
     return gx * gx + gy * gy + gz * gz
 
 
+def _pt_d2_py(pxs, p, qx, qy, qz):
+    """Squared distance from q to the point in column p of the SoA rows pxs [3, V] (the kernel's one
+    float64 formula)."""
+    ex = qx - pxs[0, p]
+    ey = qy - pxs[1, p]
+    ez = qz - pxs[2, p]
+    return ex * ex + ey * ey + ez * ez
+
+
 def _heap_insert_py(hd, hi, b, d, j):
     """Insert (d2, id) into the pair list hd/hi sorted lexicographically on (d2, id), shifting the
     entries before slot ``b`` up by one until the order holds (slot b is free or is evicted)."""
@@ -77,8 +86,9 @@ def _heap_insert_py(hd, hi, b, d, j):
 if AVAILABLE:  # inlined into the kernel, which numba compiles on first use
     _box_d2 = numba.njit(inline="always", cache=True)(_box_d2_py)
     _heap_insert = numba.njit(inline="always", cache=True)(_heap_insert_py)
+    _pt_d2 = numba.njit(inline="always", cache=True)(_pt_d2_py)
 else:  # pragma: no cover
-    _box_d2, _heap_insert = _box_d2_py, _heap_insert_py
+    _box_d2, _heap_insert, _pt_d2 = _box_d2_py, _heap_insert_py, _pt_d2_py
 
 
 def build_tree(pts: np.ndarray, leaf: int = LEAF):
@@ -222,14 +232,32 @@ def _step_py(moved, rows, src_valid, order, cache, qref, radius, seeded, tgt, bo
                     if lc < 0:
                         p0 = tstart[node]
                         p1 = tend[node]
-                        dmin = np.inf
-                        for p in range(p0, p1):  # the leaf's d2 first (one vectorisable loop, SoA)
-                            ex = qx - pxs[0, p]
-                            ey = qy - pxs[1, p]
-                            ez = qz - pxs[2, p]
-                            d = ex * ex + ey * ey + ez * ez
+                        # the leaf's d2 first, four points a step (four independent exact min chains)
+                        m0 = np.inf
+                        m1 = np.inf
+                        m2 = np.inf
+                        m3 = np.inf
+                        p = p0
+                        while p + 3 < p1:
+                            d = _pt_d2(pxs, p, qx, qy, qz)
                             dbuf[p - p0] = d
-                            dmin = min(dmin, d)
+                            m0 = min(m0, d)
+                            d = _pt_d2(pxs, p + 1, qx, qy, qz)
+                            dbuf[p + 1 - p0] = d
+                            m1 = min(m1, d)
+                            d = _pt_d2(pxs, p + 2, qx, qy, qz)
+                            dbuf[p + 2 - p0] = d
+                            m2 = min(m2, d)
+                            d = _pt_d2(pxs, p + 3, qx, qy, qz)
+                            dbuf[p + 3 - p0] = d
+                            m3 = min(m3, d)
+                            p += 4
+                        while p < p1:
+                            d = _pt_d2(pxs, p, qx, qy, qz)
+                            dbuf[p - p0] = d
+                            m0 = min(m0, d)
+                            p += 1
+                        dmin = min(min(m0, m1), min(m2, m3))
                         if dmin > hd[k - 1]:  # every point of the leaf rejected (the usual case)
                             beyond = min(beyond, dmin)
                             continue
