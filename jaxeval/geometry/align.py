@@ -354,7 +354,7 @@ def icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, re
     knn = host_nn.WarmKNN(tgt, tgt_mask, s_, n, k, order=host_nn.query_order(np.asarray(src)))
     step = host_nn.HostICP(np.asarray(src), valid, knn.tgt)
     r, t = np.array(r0, np.float64), np.array(t0, np.float64)
-    moved = step.move(r, t)
+    moved = step.move(r, t, reuse=True)
     t1 = time.perf_counter()
     idx = knn.step(moved, np.arange(s_), valid, seeded=False)
     t_search = time.perf_counter() - t1
@@ -373,7 +373,7 @@ def icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, re
         for c0 in range(0, len(live), chunk):
             rows = live[c0:c0 + chunk]
             r_new, t_new = step.fit(idx, rows)
-            moved = step.move(r_new, t_new)
+            moved = step.move(r_new, t_new, reuse=True)  # used only within this chunk
             t1 = time.perf_counter()
             cur = knn.step(moved, rows, valid)
             t_search += time.perf_counter() - t1

@@ -441,6 +441,7 @@ class HostICP:
         self.sc = np.ascontiguousarray((s64 - self.cs) * self.w[:, None])
         self.tgt = tgt64
         self.rmse_wsum = max(float(self.w.sum()), 1.0)
+        self._buf = None  # move(reuse=True)'s buffer
 
     def fit(self, idx, rows):
         """-> (r [L, 3, 3], t [L, 3]) float64."""
@@ -457,10 +458,17 @@ class HostICP:
         t = ct - r @ self.cs
         return r, t
 
-    def move(self, r, t):
-        """r [L, 3, 3], t [L, 3] -> [L, N, 3] float64."""
+    def move(self, r, t, reuse: bool = False):
+        """r [L, 3, 3], t [L, 3] -> [L, N, 3] float64. ``reuse``: write into one buffer kept between
+        calls (no fresh pages per iteration; the result is valid until the next reusing call)."""
         _, move, _ = _icp_kernels()
-        out = np.empty((len(r), self.src.shape[0], 3), np.float64)
+        n_l, n = len(r), self.src.shape[0]
+        if reuse:
+            if self._buf is None or len(self._buf) < n_l:
+                self._buf = np.empty((n_l, n, 3), np.float64)
+            out = self._buf[:n_l]
+        else:
+            out = np.empty((n_l, n, 3), np.float64)
         move(self.src, np.ascontiguousarray(r, np.float64), np.ascontiguousarray(t, np.float64), out)
         return out
 
