@@ -331,7 +331,9 @@ def icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, re
     numba is installed): a k-d tree built once per target, and per (start, point) a list of its
     ``k`` nearest target points at its last search, re-used without a search while the move since
     then certifies the best listed point (triangle inequality), else a k-nearest search seeded by
-    the list; exact (float64 distances, lowest index on exact ties) in every case.
+    the list; exact (float64 distances, lowest index on exact ties) in every case. Each start's
+    points are searched in the source's own k-d leaf order (``host_nn.query_order``: cache
+    locality; no answer depends on it).
     ``search="tree"``: the pykdtree path (``_icp_exhaustive_host_tree``). Same arguments and returns
     as ``icp``; ``stats`` (a dict, optional) receives the counts of tree searches (``searched``),
     certified re-uses (``skipped``), tree nodes visited (``nodes``), start-iterations (``steps``),
