@@ -362,7 +362,9 @@ def _icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, r
     numba is installed): a k-d tree built once per target, and per (start, point) a list of its
     ``k`` nearest target points at its last search, re-used without a search while the move since
     then certifies the best listed point (triangle inequality), else a k-nearest search seeded by
-    the list; exact (float64 distances, lowest index on exact ties) in every case.
+    the list; exact (float64 distances, lowest index on exact ties) in every case. Each start's
+    points are searched in the source's own k-d leaf order (``host_nn.query_order``: cache
+    locality; no answer depends on it).
     ``search="tree"``: the pykdtree path (``_icp_exhaustive_host_tree``). Same arguments and returns
     as ``icp``; ``stats`` (a dict, optional) receives the counts of tree searches (``searched``),
     certified re-uses (``skipped``), tree nodes visited (``nodes``), start-iterations (``steps``),
@@ -382,10 +384,10 @@ def _icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, r
     s_, n = r0.shape[0], src.shape[0]
     valid = np.asarray(src_mask, bool)
     t_all = time.perf_counter()
-    knn = host_nn.WarmKNN(tgt, tgt_mask, s_, n, k)
+    knn = host_nn.WarmKNN(tgt, tgt_mask, s_, n, k, order=host_nn.query_order(np.asarray(src)))
     step = host_nn.HostICP(np.asarray(src), valid, knn.tgt)
     r, t = np.array(r0, np.float64), np.array(t0, np.float64)
-    moved = step.move(r, t)
+    moved = step.move(r, t, reuse=True)
     t1 = time.perf_counter()
     idx = knn.step(moved, np.arange(s_), valid, seeded=False)
     t_search = time.perf_counter() - t1
@@ -404,7 +406,7 @@ def _icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, r
         for c0 in range(0, len(live), chunk):
             rows = live[c0:c0 + chunk]
             r_new, t_new = step.fit(idx, rows)
-            moved = step.move(r_new, t_new)
+            moved = step.move(r_new, t_new, reuse=True)  # used only within this chunk
             t1 = time.perf_counter()
             cur = knn.step(moved, rows, valid)
             t_search += time.perf_counter() - t1

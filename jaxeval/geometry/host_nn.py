@@ -20,13 +20,19 @@ climb stopped; at least the k-th nearest distance). Exact by construction:
   go to the lowest target index; so the answer is the same function of (q, target) whichever path
   gave it and whatever the seed: the exact nearest valid target point.
 
-The first iteration (no list yet) runs the same search unseeded. The kernels are compiled by numba
-(``parallel=True`` over chunks of points, ``cache=True``) on first use; without numba installed
-``AVAILABLE`` is False and ``align.icp_exhaustive_host`` falls back to pykdtree.
+The first iteration (no list yet) runs the same search unseeded. Each start's points are searched
+in a spatially coherent order (``query_order``: the source cloud's own k-d leaf order, kept under
+any rigid motion; the per-point state is stored in that order), so consecutive searches walk the
+same nodes and leaves (cache hits); a leaf none of whose points beats the current k-th distance is
+left after its one distance loop. Neither changes any answer. The kernels are compiled by numba
+(``parallel=True`` over chunks of points handed out dynamically, ``cache=True``) on first use;
+without numba installed ``AVAILABLE`` is False and ``align.icp_exhaustive_host`` falls back to
+pykdtree.
 
 Shapes: target [M, 3] metres (float32) with mask [M]; moved [L, N, 3] float64 for the live starts
 ``rows`` [L] (indices into the state's S starts); state arrays [S, N, k] int32, [S, N, 3] float64,
-[S, N] float64; results [L, N] int32 indices into the padded target.
+[S, N] float64 (per slot: slot e holds source point ``order[e]``); results [L, N] int32 indices
+into the padded target, in source order.
 """
 from __future__ import annotations
 
@@ -57,6 +63,15 @@ def _box_d2_py(box, node, qx, qy, qz):
     return gx * gx + gy * gy + gz * gz
 
 
+def _pt_d2_py(pxs, p, qx, qy, qz):
+    """Squared distance from q to the point in column p of the SoA rows pxs [3, V] (the kernel's one
+    float64 formula)."""
+    ex = qx - pxs[0, p]
+    ey = qy - pxs[1, p]
+    ez = qz - pxs[2, p]
+    return ex * ex + ey * ey + ez * ez
+
+
 def _heap_insert_py(hd, hi, b, d, j):
     """Insert (d2, id) into the pair list hd/hi sorted lexicographically on (d2, id), shifting the
     entries before slot ``b`` up by one until the order holds (slot b is free or is evicted)."""
@@ -71,8 +86,9 @@ def _heap_insert_py(hd, hi, b, d, j):
 if AVAILABLE:  # inlined into the kernel, which numba compiles on first use
     _box_d2 = numba.njit(inline="always", cache=True)(_box_d2_py)
     _heap_insert = numba.njit(inline="always", cache=True)(_heap_insert_py)
+    _pt_d2 = numba.njit(inline="always", cache=True)(_pt_d2_py)
 else:  # pragma: no cover
-    _box_d2, _heap_insert = _box_d2_py, _heap_insert_py
+    _box_d2, _heap_insert, _pt_d2 = _box_d2_py, _heap_insert_py, _pt_d2_py
 
 
 def build_tree(pts: np.ndarray, leaf: int = LEAF):
@@ -118,8 +134,8 @@ def build_tree(pts: np.ndarray, leaf: int = LEAF):
             i32(st), i32(en), perm)
 
 
-def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, region, left, right, parent, axis,
-             split, tstart, tend, px, pid, pxs, maxleaf, out):
+def _step_py(moved, rows, src_valid, order, cache, qref, radius, seeded, tgt, box, region, left, right, parent,
+             axis, split, tstart, tend, px, pid, pxs, maxleaf, out):
     """The kernel (compiled by numba; module docstring). moved [L, N, 3] f64; rows [L] i64; src_valid
     [N] bool; cache [S, N, k] i32, qref [S, N, 3] f64, radius [S, N] f64 (read and refreshed in
     place); seeded: use the lists (False: first search); tgt [M, 3] f64 padded target; the tree
@@ -147,7 +163,8 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
         n_v = 0
         for f in range(c * CHUNK, min(nq, (c + 1) * CHUNK)):
             ll = f // n
-            i = f - ll * n
+            e = f - ll * n  # the state's slot; the source point is order[e]
+            i = order[e]
             s = rows[ll]
             if not src_valid[i]:
                 out[ll, i] = 0
@@ -157,12 +174,12 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
             qz = np.float64(moved[ll, i, 2])
             # 1. the list of the last search: its best point (lowest (d2, id)) is certified when
             # best + delta < radius (module docstring); the heap is sorted only if a search follows
-            has = seeded and radius[s, i] >= 0.0  # radius < 0: no list yet
+            has = seeded and radius[s, e] >= 0.0  # radius < 0: no list yet
             if has:
                 bd = np.inf
                 bj = 2147483647
                 for a in range(k):
-                    j = cache[s, i, a]
+                    j = cache[s, e, a]
                     ex = qx - tgt[j, 0]
                     ey = qy - tgt[j, 1]
                     ez = qz - tgt[j, 2]
@@ -171,18 +188,18 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
                     if d < bd or (d == bd and j < bj):
                         bd = d
                         bj = j
-                ex = qx - qref[s, i, 0]
-                ey = qy - qref[s, i, 1]
-                ez = qz - qref[s, i, 2]
+                ex = qx - qref[s, e, 0]
+                ey = qy - qref[s, e, 1]
+                ez = qz - qref[s, e, 2]
                 delta = math.sqrt(ex * ex + ey * ey + ez * ez)
-                if (math.sqrt(bd) + delta) * (1.0 + PAD) + 1e-300 < radius[s, i]:
+                if (math.sqrt(bd) + delta) * (1.0 + PAD) + 1e-300 < radius[s, e]:
                     out[ll, i] = bj
                     continue
             # 2. the k (d2, id) heap for the search, from the list or empty
             m = 0
             if has:
                 for a in range(k):
-                    _heap_insert(hd, hi, m, dlist[a], cache[s, i, a])
+                    _heap_insert(hd, hi, m, dlist[a], cache[s, e, a])
                     m += 1
             else:
                 for a in range(k):
@@ -215,11 +232,35 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
                     if lc < 0:
                         p0 = tstart[node]
                         p1 = tend[node]
-                        for p in range(p0, p1):  # the leaf's d2 first (one vectorisable loop, SoA)
-                            ex = qx - pxs[0, p]
-                            ey = qy - pxs[1, p]
-                            ez = qz - pxs[2, p]
-                            dbuf[p - p0] = ex * ex + ey * ey + ez * ez
+                        # the leaf's d2 first, four points a step (four independent exact min chains)
+                        m0 = np.inf
+                        m1 = np.inf
+                        m2 = np.inf
+                        m3 = np.inf
+                        p = p0
+                        while p + 3 < p1:
+                            d = _pt_d2(pxs, p, qx, qy, qz)
+                            dbuf[p - p0] = d
+                            m0 = min(m0, d)
+                            d = _pt_d2(pxs, p + 1, qx, qy, qz)
+                            dbuf[p + 1 - p0] = d
+                            m1 = min(m1, d)
+                            d = _pt_d2(pxs, p + 2, qx, qy, qz)
+                            dbuf[p + 2 - p0] = d
+                            m2 = min(m2, d)
+                            d = _pt_d2(pxs, p + 3, qx, qy, qz)
+                            dbuf[p + 3 - p0] = d
+                            m3 = min(m3, d)
+                            p += 4
+                        while p < p1:
+                            d = _pt_d2(pxs, p, qx, qy, qz)
+                            dbuf[p - p0] = d
+                            m0 = min(m0, d)
+                            p += 1
+                        dmin = min(min(m0, m1), min(m2, m3))
+                        if dmin > hd[k - 1]:  # every point of the leaf rejected (the usual case)
+                            beyond = min(beyond, dmin)
+                            continue
                         for p in range(p0, p1):
                             d = dbuf[p - p0]
                             j = pid[p]
@@ -276,12 +317,12 @@ def _step_py(moved, rows, src_valid, cache, qref, radius, seeded, tgt, box, regi
                     beyond = min(beyond, dsib)
                 cur = par
             for a in range(k):
-                cache[s, i, a] = hi[a]
-            qref[s, i, 0] = qx
-            qref[s, i, 1] = qy
-            qref[s, i, 2] = qz
+                cache[s, e, a] = hi[a]
+            qref[s, e, 0] = qx
+            qref[s, e, 1] = qy
+            qref[s, e, 2] = qz
             # every unlisted point is at least sqrt(beyond) >= the k-th distance from q (inf: none)
-            radius[s, i] = math.sqrt(beyond)
+            radius[s, e] = math.sqrt(beyond)
             out[ll, i] = hi[0]
         cnt_s[c] = n_s
         cnt_v[c] = n_v
@@ -400,6 +441,7 @@ class HostICP:
         self.sc = np.ascontiguousarray((s64 - self.cs) * self.w[:, None])
         self.tgt = tgt64
         self.rmse_wsum = max(float(self.w.sum()), 1.0)
+        self._buf = None  # move(reuse=True)'s buffer
 
     def fit(self, idx, rows):
         """-> (r [L, 3, 3], t [L, 3]) float64."""
@@ -416,10 +458,17 @@ class HostICP:
         t = ct - r @ self.cs
         return r, t
 
-    def move(self, r, t):
-        """r [L, 3, 3], t [L, 3] -> [L, N, 3] float64."""
+    def move(self, r, t, reuse: bool = False):
+        """r [L, 3, 3], t [L, 3] -> [L, N, 3] float64. ``reuse``: write into one buffer kept between
+        calls (no fresh pages per iteration; the result is valid until the next reusing call)."""
         _, move, _ = _icp_kernels()
-        out = np.empty((len(r), self.src.shape[0], 3), np.float64)
+        n_l, n = len(r), self.src.shape[0]
+        if reuse:
+            if self._buf is None or len(self._buf) < n_l:
+                self._buf = np.empty((n_l, n, 3), np.float64)
+            out = self._buf[:n_l]
+        else:
+            out = np.empty((n_l, n, 3), np.float64)
         move(self.src, np.ascontiguousarray(r, np.float64), np.ascontiguousarray(t, np.float64), out)
         return out
 
@@ -454,7 +503,8 @@ class WarmKNN:
     ``stats``: ``searched`` (tree searches), ``skipped`` (certified re-uses), ``nodes`` (tree nodes
     visited), ``queries``."""
 
-    def __init__(self, ref, ref_mask, n_starts: int, n_points: int, k: int = K_LIST, leaf: int = LEAF):
+    def __init__(self, ref, ref_mask, n_starts: int, n_points: int, k: int = K_LIST, leaf: int = LEAF,
+                 order=None):
         ref = np.asarray(ref, np.float32)
         mask = np.asarray(ref_mask, bool)
         self.tgt = np.ascontiguousarray(ref, np.float64)
@@ -466,6 +516,12 @@ class WarmKNN:
         self.tree = (*tree, np.ascontiguousarray(pts[perm]),
                      (valid[perm] if len(valid) else np.zeros(1, np.int64)).astype(np.int32),
                      np.ascontiguousarray(pts[perm].T), int(np.max((tree[-1] - tree[-2])[tree[2] < 0])))
+        # the order in which a start's source points are searched (a permutation of [N]; the state
+        # arrays are stored in it): spatially coherent (``query_order``) so that consecutive searches
+        # walk the same tree nodes and leaves (cache hits); the answers do not depend on it
+        self.order = (np.arange(n_points) if order is None else np.asarray(order)).astype(np.int64)
+        if sorted(self.order.tolist()) != list(range(n_points)):
+            raise ValueError("order must be a permutation of the source points")
         self.cache = np.zeros((n_starts, n_points, self.k), np.int32)
         self.qref = np.zeros((n_starts, n_points, 3), np.float64)
         self.radius = np.full((n_starts, n_points), -1.0, np.float64)  # < 0: no list yet
@@ -479,11 +535,26 @@ class WarmKNN:
         if self.empty:
             return np.zeros((n_l, n), np.int32)
         out = np.empty((n_l, n), np.int32)
-        searched, nodes = _kernel()(moved, rows, valid, self.cache, self.qref, self.radius, bool(seeded), self.tgt,
-                                    *self.tree, out)
+        with numba.parallel_chunksize(1):  # chunks handed out dynamically: no thread idles on a costly half
+            searched, nodes = _kernel()(moved, rows, valid, self.order, self.cache, self.qref, self.radius, bool(seeded),
+                                        self.tgt, *self.tree, out)
         nv = int(valid.sum()) * n_l
         self.stats["searched"] += int(searched)
         self.stats["skipped"] += nv - int(searched)
         self.stats["nodes"] += int(nodes)
         self.stats["queries"] += nv
         return out
+
+    def load_state(self, cache, qref, radius):
+        """Set the lists from arrays in source-point order ([S, N, k], [S, N, 3], [S, N]; benchmarks)."""
+        self.cache[:], self.qref[:], self.radius[:] = cache[:, self.order], qref[:, self.order], radius[:, self.order]
+
+
+def query_order(points, leaf: int = LEAF) -> np.ndarray:
+    """A spatially coherent order [N] int64 of points [N, 3]: the leaf order of their own median k-d
+    tree (``build_tree``), so that neighbours in the order are neighbours in space (also after any
+    rigid motion of the cloud)."""
+    pts = np.asarray(points, np.float64)
+    if len(pts) == 0:
+        return np.zeros(0, np.int64)
+    return np.asarray(build_tree(pts, leaf)[-1], np.int64)
