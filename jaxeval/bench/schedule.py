@@ -79,7 +79,8 @@ def exhaustive_trace(src, tgt, mask, n_starts: int, last_iters: int, last_tol: f
 def study_host(rec, gt, scale, n_starts: int, cands: tuple, ref_iters: int, ref_tol: float, last_iters: int,
                last_tol: float, rel_tol: float) -> dict:
     """``study_batch`` for one object on a CPU: k-d tree neighbours in a host loop (only running
-    starts queried), the same procedure and outputs."""
+    starts queried), the same procedure and outputs (the candidates through ``align.icp``'s host
+    loop, i.e. the float64 host engine; the traced reference below keeps the float32 jitted step)."""
     from ..geometry.nn import HostKDTree
 
     src, tgt, m = _centred(jnp.asarray(rec), jnp.asarray(gt), jnp.asarray(scale))

@@ -233,21 +233,6 @@ _fit_jit = jax.jit(_fit)
 _accept_jit = jax.jit(_accept, static_argnames=("rel_tol",))
 
 
-def host_nn_update(tgt, tgt_mask, n: int):
-    """Host ICP loops: a k-d tree over the target (built once) and ``update(moved [S, n, 3], idx [S, n],
-    active [S]) -> idx`` that re-queries the nearest neighbours of the running starts only."""
-    tree = HostKDTree(tgt, tgt_mask)
-
-    def update(moved, idx, active):
-        idx = np.array(idx)
-        act = np.flatnonzero(active)
-        if len(act):
-            idx[act] = tree.query(np.asarray(moved)[act].reshape(-1, 3)).reshape(len(act), n)
-        return jnp.asarray(idx)
-
-    return update
-
-
 def icp(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, tile: int = DEFAULT_TILE,
         nn_method: str = "auto", loop: str = "device"):
     """Point-to-point ICP from S starts at once (see module docstring for the exact procedure).
@@ -255,39 +240,27 @@ def icp(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, ti
     src: [N, 3]; tgt: [M, 3]; masks [N], [M]; r0: [S, 3, 3]; t0: [S, 3] ->
     (R [S, 3, 3], t [S, 3], rmse [S], iters [S] int32).
 
-    ``loop="device"``: one ``lax.while_loop`` (jittable, vmappable). ``loop="host"``: an eager Python
-    loop, for the k-d tree backend (a host callback inside an XLA CPU while loop crashed the process
-    with a stack overflow after a few hundred iterations; eagerly the tree is called directly)."""
-    s_ = r0.shape[0]
-    if loop == "host":  # jitted arithmetic; one tree per stage, queried only for running starts
-        n = src.shape[0]
-        nn_host = host_nn_update(tgt, tgt_mask, n)
-        moved = _move_jit(src, r0, t0)
-        idx = nn_host(moved, np.zeros((s_, n), np.int32), np.ones(s_, bool))
-        state = _start_state(r0, t0, idx, _rmse_jit(moved, tgt, idx, src_mask))
-        for _ in range(max_iters):
-            running = ~np.asarray(state[5])
-            if not running.any():
-                break
-            r_new, t_new, moved = _fit_jit(src, src_mask, tgt, state[3])
-            idx_new = nn_host(moved, state[3], running)
-            state = _accept_jit(state, r_new, t_new, idx_new, _rmse_jit(moved, tgt, idx_new, src_mask), rel_tol=rel_tol)
-    else:
-        prepared = None
-        if nn_method == "pallas":  # target arrays built once per stage; converged starts skipped
-            from .nn_pallas import prepare_ref
+    ``loop="device"``: one ``lax.while_loop`` (jittable, vmappable). ``loop="host"``: eager, for the
+    k-d tree backend (a host callback inside an XLA CPU while loop crashed the process with a stack
+    overflow after a few hundred iterations): the same procedure by the host engine
+    (``icp_exhaustive_host``: numba float64 step, exact neighbours; the pykdtree path without numba)."""
+    if loop == "host":
+        return icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters, rel_tol)
+    prepared = None
+    if nn_method == "pallas":  # target arrays built once per stage; converged starts skipped
+        from .nn_pallas import prepare_ref
 
-            prepared = prepare_ref(tgt, tgt_mask)
+        prepared = prepare_ref(tgt, tgt_mask)
 
-        def body(st):
-            r_new, t_new, moved = _fit(src, src_mask, tgt, st[3])
-            idx_new = _nn_all(moved, tgt, tgt_mask, tile, nn_method, ~st[5], prepared)
-            return _accept(st, r_new, t_new, idx_new, _rmse(moved, tgt, idx_new, src_mask), rel_tol)
+    def body(st):
+        r_new, t_new, moved = _fit(src, src_mask, tgt, st[3])
+        idx_new = _nn_all(moved, tgt, tgt_mask, tile, nn_method, ~st[5], prepared)
+        return _accept(st, r_new, t_new, idx_new, _rmse(moved, tgt, idx_new, src_mask), rel_tol)
 
-        moved = _move(src, r0, t0)
-        idx = _nn_all(moved, tgt, tgt_mask, tile, nn_method, None, prepared)
-        state = _start_state(r0, t0, idx, _rmse(moved, tgt, idx, src_mask))
-        state = jax.lax.while_loop(lambda st: (st[0] < max_iters) & ~jnp.all(st[5]), body, state)
+    moved = _move(src, r0, t0)
+    idx = _nn_all(moved, tgt, tgt_mask, tile, nn_method, None, prepared)
+    state = _start_state(r0, t0, idx, _rmse(moved, tgt, idx, src_mask))
+    state = jax.lax.while_loop(lambda st: (st[0] < max_iters) & ~jnp.all(st[5]), body, state)
     _, r, t, _, rmse, _, iters = state
     return r, t, rmse, iters
 
@@ -656,11 +629,8 @@ def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=
         ps, pm = _subset(src, rec_mask, stage.n_source)
         pt, tm = _subset(tgt, gt_mask, stage.n_target)
         tol = config.rel_tol if stage.rel_tol is None else stage.rel_tol
-        if config.loop == "host":  # the exact host engine's step (numba, float64) on this stage's subsets
-            r, t, rmse, iters = icp_exhaustive_host(ps, pm, pt, tm, r, t, stage.max_iters, tol)
-        else:
-            r, t, rmse, iters = icp(ps, pm, pt, tm, r, t, stage.max_iters, tol, config.tile,
-                                    config.nn_method, config.loop)
+        r, t, rmse, iters = icp(ps, pm, pt, tm, r, t, stage.max_iters, tol, config.tile,
+                                config.nn_method, config.loop)
         sel = select_candidates(rmse, r, stage.keep, dedupe)
         r, t, rmse, iters, start_ids = r[sel], t[sel], rmse[sel], iters[sel], start_ids[sel]
     last = config.stages[-1]

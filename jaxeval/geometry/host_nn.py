@@ -520,7 +520,7 @@ class WarmKNN:
         # arrays are stored in it): spatially coherent (``query_order``) so that consecutive searches
         # walk the same tree nodes and leaves (cache hits); the answers do not depend on it
         self.order = (np.arange(n_points) if order is None else np.asarray(order)).astype(np.int64)
-        if sorted(self.order.tolist()) != list(range(n_points)):
+        if not np.array_equal(np.sort(self.order), np.arange(n_points)):
             raise ValueError("order must be a permutation of the source points")
         self.cache = np.zeros((n_starts, n_points, self.k), np.int32)
         self.qref = np.zeros((n_starts, n_points, 3), np.float64)
