@@ -301,3 +301,28 @@ def test_icp_pallas_equals_brute_force(ycb):
            for m in ("brute", "pallas")}
     assert int(out["pallas"].start) == int(out["brute"].start)
     np.testing.assert_allclose(float(out["pallas"].rmse), float(out["brute"].rmse), rtol=1e-5)
+
+
+def test_auto_neighbour_search_per_backend(monkeypatch) -> None:
+    """``nn_method: auto``: the k-d tree on a CPU (the brute force under tracing); on a GPU the fused
+    Pallas kernel, for the exhaustive engine too (PERFORMANCE.md session 9); the brute force on other
+    accelerators; the environment overrides."""
+    import jax
+
+    from jaxeval.geometry import align as A
+    from jaxeval.geometry import nn as NN
+
+    monkeypatch.setattr(NN, "_AUTO_NN_ENV", None)
+    monkeypatch.setattr(A, "AUTO_EXHAUSTIVE_ACCELERATOR", None)
+    ex = A.AlignConfig.exhaustive(n_starts=8)
+    assert NN.resolve_method("auto") == "kdtree" and NN.traced_method("auto") == "brute"
+    for backend, want in (("gpu", "pallas"), ("tpu", "brute")):
+        monkeypatch.setattr(jax, "default_backend", lambda b=backend: b)
+        assert NN.resolve_method("auto") == NN.traced_method("auto") == want
+        assert ex.resolved().nn_method == want and ex.resolved().loop == "device"
+    monkeypatch.setattr(A, "AUTO_EXHAUSTIVE_ACCELERATOR", "grid")
+    assert ex.resolved().nn_method == "grid" and NN.resolve_method("auto") == "brute"
+    monkeypatch.setattr(NN, "_AUTO_NN_ENV", "grid")
+    assert NN.resolve_method("auto") == "grid"
+    with pytest.raises(ValueError):
+        NN.resolve_method("nope")

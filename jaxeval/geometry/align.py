@@ -31,16 +31,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .nn import DEFAULT_TILE, HostKDTree, nn_index, resolve_method, safe_sqrt, searcher, traced_method
+from .nn import DEFAULT_TILE, HostKDTree, accelerator_default, nn_index, resolve_method, safe_sqrt, searcher, traced_method
 from .rotations import quat_to_matrix, rotation_angle, super_fibonacci
 from .sampling import farthest_point_sampling
 
 # float32 matmuls at full precision: GPUs default to TF32, which picks wrong nearest neighbours
 HI = jax.lax.Precision.HIGHEST
 
-# the exhaustive engine's neighbour search on an accelerator for nn_method="auto" (override for
-# comparisons with JAXEVAL_AUTO_EXHAUSTIVE_NN=brute|pallas)
-AUTO_EXHAUSTIVE_ACCELERATOR = os.environ.get("JAXEVAL_AUTO_EXHAUSTIVE_NN", "grid")
+# the exhaustive engine's neighbour search on an accelerator for nn_method="auto": None follows
+# nn.accelerator_default() (the fused Pallas kernel on a GPU: 28x the grid search on an H100 at 64
+# starts, PERFORMANCE.md session 9); JAXEVAL_AUTO_EXHAUSTIVE_NN=brute|grid|pallas overrides
+AUTO_EXHAUSTIVE_ACCELERATOR = os.environ.get("JAXEVAL_AUTO_EXHAUSTIVE_NN") or None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,7 +93,7 @@ class AlignConfig:
         tiled brute force on a CPU (no host callback)."""
         nn = traced_method(self.nn_method) if traced else resolve_method(self.nn_method)
         if self.nn_method == "auto" and jax.default_backend() != "cpu" and self.engine_resolved() == "exhaustive":
-            nn = AUTO_EXHAUSTIVE_ACCELERATOR  # the grid: cheap near the surface, where ICP spends its iterations
+            nn = AUTO_EXHAUSTIVE_ACCELERATOR or accelerator_default()
         loop = self.loop if self.loop != "auto" else ("host" if nn == "kdtree" else "device")
         if nn == "kdtree" and loop == "device":
             raise ValueError("nn_method='kdtree' needs loop='host' (see icp)")

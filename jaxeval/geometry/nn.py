@@ -32,26 +32,34 @@ HI = jax.lax.Precision.HIGHEST
 METHODS = ("auto", "brute", "kdtree", "pallas", "grid")
 
 
-# What "auto" picks on an accelerator. The fused Pallas kernel ("pallas") is tested through the
-# Pallas interpreter only; until its Triton build has been validated on a GPU, "auto" keeps the tiled
-# brute force that has been (JAXEVAL_AUTO_NN=pallas opts in).
-AUTO_ACCELERATOR = os.environ.get("JAXEVAL_AUTO_NN", "brute")
+# What "auto" picks on an accelerator: the fused Pallas kernel on a GPU (its Triton build gave the brute
+# force's indices exactly on an H200 in session 6, and the reference's alignment winners on an H100 in
+# session 9, where it was 28x faster than the grid search: PERFORMANCE.md), the tiled brute force on
+# other accelerators. JAXEVAL_AUTO_NN=brute|grid|pallas overrides.
+_AUTO_NN_ENV = os.environ.get("JAXEVAL_AUTO_NN")
+
+
+def accelerator_default() -> str:
+    """The neighbour search "auto" means on the current (non-CPU) backend."""
+    if _AUTO_NN_ENV:
+        return _AUTO_NN_ENV
+    return "pallas" if jax.default_backend() == "gpu" else "brute"
 
 
 def resolve_method(method: str) -> str:
-    """"auto" -> "kdtree" on a CPU, ``AUTO_ACCELERATOR`` on an accelerator; others as given."""
+    """"auto" -> "kdtree" on a CPU, ``accelerator_default()`` on an accelerator; others as given."""
     if method == "auto":
-        return "kdtree" if jax.default_backend() == "cpu" else AUTO_ACCELERATOR
+        return "kdtree" if jax.default_backend() == "cpu" else accelerator_default()
     if method not in METHODS:
         raise ValueError(f"unknown nearest-neighbour method {method!r} (auto | brute | kdtree | pallas | grid)")
     return method
 
 
 def traced_method(method: str) -> str:
-    """The method used under a caller's tracing: "auto" means no host callback (``AUTO_ACCELERATOR``
+    """The method used under a caller's tracing: "auto" means no host callback (``accelerator_default()``
     on an accelerator, the tiled brute force on a CPU)."""
     if method == "auto":
-        return "brute" if jax.default_backend() == "cpu" else AUTO_ACCELERATOR
+        return "brute" if jax.default_backend() == "cpu" else accelerator_default()
     return resolve_method(method)
 
 
