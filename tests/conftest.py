@@ -46,6 +46,42 @@ def _persistent_jit_cache() -> None:
 _persistent_jit_cache()
 
 
+def _compile_log() -> None:
+    """Opt-in (``JAXEVAL_TEST_COMPILE_LOG=DIR``): one JSON line per test phase in DIR/<worker>.jsonl with
+    its wall time and the seconds JAX spent tracing, lowering and compiling (jax.monitoring events), to
+    tell compile-bound tests from compute-bound ones."""
+    import os
+
+    out = os.environ.get("JAXEVAL_TEST_COMPILE_LOG")
+    if not out:
+        return
+    import collections
+    import json
+    import time
+
+    from jax import monitoring
+
+    acc = collections.Counter()
+    monitoring.register_event_duration_secs_listener(lambda event, duration, **kw: acc.__setitem__(event, acc[event] + duration))
+    path = Path(out) / f"{os.environ.get('PYTEST_XDIST_WORKER', 'main')}.jsonl"
+    path.parent.mkdir(parents=True, exist_ok=True)
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(item, nextitem):
+        acc.clear()
+        t0 = time.perf_counter()
+        yield
+        row = {"test": item.nodeid, "wall_s": round(time.perf_counter() - t0, 3)}
+        row.update({k.rsplit("/", 1)[-1]: round(v, 3) for k, v in acc.items()})
+        with path.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+
+    globals()["pytest_runtest_protocol"] = pytest_runtest_protocol
+
+
+_compile_log()
+
+
 def ycb_mesh_path(name: str) -> Path:
     return SHARED / "ycb_models" / name / "nontextured.ply"
 
