@@ -23,6 +23,7 @@ from .geometry import align as _align
 from .geometry import chamfer as _chamfer
 from .geometry import sampling as _sampling
 from .types import MeshBatch, PointBatch
+from .types import to_device
 
 
 def as_points(x, lengths=None, mask=None) -> tuple[PointBatch, bool]:
@@ -30,17 +31,17 @@ def as_points(x, lengths=None, mask=None) -> tuple[PointBatch, bool]:
     ``[N, 3]`` / ``[B, N, 3]`` with optional ``lengths [B]`` or ``mask [B, N]``."""
     if isinstance(x, PointBatch):
         return x, False
-    pts = jnp.asarray(x)
+    pts = to_device(x)
     if pts.ndim not in (2, 3) or pts.shape[-1] != 3:
         raise ValueError(f"points must be [N, 3] or [B, N, 3], got shape {tuple(pts.shape)}")
     single = pts.ndim == 2
     if single:
         pts = pts[None]
     if mask is not None:
-        m = jnp.asarray(mask, bool)
+        m = to_device(mask, bool)
         m = m[None] if m.ndim == 1 else m
     elif lengths is not None:
-        m = jnp.arange(pts.shape[1])[None, :] < jnp.reshape(jnp.asarray(lengths), (-1, 1))
+        m = jnp.arange(pts.shape[1])[None, :] < jnp.reshape(to_device(lengths), (-1, 1))
     else:
         m = jnp.ones(pts.shape[:2], bool)
     return PointBatch(pts, jnp.broadcast_to(m, pts.shape[:2])), single
@@ -56,7 +57,7 @@ def as_meshes(mesh) -> tuple[MeshBatch, bool]:
 
         return mesh_batch([mesh]), True
     v, f = mesh
-    v, f = jnp.asarray(v), jnp.asarray(f, jnp.int32)
+    v, f = to_device(v), to_device(f, jnp.int32)
     single = v.ndim == 2
     if single:
         v, f = v[None], f[None]
@@ -107,9 +108,9 @@ def chamfer(pred, gt, taus: Sequence[float] = _chamfer.DEFAULT_TAUS, pred_normal
     p, sp = as_points(pred, pred_lengths, pred_mask)
     g, sg = as_points(gt, gt_lengths, gt_mask)
     if pred_normals is not None and jnp.ndim(pred_normals) == 2:
-        pred_normals = jnp.asarray(pred_normals)[None]
+        pred_normals = to_device(pred_normals)[None]
     if gt_normals is not None and jnp.ndim(gt_normals) == 2:
-        gt_normals = jnp.asarray(gt_normals)[None]
+        gt_normals = to_device(gt_normals)[None]
     return _unbatch(_chamfer_jit(p, g, tuple(float(t) for t in taus), pred_normals, gt_normals, tile, nn_method),
                     sp and sg)
 

@@ -31,12 +31,13 @@ import jax.numpy as jnp
 
 from .geometry.nn import nearest, safe_sqrt
 from .geometry.winding import surface_sq_distance, winding_number
+from .types import to_device
 
 VARIANTS = ("cd", "cd_sq", "acc", "comp")
 
 
 def _mask(x, m):
-    return jnp.ones(x.shape[0], bool) if m is None else jnp.asarray(m, bool)
+    return jnp.ones(x.shape[0], bool) if m is None else to_device(m, bool)
 
 
 def _directed(query, q_mask, ref, r_mask, tile: int):
@@ -111,7 +112,7 @@ def penetration_loss(points, point_mask, vertices, faces, face_mask, tile: int =
     Differentiable in the points and in the mesh vertices through ``d`` (``w`` carries no gradient:
     for a closed mesh it is constant off the surface); 0 when nothing is inside."""
     pm = _mask(points, point_mask)
-    fm = jnp.asarray(face_mask, bool)
+    fm = to_device(face_mask, bool)
     # for a closed mesh w is piecewise constant (zero derivative off the surface); carrying no
     # gradient through it loses nothing and avoids atan2(0, 0) at a point on a vertex
     w = jax.lax.stop_gradient(winding_number(points, vertices, faces, fm, tile))

@@ -14,6 +14,17 @@ import jax.numpy as jnp
 import numpy as np
 
 
+def to_device(x, dtype=None) -> jax.Array:
+    """Host value -> device array, like ``jnp.asarray(x, dtype)`` but without a compile: since jax
+    0.10, ``jnp.asarray`` of a numpy array (and of a dtype change) runs an eager XLA program that is
+    compiled once per shape and dtype (``lax.stage``, ~20-40 ms each on the 2-core box; the default
+    run compiled 313 of them). ``jax.device_put`` of the host array compiles nothing. Jax arrays and
+    tracers, Python scalars (weakly typed) and sequences go through ``jnp.asarray``."""
+    if not isinstance(x, (np.ndarray, np.generic)):  # jax arrays, tracers, Python scalars (weak types), lists
+        return jnp.asarray(x, dtype)
+    return jax.device_put(np.asarray(x, dtype))
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class PointBatch:
@@ -81,7 +92,7 @@ def mesh_batch(meshes: Sequence, v_size: int | None = None, f_size: int | None =
     v_size = v_size or bucket_size(max(len(m.vertices) for m in meshes), buckets)
     f_size = f_size or bucket_size(max(len(m.faces) for m in meshes), buckets)
     items = [pad_mesh(np.asarray(m.vertices), np.asarray(m.faces), v_size, f_size) for m in meshes]
-    return MeshBatch(**{k: jnp.asarray(np.stack([it[k] for it in items])) for k in items[0]})
+    return MeshBatch(**{k: to_device(np.stack([it[k] for it in items])) for k in items[0]})
 
 
 def point_batch(clouds: Sequence[np.ndarray], n_size: int | None = None,
@@ -93,7 +104,7 @@ def point_batch(clouds: Sequence[np.ndarray], n_size: int | None = None,
     for i, c in enumerate(clouds):
         pts[i, : len(c)] = c
         mask[i, : len(c)] = True
-    return PointBatch(jnp.asarray(pts), jnp.asarray(mask))
+    return PointBatch(to_device(pts), to_device(mask))
 
 
 def bucket_indices(meshes: Sequence, buckets: Sequence[int] = DEFAULT_BUCKETS) -> dict[tuple[int, int], list[int]]:

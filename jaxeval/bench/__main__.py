@@ -27,6 +27,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from ..types import to_device
 
 WORKLOADS = ("chamfer", "align", "d1")
 
@@ -97,7 +98,7 @@ def bench_chamfer(args) -> dict:
         return 0.5 * (d.min(2).mean(1) + d.min(1).mean(1))
 
     if args.points <= 10_000 and (jax.default_backend() != "cpu" or args.pairs * args.points ** 2 <= 4e8):
-        pj, gj = jnp.asarray(p), jnp.asarray(g)  # unpadded: the naive kernel knows no masks
+        pj, gj = to_device(p), to_device(g)  # unpadded: the naive kernel knows no masks
         rows["naive JAX broadcast-min"] = _timeit(lambda: naive(pj, gj), args.repeat)
         err["naive JAX broadcast-min"] = float(np.max(np.abs(np.asarray(naive(pj, gj)) - ref_cd) / np.asarray(ref_cd)))
         mem["naive JAX broadcast-min"] = _temp_bytes(naive, pj, gj)
@@ -166,8 +167,8 @@ def bench_align(args) -> dict:
             cfg = accuracy.D1Config(n_points=args.points, align=exh)
             g = P.sample_set([it.gt], [0], cfg, 1)
             r = P.sample_set([it.rec], [1000], cfg, 1)
-            scale = A.scale_from_sigmas(jnp.asarray(g[3][0]), jnp.asarray(r[3][0]))
-            rec, gt = jnp.asarray(r[0][0]), jnp.asarray(g[0][0])
+            scale = A.scale_from_sigmas(to_device(g[3][0]), to_device(r[3][0]))
+            rec, gt = to_device(r[0][0]), to_device(g[0][0])
             ones = jnp.ones(rec.shape[0], bool)
             rec_o = {"object": f"{name}/{probe}"}
             stats = {}
@@ -253,8 +254,8 @@ def bench_align_steps(args) -> dict:
     cfg = accuracy.D1Config(n_points=args.points, align=_align_config(args))
     g = P.sample_set([it.gt], [0], cfg, 1)
     r = P.sample_set([it.rec], [1000], cfg, 1)
-    scale = A.scale_from_sigmas(jnp.asarray(g[3][0]), jnp.asarray(r[3][0]))
-    rec, gt = jnp.asarray(r[0][0]), jnp.asarray(g[0][0])
+    scale = A.scale_from_sigmas(to_device(g[3][0]), to_device(r[3][0]))
+    rec, gt = to_device(r[0][0]), to_device(g[0][0])
     ones = jnp.ones(rec.shape[0], bool)
     rows, rmse, mem = {}, {}, {}
     acfg = cfg.align.resolved(traced=True)
@@ -276,7 +277,7 @@ def bench_align_steps(args) -> dict:
         rmse["exhaustive JAX (all starts, full resolution, 200 it, tol 1e-6)"] = (float(m), int(i))
     # one exhaustive nearest-neighbour step: every start's 10k moved points against the 10k target
     src = scale * (rec - rec.mean(0))
-    rs = A.quat_to_matrix(jnp.asarray(A.super_fibonacci(args.starts), jnp.float32))
+    rs = A.quat_to_matrix(to_device(A.super_fibonacci(args.starts), jnp.float32))
     moved = A._move(src, rs, jnp.zeros((args.starts, 3)))
     step = {}
     for m in (["pallas"] if jax.default_backend() != "cpu" else []) + ["brute"]:
@@ -353,7 +354,7 @@ def bench_d1(args) -> dict:
     where = {g: i for i, g in enumerate(gt_ids)}
     gi = np.array([where[it.object_id] for it in items])
     rsm = P.sample_set([it.rec for it in items], [1000 + k for k in range(n)], cfg, batch)
-    scale = np.asarray(jax.vmap(A.scale_from_sigmas)(jnp.asarray(gsm[3][gi]), jnp.asarray(rsm[3])))
+    scale = np.asarray(jax.vmap(A.scale_from_sigmas)(to_device(gsm[3][gi]), to_device(rsm[3])))
     if sub:
         t0 = time.perf_counter()
         sp = [P.scipy_pipeline(rsm[0][k], gsm[0][gi[k]], float(scale[k]), cfg.align) for k in range(len(sub))]
@@ -392,7 +393,7 @@ def bench_d1(args) -> dict:
         for b0 in range(0, n, eb):
             sl = np.arange(b0, min(b0 + eb, n))
             pad = np.concatenate([sl, np.full(eb - len(sl), sl[0])])
-            m, i, a = jax.device_get(exh(jnp.asarray(rsm[0][pad]), jnp.asarray(gsm[0][gi[pad]]), jnp.asarray(scale[pad])))
+            m, i, a = jax.device_get(exh(to_device(rsm[0][pad]), to_device(gsm[0][gi[pad]]), to_device(scale[pad])))
             ref_min += list(m[: len(sl)]); ref_arg += list(i[: len(sl)]); ref_all += list(a[: len(sl)])
         result["exhaustive_s_per_object"] = (time.perf_counter() - t0) / n
         ref_min = np.asarray(ref_min)

@@ -21,6 +21,7 @@ import numpy as np
 from ..geometry import align as A
 from ..geometry import nn as NN
 from ..geometry import nn_pallas as NP
+from ..types import to_device
 
 
 def _t(fn, repeat=5):
@@ -42,9 +43,9 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
     n = args.points
-    ref = jnp.asarray(rng.normal(size=(n, 3)).astype(np.float32) * 0.05)
-    q = jnp.asarray(rng.normal(size=(n, 3)).astype(np.float32) * 0.05)
-    qs = jnp.asarray(rng.normal(size=(args.starts * n, 3)).astype(np.float32) * 0.05)
+    ref = to_device(rng.normal(size=(n, 3)).astype(np.float32) * 0.05)
+    q = to_device(rng.normal(size=(n, 3)).astype(np.float32) * 0.05)
+    qs = to_device(rng.normal(size=(args.starts * n, 3)).astype(np.float32) * 0.05)
     mask = jnp.ones(n, bool)
     res = {"device": str(jax.devices()[0].device_kind), "jax": jax.__version__, "blocks": {}}
     exact = np.asarray(NN.nn_index(q, ref, mask, method="brute"))
@@ -75,10 +76,10 @@ def main(argv=None) -> None:
     res["naive_10k"] = _t(lambda: naive(q))
     print({k: v for k, v in res.items() if k != "blocks"}, flush=True)
     # Kabsch fit of 512 starts at 10k points, and the SVD alone
-    idx = jnp.asarray(rng.integers(0, n, size=(args.starts, n)).astype(np.int32))
+    idx = to_device(rng.integers(0, n, size=(args.starts, n)).astype(np.int32))
     fit = jax.jit(lambda i: A._fit(q, mask, ref, i))
     res["fit_512"] = _t(lambda: fit(idx))
-    h = jnp.asarray(rng.normal(size=(args.starts, 3, 3)).astype(np.float32))
+    h = to_device(rng.normal(size=(args.starts, 3, 3)).astype(np.float32))
     svd = jax.jit(jax.vmap(jnp.linalg.svd))
     res["svd_512"] = _t(lambda: svd(h))
     print(f"fit 512 x {n}: {res['fit_512'] * 1e3:.3f} ms; svd 512 3x3: {res['svd_512'] * 1e3:.3f} ms", flush=True)

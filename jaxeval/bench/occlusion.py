@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from ..types import to_device
 
 
 def _timed(fn):
@@ -47,7 +48,7 @@ def main(argv=None) -> list[dict]:
 
     data = Path(args.data)
     ds = YCBVideo(data / "ycbv_frames", data / "ycb_models", visib_fract=False)
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    f32 = lambda x: to_device(x, jnp.float32)  # noqa: E731
     rng = np.random.default_rng(0)
     s, R, t = 1.7, Rot.random(random_state=rng).as_matrix(), np.array([0.1, -0.2, 0.3])
     rows = []
@@ -67,8 +68,8 @@ def main(argv=None) -> list[dict]:
             gn, rn = m.face_normals[gfi], m.face_normals[rfi]
             rec, recn = (r - t) @ R / s, rn @ R
             ones_r, ones_g = jnp.ones(len(rec), bool), jnp.ones(len(g), bool)
-            view = MA.View(pose_cam=f32(P), K=f32(sc.K), mask_code=jnp.asarray(code),
-                           crop=jnp.asarray(V.mask_crop(code == V.OWN)), area=jnp.float32(m.area),
+            view = MA.View(pose_cam=f32(P), K=f32(sc.K), mask_code=to_device(code),
+                           crop=to_device(V.mask_crop(code == V.OWN)), area=jnp.float32(m.area),
                            c_gt=jnp.zeros(3, jnp.float32))
             gvis = MA.gt_visible_disc(f32(g), f32(gn), ones_g, view)
             al_m, t_m = _timed(lambda: MA.masked_align_single(f32(rec), f32(recn), ones_r, f32(g), ones_g, gvis, s,

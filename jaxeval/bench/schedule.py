@@ -27,6 +27,7 @@ from ..geometry import align as A
 from ..geometry.rotations import quat_to_matrix, super_fibonacci
 from ..metrics import accuracy
 from . import protocol as P
+from ..types import to_device
 
 CANDIDATES = {  # name: (n_source, n_target, max_iters)
     "s64x512": (64, 512, 30),
@@ -48,7 +49,7 @@ def exhaustive_trace(src, tgt, mask, n_starts: int, last_iters: int, last_tol: f
                      ref_tol: float, nn_method: str = "pallas"):
     """Every start at full resolution to the converged reference. Returns (rmse_last [S]: the state
     under (last_iters, last_tol), rmse_ref [S], iters_ref [S])."""
-    r0 = quat_to_matrix(jnp.asarray(super_fibonacci(n_starts), src.dtype))
+    r0 = quat_to_matrix(to_device(super_fibonacci(n_starts), src.dtype))
     t0 = jnp.zeros((n_starts, 3), src.dtype)
     prepared = None
     if nn_method == "pallas":
@@ -83,14 +84,14 @@ def study_host(rec, gt, scale, n_starts: int, cands: tuple, ref_iters: int, ref_
     loop, i.e. the float64 host engine; the traced reference below keeps the float32 jitted step)."""
     from ..geometry.nn import HostKDTree
 
-    src, tgt, m = _centred(jnp.asarray(rec), jnp.asarray(gt), jnp.asarray(scale))
-    r0 = quat_to_matrix(jnp.asarray(super_fibonacci(n_starts), src.dtype))
+    src, tgt, m = _centred(to_device(rec), to_device(gt), to_device(scale))
+    r0 = quat_to_matrix(to_device(super_fibonacci(n_starts), src.dtype))
     t0 = jnp.zeros((n_starts, 3), src.dtype)
     tree = HostKDTree(tgt, m)
     n = src.shape[0]
     moved = np.asarray(A._move_jit(src, r0, t0))
-    idx = jnp.asarray(tree.query(moved.reshape(-1, 3)).reshape(n_starts, n))
-    st = A._start_state(r0, t0, idx, A._rmse_jit(jnp.asarray(moved), tgt, idx, m))
+    idx = to_device(tree.query(moved.reshape(-1, 3)).reshape(n_starts, n))
+    st = A._start_state(r0, t0, idx, A._rmse_jit(to_device(moved), tgt, idx, m))
     snap, snap_done = np.asarray(st[4]).copy(), np.zeros(n_starts, bool)
     for k in range(ref_iters):
         done = np.asarray(st[5])
@@ -100,7 +101,7 @@ def study_host(rec, gt, scale, n_starts: int, cands: tuple, ref_iters: int, ref_
         idx_new = np.array(st[3])
         run = np.flatnonzero(~done)
         idx_new[run] = tree.query(np.asarray(mv)[run].reshape(-1, 3)).reshape(len(run), n)
-        idx_new = jnp.asarray(idx_new)
+        idx_new = to_device(idx_new)
         rmse_new = A._rmse_jit(mv, tgt, idx_new, m)
         rm, rn = np.asarray(st[4]), np.asarray(rmse_new)
         acc = ~snap_done & (rn <= rm)
@@ -126,7 +127,7 @@ def study_batch(rec, gt, scale, n_starts: int, cands: tuple, ref_iters: int, ref
         out = {}
         snap, ref, its = exhaustive_trace(src, tgt, m, n_starts, last_iters, last_tol, ref_iters, ref_tol, nn_method)
         out.update(exh_last=snap, exh_ref=ref, exh_iters=its)
-        r0 = quat_to_matrix(jnp.asarray(super_fibonacci(n_starts), src.dtype))
+        r0 = quat_to_matrix(to_device(super_fibonacci(n_starts), src.dtype))
         for name, (ns, nt, it) in cands:
             ps, pm = A._subset(src, m, ns)
             pt, tm = A._subset(tgt, m, nt)
@@ -149,7 +150,7 @@ def simulate(data: dict, stages: list[tuple[str, int]], dedupe_deg: float = 10.0
         ids = np.arange(data["exh_ref"].shape[1])
         for name, keep in stages:
             rm, r = data[f"{name}_rmse"][o][ids], data[f"{name}_R"][o][ids].astype(np.float32)
-            sel = np.asarray(A.select_candidates(jnp.asarray(rm), jnp.asarray(r), keep, rad))
+            sel = np.asarray(A.select_candidates(to_device(rm), to_device(r), keep, rad))
             ids = ids[sel]
         best = data["exh_last"][o][ids].min()
         ref = data["exh_ref"][o].min()
@@ -248,7 +249,7 @@ def main(argv=None) -> None:
     gi = np.array([where[it.object_id] for it in items])
     rsm = P.sample_set([it.rec for it in items], [1000 + k for k in orig], cfg)
     gpts, gsig = gsm[0][gi], gsm[3][gi]
-    scale = np.asarray(jax.vmap(A.scale_from_sigmas)(jnp.asarray(gsig), jnp.asarray(rsm[3])))
+    scale = np.asarray(jax.vmap(A.scale_from_sigmas)(to_device(gsig), to_device(rsm[3])))
     print(f"sampled {len(items)} objects in {time.perf_counter() - t0:.1f} s", flush=True)
     cands = tuple((c, CANDIDATES[c]) for c in args.candidates.split(","))
     last = AlignConfig_last()
@@ -262,7 +263,7 @@ def main(argv=None) -> None:
                                last[0], last[1], 1e-5) for i in pad]
             out = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
         else:
-            out = jax.device_get(study_batch(jnp.asarray(rsm[0][pad]), jnp.asarray(gpts[pad]), jnp.asarray(scale[pad]),
+            out = jax.device_get(study_batch(to_device(rsm[0][pad]), to_device(gpts[pad]), to_device(scale[pad]),
                                              args.starts, cands, args.ref_iters, args.ref_tol, last[0], last[1],
                                              1e-5, args.nn_method))
         parts.append({k: np.asarray(v)[: len(sl)] for k, v in out.items()})

@@ -34,6 +34,7 @@ import numpy as np
 from .nn import DEFAULT_TILE, HostKDTree, accelerator_default, nn_index, resolve_method, safe_sqrt, searcher, traced_method
 from .rotations import quat_to_matrix, rotation_angle, super_fibonacci
 from .sampling import farthest_point_sampling
+from ..types import to_device
 
 # float32 matmuls at full precision: GPUs default to TF32, which picks wrong nearest neighbours
 HI = jax.lax.Precision.HIGHEST
@@ -400,8 +401,8 @@ def _icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, r
     if stats is not None:
         stats.update(knn.stats, per_iteration=trace, steps=steps, coincident=coincident, search_s=t_search,
                      step_s=time.perf_counter() - t_all - t_search)
-    f32 = lambda x: jnp.asarray(x.astype(np.float32))
-    return f32(r), f32(t), f32(rmse), jnp.asarray(iters)
+    f32 = lambda x: to_device(x.astype(np.float32))
+    return f32(r), f32(t), f32(rmse), to_device(iters)
 
 
 def _icp_exhaustive_host_tree(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, stats=None,
@@ -435,7 +436,7 @@ def _icp_exhaustive_host_tree(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: i
     qref = np.array(moved0)
     searched, skipped, steps = nv * s_, 0, 0
     r, t = np.array(r0), np.array(t0)
-    rmse = np.array(_rmse_jit(moved0, tgt, jnp.asarray(cur), src_mask))
+    rmse = np.array(_rmse_jit(moved0, tgt, to_device(cur), src_mask))
     idx = cur.copy()
     done = np.zeros(s_, bool)
     iters = np.zeros(s_, np.int32)
@@ -446,7 +447,7 @@ def _icp_exhaustive_host_tree(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: i
         nl = len(live)
         cap = _bucket(nl, s_)
         sel = np.concatenate([live, np.full(cap - nl, live[0])])
-        r_new, t_new, moved = _fit_jit(src, src_mask, tgt, jnp.asarray(idx[sel]))
+        r_new, t_new, moved = _fit_jit(src, src_mask, tgt, to_device(idx[sel]))
         mv_all = np.asarray(moved)
         for c0 in range(0, nl, chunk):
             rows = live[c0:c0 + chunk]
@@ -471,18 +472,18 @@ def _icp_exhaustive_host_tree(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: i
             searched += k
             skipped += nv * len(rows) - k
         steps += nl
-        idx_new = jnp.asarray(cur[sel])
+        idx_new = to_device(cur[sel])
         rmse_new = _rmse_jit(moved, tgt, idx_new, src_mask)
         pad_done = np.concatenate([np.zeros(nl, bool), np.ones(cap - nl, bool)])
-        st = (jnp.int32(0), jnp.asarray(r[sel]), jnp.asarray(t[sel]), jnp.asarray(idx[sel]), jnp.asarray(rmse[sel]),
-              jnp.asarray(pad_done), jnp.asarray(iters[sel]))
+        st = (jnp.int32(0), to_device(r[sel]), to_device(t[sel]), to_device(idx[sel]), to_device(rmse[sel]),
+              to_device(pad_done), to_device(iters[sel]))
         _, r_s, t_s, idx_s, rmse_s, done_s, it_s = _accept_jit(st, r_new, t_new, idx_new, rmse_new, rel_tol=rel_tol)
         r[live], t[live] = np.asarray(r_s)[:nl], np.asarray(t_s)[:nl]
         idx[live], rmse[live] = np.asarray(idx_s)[:nl], np.asarray(rmse_s)[:nl]
         done[live], iters[live] = np.asarray(done_s)[:nl], np.asarray(it_s)[:nl]
     if stats is not None:
         stats.update(searched=searched, skipped=skipped, steps=steps, search_s=t_search)
-    return jnp.asarray(r), jnp.asarray(t), jnp.asarray(rmse), jnp.asarray(iters)
+    return to_device(r), to_device(t), to_device(rmse), to_device(iters)
 
 
 def device_searcher(tgt, tgt_mask, nn_method: str, tile: int = DEFAULT_TILE):
@@ -592,20 +593,20 @@ def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=
     config = config.resolved(traced=isinstance(rec, jax.core.Tracer))
     dtype = rec.dtype
     if scale is not None:
-        s = jnp.asarray(scale, dtype)
+        s = to_device(scale, dtype)
     elif config.estimate_scale:
         if config.scale_from == "vertices" and rec_vertices is not None and gt_vertices is not None:
             s = pca_scale(gt_vertices, gt_vertex_mask, rec_vertices, rec_vertex_mask)
         else:
             s = pca_scale(gt, gt_mask, rec, rec_mask)
     else:
-        s = jnp.asarray(1.0, dtype)
+        s = to_device(1.0, dtype)
     c_rec = _masked_mean_point(rec, rec_mask)
     c_gt = _masked_mean_point(gt, gt_mask)
     src = s * (rec - c_rec)
     tgt = gt - c_gt
 
-    q = jnp.asarray(super_fibonacci(config.n_starts), dtype)
+    q = to_device(super_fibonacci(config.n_starts), dtype)
     r_starts = quat_to_matrix(q)
     r = r_starts
     t = jnp.zeros((config.n_starts, 3), dtype)

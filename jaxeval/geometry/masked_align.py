@@ -77,6 +77,7 @@ from .masked_kernels import View, gt_visible_disc, occluders, selection_score  #
 from .nn import safe_sqrt, search_each, searcher
 from .rotations import quat_to_matrix, super_fibonacci
 from .visibility import VisibilityConfig
+from ..types import to_device
 
 HI = jax.lax.Precision.HIGHEST
 ENGINES = ("ranked", "exhaustive")
@@ -124,7 +125,7 @@ def _rows(search, moved, live, host: bool):
     idx = np.zeros((s_, n), np.int32)
     if live.any():
         idx[live] = np.asarray(search(np.asarray(moved)[live].reshape(-1, 3))).reshape(-1, n)
-    return jnp.asarray(idx)
+    return to_device(idx)
 
 
 def _drive(step, state, max_iters: int, host: bool, compact: bool, block: int, done_at: int):
@@ -144,7 +145,7 @@ def _drive(step, state, max_iters: int, host: bool, compact: bool, block: int, d
                 continue
             live = np.flatnonzero(~done)
             cap = min(s_, max(MIN_LAUNCH, _bucket(len(live), s_)))
-            sel = jnp.asarray(np.concatenate([live, np.full(cap - len(live), live[0])]))
+            sel = to_device(np.concatenate([live, np.full(cap - len(live), live[0])]))
             state = _put(state, sel, step(_take(state, sel)))  # pads repeat live[0]: same input, same row
         return state
     if not compact:
@@ -234,11 +235,11 @@ def refine_symmetric(src, nrm, mask, tgt, tvis, r0, t0, view: View, need, max_it
     vcfg = cfg.visibility
     occ = occluders(src, nrm, mask) if occ is None else occ
     s_ = r0.shape[0]
-    tau = jnp.asarray(tau, src.dtype)
+    tau = to_device(tau, src.dtype)
     fwd = searcher(tgt, tvis if fwd_mask is None else fwd_mask, method, tile)
 
     def rev(moved, vis, live):
-        return search_each(tgt, tvis, moved, vis & jnp.asarray(live)[:, None], method, tile)
+        return search_each(tgt, tvis, moved, vis & to_device(live)[:, None], method, tile)
 
     def step(st):
         r, t, vis, fidx, ridx, _, done, _ = st
@@ -307,7 +308,7 @@ def masked_align_single(rec, rec_normals, rec_mask, gt, gt_mask, gt_visible, sca
     a = cfg.align.resolved(traced=isinstance(rec, jax.core.Tracer))
     cfg = dataclasses.replace(cfg, align=a)
     dtype = rec.dtype
-    s = jnp.asarray(scale, dtype)
+    s = to_device(scale, dtype)
     w_r = rec_mask.astype(dtype)
     c_rec = jnp.sum(rec * w_r[:, None], 0) / jnp.maximum(jnp.sum(w_r), 1.0)
     w_g = gt_mask.astype(dtype)
@@ -318,15 +319,15 @@ def masked_align_single(rec, rec_normals, rec_mask, gt, gt_mask, gt_visible, sca
     tvis = gt_visible & gt_mask
     share = jnp.sum(tvis) / jnp.maximum(jnp.sum(gt_mask), 1)
 
-    r = quat_to_matrix(jnp.asarray(super_fibonacci(a.n_starts), dtype))
+    r = quat_to_matrix(to_device(super_fibonacci(a.n_starts), dtype))
     t = jnp.zeros((a.n_starts, 3), dtype)
     start_ids = jnp.arange(a.n_starts, dtype=jnp.int32)
     iters = jnp.zeros(a.n_starts, jnp.int32)
     if cfg.engine == "ranked":
         r, t, start_ids, iters = _rank(src, rec_normals, rec_mask, tgt, tvis, share, r, t, view, cfg)
     if init_rotation is not None:
-        ri = jnp.asarray(init_rotation, dtype).reshape(-1, 3, 3)
-        ti = jnp.asarray(init_translation, dtype).reshape(-1, 3)
+        ri = to_device(init_rotation, dtype).reshape(-1, 3, 3)
+        ti = to_device(init_translation, dtype).reshape(-1, 3)
         ti = ti + s * jnp.einsum("eij,j->ei", ri, c_rec, precision=HI) - c_gt  # into the centred frames
         r, t = jnp.concatenate([r, ri]), jnp.concatenate([t, ti])
         start_ids = jnp.concatenate([start_ids, jnp.full(ri.shape[0], -1, jnp.int32)])

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 import numpy as np
+from ..types import to_device
 
 DEFAULT_TILE = 1024
 
@@ -156,7 +157,7 @@ def nn_index(query, ref, ref_mask, tile: int = DEFAULT_TILE, method: str = "auto
         return nn_index_grid(query, ref, ref_mask)
     if method == "kdtree":
         if not any(isinstance(a, jax.core.Tracer) for a in (query, ref, ref_mask)):
-            return jnp.asarray(_kdtree_host(query, ref, ref_mask))  # eager: no XLA callback at all
+            return to_device(_kdtree_host(query, ref, ref_mask))  # eager: no XLA callback at all
         out = jax.ShapeDtypeStruct(query.shape[:-1], jnp.int32)
         return jax.pure_callback(_kdtree_host, out, query, ref, ref_mask, vmap_method="sequential")
     w = ref_mask.astype(query.dtype)
@@ -194,7 +195,7 @@ def searcher(ref, ref_mask, method: str = "auto", tile: int = DEFAULT_TILE, para
         def query(flat):
             if isinstance(flat, jax.core.Tracer):  # queried inside a traced loop: the callback path
                 return nn_index(flat, ref, ref_mask, tile, method)
-            return jnp.asarray(tree.query(np.asarray(flat).reshape(-1, 3)))
+            return to_device(tree.query(np.asarray(flat).reshape(-1, 3)))
 
         return query
     if method == "grid":
@@ -227,7 +228,7 @@ def search_each(query, query_mask, refs, ref_masks, method: str = "auto", tile: 
             for k in range(rv.shape[0]):
                 if mv[k].any():
                     out[k, qm] = np.asarray(searcher(rv[k], mv[k], method, tile, parallel=False)(q[qm]))
-        return jnp.asarray(out)
+        return to_device(out)
     return jax.vmap(lambda r, m: searcher(r, m, method, tile)(query))(refs, ref_masks)
 
 

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .render import backproject
+from ..types import to_device
 
 HI = jax.lax.Precision.HIGHEST
 
@@ -106,7 +107,7 @@ def fit_table_plane(depth: np.ndarray, labels: np.ndarray | None, K: np.ndarray,
     if valid.sum() < max(3, cfg.min_inliers):
         return {"status": "too_few_points", "up_cam": None, "offset": float("nan"), "n_inliers": 0,
                 "inlier_share": 0.0, "rms_m": float("nan")}
-    out = jax.device_get(fit_plane_kernel(jnp.asarray(depth), jnp.asarray(valid), jnp.asarray(K, jnp.float32),
+    out = jax.device_get(fit_plane_kernel(to_device(depth), to_device(valid), to_device(K, jnp.float32),
                                           jax.random.key(seed), cfg))
     n = np.asarray(out["normal"], np.float64)
     n /= np.linalg.norm(n)

@@ -18,6 +18,7 @@ from ..geometry.chamfer import chamfer_single
 from ..geometry.sampling import farthest_point_sampling, sample_surface_single
 from ..config import field
 from ..types import MeshBatch
+from ..types import to_device
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,7 +65,7 @@ def sample_kernel(keys, mesh: MeshBatch, cfg: D1Config):
 def _score_single(rec, rec_n, rec_ok, rec_sig, gt, gt_n, gt_ok, gt_sig, cfg: D1Config):
     pm = jnp.broadcast_to(rec_ok, rec.shape[:1])
     gm = jnp.broadcast_to(gt_ok, gt.shape[:1])
-    scale = scale_from_sigmas(gt_sig, rec_sig) if cfg.align.estimate_scale else jnp.asarray(1.0, rec.dtype)
+    scale = scale_from_sigmas(gt_sig, rec_sig) if cfg.align.estimate_scale else to_device(1.0, rec.dtype)
     al = align_single(rec, pm, gt, gm, config=cfg.align, scale=scale)
     moved = al.apply(rec)
     nc = cfg.normal_consistency

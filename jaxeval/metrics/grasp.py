@@ -27,6 +27,7 @@ import logging
 from typing import Any
 
 import numpy as np
+from ..types import to_device
 
 log = logging.getLogger("jaxeval")
 
@@ -147,8 +148,8 @@ def collide_open_hand(R: np.ndarray, t: np.ndarray, tris: np.ndarray, mask: np.n
     out = np.zeros((n, 3), bool)
     if n == 0:
         return out
-    jt, jm = jnp.asarray(tris), jnp.asarray(mask)
-    jc, jh = jnp.asarray(c, jnp.float32), jnp.asarray(h, jnp.float32)
+    jt, jm = to_device(tris), to_device(mask)
+    jc, jh = to_device(c, jnp.float32), to_device(h, jnp.float32)
     for s in range(0, n, chunk):
         sl = slice(s, min(s + chunk, n))
         m = sl.stop - sl.start
@@ -156,13 +157,13 @@ def collide_open_hand(R: np.ndarray, t: np.ndarray, tris: np.ndarray, mask: np.n
         Rp = np.repeat(R[sl][:1], size, 0)
         tp = np.repeat(t[sl][:1], size, 0)
         Rp[:m], tp[:m] = R[sl], t[sl]
-        col, ov = panda.hand_collides(jnp.asarray(Rp, jnp.float32), jnp.asarray(tp, jnp.float32), jc, jh, jt, jm,
+        col, ov = panda.hand_collides(to_device(Rp, jnp.float32), to_device(tp, jnp.float32), jc, jh, jt, jm,
                                       k_max=cfg.k_max)
         col, ov = np.asarray(col)[:m], np.asarray(ov)[:m]
         if ov.any():
             rows = np.where(ov.any(1))[0]
-            dense = np.asarray(panda.boxes_collide(jnp.asarray(R[sl][rows], jnp.float32),
-                                                   jnp.asarray(t[sl][rows], jnp.float32), jc, jh, jt, jm))
+            dense = np.asarray(panda.boxes_collide(to_device(R[sl][rows], jnp.float32),
+                                                   to_device(t[sl][rows], jnp.float32), jc, jh, jt, jm))
             col[rows] = dense
         out[sl] = col
     return out
@@ -180,8 +181,8 @@ def _frames(c: dict, sel: np.ndarray, roll: np.ndarray, size: int) -> tuple[np.n
     m = len(sel)
     pad = np.concatenate([np.arange(m), np.zeros(-m % size, np.int64)])
     rows = np.asarray(sel)[pad]
-    R, t = raycast.grasp_frames(jnp.asarray(c["p1"][rows]), jnp.asarray(c["p2"][rows]), jnp.asarray(c["axis"][rows]),
-                                jnp.asarray(np.asarray(roll)[pad]), jnp.asarray(c["depth"][rows]))
+    R, t = raycast.grasp_frames(to_device(c["p1"][rows]), to_device(c["p2"][rows]), to_device(c["axis"][rows]),
+                                to_device(np.asarray(roll)[pad]), to_device(c["depth"][rows]))
     return np.asarray(R)[:m], np.asarray(t)[:m]
 
 
@@ -195,7 +196,7 @@ def sample_grasps(mesh, cfg: GraspConfig, key) -> dict[str, np.ndarray]:
 
     tris, mask = _tris(mesh)
     tris, mask = _pad_tris(tris, mask, _bucket(len(tris)))
-    c = raycast.antipodal_candidates(key, jnp.asarray(tris), jnp.asarray(mask), n=cfg.n_samples,
+    c = raycast.antipodal_candidates(key, to_device(tris), to_device(mask), n=cfg.n_samples,
                                      cone_rad=float(np.deg2rad(cfg.cone_deg)), depth_jitter=cfg.depth_jitter,
                                      max_width=cfg.max_width, friction_deg=cfg.friction_deg, tile=cfg.tile)
     c = {k: np.asarray(v) for k, v in c.items()}
@@ -269,10 +270,10 @@ def contacts_on(R: np.ndarray, t: np.ndarray, mesh, cfg: GraspConfig) -> dict[st
     tris, mask = _pad_tris(tris, mask, _bucket(len(tris)))
     o = np.concatenate([o1, o2]).astype(np.float32)
     d = np.concatenate([ax, -ax]).astype(np.float32)
-    tt, ff = raycast.first_hit(jnp.asarray(o), jnp.asarray(d), jnp.asarray(tris), jnp.asarray(mask), 0.0,
+    tt, ff = raycast.first_hit(to_device(o), to_device(d), to_device(tris), to_device(mask), 0.0,
                                float(panda.MAX_OPENING), tile=cfg.tile)
     tt, ff = np.asarray(tt, np.float64), np.asarray(ff)
-    nrm = np.asarray(raycast.face_normals(jnp.asarray(tris)))[np.clip(ff, 0, None)]
+    nrm = np.asarray(raycast.face_normals(to_device(tris)))[np.clip(ff, 0, None)]
     hit = np.isfinite(tt[:g]) & np.isfinite(tt[g:])
     c1 = o1 + np.where(np.isfinite(tt[:g]), tt[:g], np.nan)[:, None] * ax
     c2 = o2 - np.where(np.isfinite(tt[g:]), tt[g:], np.nan)[:, None] * ax

@@ -40,6 +40,7 @@ from ..geometry.chamfer import chamfer_single, tau_name
 from ..geometry.masked_align import MaskedAlignConfig, View, gt_visible_disc, masked_align_single, symmetric_best
 from ..geometry.visibility import (CLASS_NAMES, OCCLUDED, VISIBLE,
                                    VisibilityConfig, classify, mask_code_from_bool, mask_crop)
+from ..types import to_device
 
 HI = jax.lax.Precision.HIGHEST
 MAX_SYMMETRIES = 64  # padded symmetry candidates per object (one compile)
@@ -105,13 +106,13 @@ def _code(inp: OcclusionInput) -> np.ndarray:
 
 
 def _classify_host(points_obj, normals_obj, pose, code, K, spacing, depth, cfg: VisibilityConfig):
-    p = jnp.asarray(points_obj, jnp.float32)
-    n = jnp.asarray(normals_obj, jnp.float32)
-    P = jnp.asarray(pose, jnp.float32)
+    p = to_device(points_obj, jnp.float32)
+    n = to_device(normals_obj, jnp.float32)
+    P = to_device(pose, jnp.float32)
     cam = jnp.einsum("ij,nj->ni", P[:3, :3], p, precision=HI) + P[:3, 3]
     ncam = jnp.einsum("ij,nj->ni", P[:3, :3], n, precision=HI)
-    d = None if depth is None else jnp.asarray(depth, jnp.float32)
-    return np.asarray(_classify_jit(cam, ncam, jnp.ones(p.shape[0], bool), jnp.asarray(code), jnp.asarray(K, jnp.float32),
+    d = None if depth is None else to_device(depth, jnp.float32)
+    return np.asarray(_classify_jit(cam, ncam, jnp.ones(p.shape[0], bool), to_device(code), to_device(K, jnp.float32),
                                     jnp.float32(spacing), d, cfg=cfg))
 
 
@@ -121,7 +122,7 @@ _classify_jit = jax.jit(lambda c, n, v, code, K, s, d, cfg: classify(c, n, v, co
 
 def _class_chamfer(rec, rec_cls, gt, gt_cls, cfg: D4Config, tile: int, nn_method: str) -> dict:
     """Chamfer family of one class (module docstring) -> dict of floats."""
-    rm, gm = jnp.asarray(rec_cls), jnp.asarray(gt_cls)
+    rm, gm = to_device(rec_cls), to_device(gt_cls)
     if cfg.targets == "class":
         out = chamfer_single(rec, rm, gt, gm, cfg.taus, tile=tile, nn_method=nn_method)
         return {k: float(v) for k, v in out.items()}
@@ -173,29 +174,29 @@ def evaluate_object(inp: OcclusionInput, cfg: D4Config = D4Config(),
     if inp.scale is not None:
         s = float(inp.scale)
     elif inp.rec_sigmas is not None and inp.gt_sigmas is not None:
-        s = float(scale_from_sigmas(jnp.asarray(inp.gt_sigmas, jnp.float32), jnp.asarray(inp.rec_sigmas, jnp.float32)))
+        s = float(scale_from_sigmas(to_device(inp.gt_sigmas, jnp.float32), to_device(inp.rec_sigmas, jnp.float32)))
     else:  # the protocol's option: PCA of the samples
         ones = lambda x: jnp.ones(x.shape[0], bool)  # noqa: E731
-        s = float(scale_from_sigmas(pca_sigmas(jnp.asarray(gt), ones(gt)), pca_sigmas(jnp.asarray(rec), ones(rec))))
-    K = jnp.asarray(inp.K, jnp.float32)
-    view = View(pose_cam=jnp.asarray(inp.pose_cam, jnp.float32), K=K, mask_code=jnp.asarray(code),
-                crop=jnp.asarray(mask_crop(code == 1)), area=jnp.float32(inp.gt_area), c_gt=jnp.zeros(3, jnp.float32))
+        s = float(scale_from_sigmas(pca_sigmas(to_device(gt), ones(gt)), pca_sigmas(to_device(rec), ones(rec))))
+    K = to_device(inp.K, jnp.float32)
+    view = View(pose_cam=to_device(inp.pose_cam, jnp.float32), K=K, mask_code=to_device(code),
+                crop=to_device(mask_crop(code == 1)), area=jnp.float32(inp.gt_area), c_gt=jnp.zeros(3, jnp.float32))
     mcfg = dataclasses.replace(cfg.masked, align=cfg.masked.align.resolved())
-    rj, rnj = jnp.asarray(rec), jnp.asarray(inp.rec_normals, jnp.float32)
-    gj = jnp.asarray(gt)
+    rj, rnj = to_device(rec), to_device(inp.rec_normals, jnp.float32)
+    gj = to_device(gt)
     ones_r, ones_g = jnp.ones(rec.shape[0], bool), jnp.ones(gt.shape[0], bool)
-    gvis_icp = gt_visible_disc(gj, jnp.asarray(inp.gt_normals, jnp.float32), ones_g, view, vcfg)
+    gvis_icp = gt_visible_disc(gj, to_device(inp.gt_normals, jnp.float32), ones_g, view, vcfg)
     init = {}
     if inp.init_R is not None and inp.init_t is not None:
-        init = dict(init_rotation=jnp.asarray(np.reshape(inp.init_R, (1, 3, 3)), jnp.float32),
-                    init_translation=jnp.asarray(np.reshape(inp.init_t, (1, 3)), jnp.float32))
+        init = dict(init_rotation=to_device(np.reshape(inp.init_R, (1, 3, 3)), jnp.float32),
+                    init_translation=to_device(np.reshape(inp.init_t, (1, 3)), jnp.float32))
     al, info = masked_align_single(rj, rnj, ones_r, gj, ones_g, gvis_icp, s, view, mcfg, **init)
     rmse_masked = float(al.rmse)
     sym = inp.symmetry if inp.symmetry is not None else (symmetries or {}).get(inp.object_id)
     sym_idx, sym_rmse = 0, float("nan")
     if cfg.symmetry and sym is not None and not sym.is_trivial:
         sr, st, sm = padded(sym, MAX_SYMMETRIES)
-        al, k, rm = symmetric_best(rj, ones_r, gj, ones_g, al, jnp.asarray(sr), jnp.asarray(st), jnp.asarray(sm),
+        al, k, rm = symmetric_best(rj, ones_r, gj, ones_g, al, to_device(sr), to_device(st), to_device(sm),
                                    mcfg.align.tile, mcfg.align.nn_method)
         sym_idx, sym_rmse = int(k), float(rm[int(k)])
     moved = al.apply(rj)

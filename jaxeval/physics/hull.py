@@ -21,6 +21,7 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from ..types import to_device
 
 HI = jax.lax.Precision.HIGHEST
 
@@ -55,7 +56,7 @@ def hull_batch(normals: Sequence[np.ndarray], offsets: Sequence[np.ndarray], com
         D[i, : len(n)] = d
         M[i, : len(n)] = True
         C[i] = c
-    return HullBatch(jnp.asarray(N), jnp.asarray(D), jnp.asarray(M), jnp.asarray(C))
+    return HullBatch(to_device(N), to_device(D), to_device(M), to_device(C))
 
 
 def coplanar_groups(normals, mask, merge_cos):
@@ -73,7 +74,7 @@ def coplanar_groups(normals, mask, merge_cos):
         new = jnp.where(mask, jnp.minimum(new, label), big)
         return new, jnp.any(new != label)
 
-    label, _ = jax.lax.while_loop(lambda s: s[1], step, (label0, jnp.asarray(True)))
+    label, _ = jax.lax.while_loop(lambda s: s[1], step, (label0, to_device(True)))
     return label, cos_fg
 
 
@@ -93,7 +94,7 @@ def candidates_single(normals, offsets, mask, com, up_obj, merge_cos):
     sin_fg = jnp.sqrt(jnp.maximum(1.0 - cos_fg ** 2, 1e-12))
     dist = jnp.where(same, jnp.inf, slack / sin_fg)  # in-plane distance to the edge line with g
     margin = jnp.min(dist, axis=1)
-    margin = jnp.where(jnp.isfinite(margin), margin, jnp.asarray(1e9, dt))
+    margin = jnp.where(jnp.isfinite(margin), margin, to_device(1e9, dt))
     inside = (margin >= 0) & mask
     # one candidate per group: the inside member with the largest margin (ties: lowest index)
     score = jnp.where(inside, margin, -jnp.inf)

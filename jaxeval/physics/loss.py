@@ -27,6 +27,7 @@ import trimesh
 
 from . import mjx_model as MM
 from . import rollout_host as RO
+from ..types import to_device
 
 _PATCH_LOCK = threading.RLock()
 
@@ -102,7 +103,7 @@ def make_tilt_problem(mesh: trimesh.Trimesh, up_obj: np.ndarray | None = None, c
         raise ValueError(f"mesh cannot be simulated: {obj.status}: {obj.reason}")
     hb = hull_batch([obj.facet_normals], [obj.facet_offsets], [obj.com], cfg.pad_sizes["face"])
     u = np.array([0.0, 0.0, 1.0]) if up_obj is None else np.asarray(up_obj, np.float64)
-    c = {k: np.asarray(v)[0, : len(obj.facet_normals)] for k, v in candidates(hb, jnp.asarray(u[None], jnp.float32)).items()}
+    c = {k: np.asarray(v)[0, : len(obj.facet_normals)] for k, v in candidates(hb, to_device(u[None], jnp.float32)).items()}
     idx = np.flatnonzero(c["candidate"])
     if len(idx) == 0:
         raise ValueError("mesh has no resting candidate")
@@ -112,11 +113,11 @@ def make_tilt_problem(mesh: trimesh.Trimesh, up_obj: np.ndarray | None = None, c
     treedef, shapes, _ = MM.template(cfg)
     vert_leaf = _vert_leaf_index(cfg)
     v = np.asarray(obj.leaves[vert_leaf], np.float64) @ obj.geom_mat.T + obj.geom_pos
-    prob = TiltProblem(tuple(jnp.asarray(x) for x in obj.leaves), jnp.asarray(obj.geom_pos, jnp.float32),
-                       jnp.asarray(obj.geom_mat, jnp.float32), jnp.asarray(obj.com, jnp.float32),
-                       jnp.asarray(R0, jnp.float32), jnp.asarray(RO.mat_to_quat(R0[None])[0], jnp.float32),
-                       jnp.asarray(up, jnp.float32), vert_leaf, int(n_steps), cfg)
-    return prob, jnp.asarray(v, jnp.float32)
+    prob = TiltProblem(tuple(to_device(x) for x in obj.leaves), to_device(obj.geom_pos, jnp.float32),
+                       to_device(obj.geom_mat, jnp.float32), to_device(obj.com, jnp.float32),
+                       to_device(R0, jnp.float32), to_device(RO.mat_to_quat(R0[None])[0], jnp.float32),
+                       to_device(up, jnp.float32), vert_leaf, int(n_steps), cfg)
+    return prob, to_device(v, jnp.float32)
 
 
 def _vert_leaf_index(cfg: MM.SimConfig) -> int:

@@ -17,6 +17,7 @@ from ..geometry.rotations import quat_to_matrix
 from .leaves import ObjectModel, model_chunks, stack_leaves
 from .rollout import rollout_kernel
 from .sim_config import SimConfig
+from ..types import to_device
 
 
 def rotation_to_z(u: np.ndarray) -> np.ndarray:
@@ -121,7 +122,7 @@ def simulate(objs: Sequence[ObjectModel], obj_index: np.ndarray, qpos0: np.ndarr
     pending = []
     for sl, uniq, idx, q in model_chunks(obj_index, qpos0, chunk, m_size):
         leaves = stack_leaves([objs[u] for u in uniq], m_size)
-        out = rollout_kernel(leaves, jnp.asarray(idx), jnp.asarray(q), data0, treedef=treedef, n_steps=steps)
+        out = rollout_kernel(leaves, to_device(idx), to_device(q), data0, treedef=treedef, n_steps=steps)
         pending.append((sl, out))
     qpos = np.zeros((n, 7), np.float32)
     qvel = np.zeros((n, 6), np.float32)

@@ -32,6 +32,7 @@ import numpy as np
 from . import panda
 from .mjx_model import SimConfig, _MJX_LOCK, _check_convex, pad_convex, read_leaves
 from .rollout_host import mat_to_quat
+from ..types import to_device
 
 DUMMY_SIZE = 0.0005  # m
 
@@ -96,7 +97,7 @@ def template(cfg: panda.ShakeConfig):
     adr = {"finger": [int(mj.jnt_qposadr[mj.joint(f"slide{k}").id]) for k in (1, 2)],
            "obj": int(mj.jnt_qposadr[mj.njnt - 1]), "nq": int(mj.nq), "nv": nv,
            "qpos0": np.array(mj.qpos0, np.float64)}
-    tmpl = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves])
+    tmpl = jax.tree_util.tree_unflatten(treedef, [to_device(x) for x in leaves])
     return treedef, tuple(sources), tmpl, adr
 
 
@@ -211,11 +212,11 @@ def simulate(objs: Sequence[ShakeObject], obj_index: np.ndarray, qpos0: np.ndarr
         return out
     treedef, _, tmpl, adr = template(cfg)
     data0 = mjx.make_data(tmpl)
-    mp, mq, go = (jnp.asarray(x) for x in _traj(cfg))
+    mp, mq, go = (to_device(x) for x in _traj(cfg))
     pending = []
     for sl, uniq, idx, q in model_chunks(obj_index, qpos0, chunk, models_per_chunk):
         leaves = stack_leaves([objs[u] for u in uniq], models_per_chunk)
-        res = shake_kernel(leaves, jnp.asarray(idx), jnp.asarray(q, jnp.float32), data0, mp, mq, go,
+        res = shake_kernel(leaves, to_device(idx), to_device(q, jnp.float32), data0, mp, mq, go,
                            treedef=treedef, n_close=cfg.n_close, hold=tuple(cfg.hold_damping))
         pending.append((sl, res))
     f1, f2 = adr["finger"]
