@@ -25,7 +25,7 @@ resume: true            # reuse finished model x scene groups whose inputs and s
 progress: true
 summary_print: true
 profile_name: custom    # set by conf/profile/*.yaml
-compile_cache: data/cache/jax  # persistent XLA compilation cache (a rerun or sweep point skips compiles); null: off
+compile_cache: data/cache/jax  # persistent XLA compilation cache (a rerun or sweep point skips compiles); null: off; a cache the process configured itself is kept
 figures:                # per-scene PNGs (depth, masks, placed reconstructions) under <run dir>/figures
   enabled: true
   max_scenes: 4

@@ -159,6 +159,29 @@ def folder_default_model(plain: dict, task_overrides: list[str] | None) -> dict:
     return plain
 
 
+_OWN_COMPILE_CACHE: list[str] = []  # the folder a previous evaluate() in this process chose
+
+
+def use_compile_cache(folder: str) -> str:
+    """Point JAX's persistent compilation cache at ``folder`` (created; entries for compiles of
+    >= 0.5 s) and return the folder in use. A cache the embedding process configured itself (a test
+    session, a notebook, a training loop) is kept with its own threshold: JAX opens the folder once,
+    at its first compile, so a later switch would only raise the threshold and drop that process's
+    smaller entries (the test suite's 0.2 s ones)."""
+    import jax
+
+    current = jax.config.jax_compilation_cache_dir
+    if current and current not in _OWN_COMPILE_CACHE:
+        log.info("keeping this process's compilation cache %s (compile_cache=%s not used)", current, folder)
+        return current
+    path = str(Path(folder).resolve())
+    Path(path).mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    _OWN_COMPILE_CACHE.append(path)
+    return path
+
+
 def evaluate(cfg: DictConfig, run_dir: Path, task_overrides: list[str] | None = None) -> dict:
     """Run one configured evaluation into run_dir; returns the protocol card. ``task_overrides``: the
     command line's overrides (they decide defaults that depend on what the user chose)."""
@@ -168,9 +191,7 @@ def evaluate(cfg: DictConfig, run_dir: Path, task_overrides: list[str] | None = 
     settings = load_settings(plain)
     run = settings.run
     if run.compile_cache:
-        Path(run.compile_cache).mkdir(parents=True, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", str(Path(run.compile_cache).resolve()))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        use_compile_cache(run.compile_cache)
     d1 = settings.d1
     batch = resolve_batch_size(run.batch_size, d1, n_items=run.chunk_size)
     chash = settings.hash()

@@ -49,7 +49,8 @@ class RunConfig:
     summary_print: bool = field(True, doc="print summary.md at the end", semantic=False)
     profile_name: str = field("custom", doc="set by conf/profile/*.yaml", semantic=False)
     compile_cache: Union[str, None] = field("data/cache/jax", doc="persistent XLA compilation cache folder "
-                                            "(relative to the working directory; null: off)", semantic=False)
+                                            "(relative to the working directory; null: off; a cache the embedding process "
+                                            "configured itself is kept: app.use_compile_cache)", semantic=False)
     figures: FiguresConfig = field(default_factory=FiguresConfig, semantic=False)
 
     def __post_init__(self):
