@@ -37,7 +37,6 @@ import jax
 import jax.numpy as jnp
 
 from .nn import DEFAULT_TILE
-from ..types import to_device
 
 FAR = 1.0e6  # coordinate of the padding point (metres): never the nearest of a real query
 
@@ -93,7 +92,7 @@ def build(ref, ref_mask, spec: GridSpec = GridSpec(), cell: float | None = None)
     dtype = ref.dtype
     m = ref.shape[0]
     c_max = spec.max_cells
-    big = to_device(jnp.finfo(dtype).max, dtype)
+    big = jnp.asarray(jnp.finfo(dtype).max, dtype)
     lo = jnp.min(jnp.where(ref_mask[:, None], ref, big), 0)
     hi = jnp.max(jnp.where(ref_mask[:, None], ref, -big), 0)
     any_valid = jnp.any(ref_mask)
@@ -104,7 +103,7 @@ def build(ref, ref_mask, spec: GridSpec = GridSpec(), cell: float | None = None)
         sp = _spacing(ref, ref_mask)
         h0 = spec.cell_factor * jnp.where(jnp.isfinite(sp) & (sp > 0), sp, 0.0)
     else:
-        h0 = to_device(cell, dtype)
+        h0 = jnp.asarray(cell, dtype)
     # the smallest edge that fits max_cells (with 2 cells per axis at least), then no smaller than h0
     floor_h = jnp.maximum(jnp.max(ext), 1e-6) * 1e-6 + 1e-9
     h = jnp.maximum(h0, floor_h)

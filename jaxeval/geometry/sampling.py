@@ -5,7 +5,6 @@ import functools
 
 import jax
 import jax.numpy as jnp
-from ..types import to_device
 
 DEFAULT_N_POINTS = 10_000
 
@@ -55,7 +54,7 @@ def farthest_point_sampling(points, mask, n: int, start=0):
     Starts at ``start`` (an index of a valid point); padded points are never chosen unless fewer than
     n points are valid (then the choice repeats). Jitted (``n`` static): called eagerly, as the host
     ICP loops do, it compiles once per shape (an eager ``fori_loop`` recompiled on every call)."""
-    big = to_device(jnp.inf, points.dtype)
+    big = jnp.asarray(jnp.inf, points.dtype)
     d0 = jnp.where(mask, big, -1.0)
 
     def body(i, state):

@@ -53,7 +53,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from .render import NEAR, project  # noqa: F401  (project: the pinhole projection shared with the renderer)
-from ..types import to_device
 
 HI = jax.lax.Precision.HIGHEST
 
@@ -148,7 +147,7 @@ def self_visible_depth(points_cam, normals_cam, valid, depth, K, cfg: Visibility
 
 def points_crop(u, v, ok):
     """Crop box [4] (u0, v0, u1, v1) of the projections of the ``ok`` points (zeros if none)."""
-    big = to_device(1e9, u.dtype)
+    big = jnp.asarray(1e9, u.dtype)
     u0, v0 = jnp.min(jnp.where(ok, u, big)), jnp.min(jnp.where(ok, v, big))
     u1, v1 = jnp.max(jnp.where(ok, u, -big)), jnp.max(jnp.where(ok, v, -big))
     box = jnp.stack([u0, v0, u1, v1])

@@ -74,7 +74,7 @@ def coplanar_groups(normals, mask, merge_cos):
         new = jnp.where(mask, jnp.minimum(new, label), big)
         return new, jnp.any(new != label)
 
-    label, _ = jax.lax.while_loop(lambda s: s[1], step, (label0, to_device(True)))
+    label, _ = jax.lax.while_loop(lambda s: s[1], step, (label0, jnp.asarray(True)))
     return label, cos_fg
 
 
@@ -94,7 +94,7 @@ def candidates_single(normals, offsets, mask, com, up_obj, merge_cos):
     sin_fg = jnp.sqrt(jnp.maximum(1.0 - cos_fg ** 2, 1e-12))
     dist = jnp.where(same, jnp.inf, slack / sin_fg)  # in-plane distance to the edge line with g
     margin = jnp.min(dist, axis=1)
-    margin = jnp.where(jnp.isfinite(margin), margin, to_device(1e9, dt))
+    margin = jnp.where(jnp.isfinite(margin), margin, jnp.asarray(1e9, dt))
     inside = (margin >= 0) & mask
     # one candidate per group: the inside member with the largest margin (ties: lowest index)
     score = jnp.where(inside, margin, -jnp.inf)
