@@ -159,26 +159,23 @@ def folder_default_model(plain: dict, task_overrides: list[str] | None) -> dict:
     return plain
 
 
-_OWN_COMPILE_CACHE: list[str] = []  # the folder a previous evaluate() in this process chose
-
-
 def use_compile_cache(folder: str) -> str:
     """Point JAX's persistent compilation cache at ``folder`` (created; entries for compiles of
-    >= 0.5 s) and return the folder in use. A cache the embedding process configured itself (a test
-    session, a notebook, a training loop) is kept with its own threshold: JAX opens the folder once,
-    at its first compile, so a later switch would only raise the threshold and drop that process's
-    smaller entries (the test suite's 0.2 s ones)."""
+    >= 0.5 s) unless the process already has one, and return the folder in use. JAX opens the folder
+    once, at its first compile, so a cache already configured (by the embedding process: a test
+    session, a notebook, a training loop; or by an earlier run in this process) is kept with its own
+    threshold: switching would only raise the threshold and drop smaller entries (the tests' 0.2 s)."""
     import jax
 
     current = jax.config.jax_compilation_cache_dir
-    if current and current not in _OWN_COMPILE_CACHE:
-        log.info("keeping this process's compilation cache %s (compile_cache=%s not used)", current, folder)
+    if current:
+        if current != str(Path(folder).resolve()):
+            log.info("keeping this process's compilation cache %s (compile_cache=%s not used)", current, folder)
         return current
     path = str(Path(folder).resolve())
     Path(path).mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    _OWN_COMPILE_CACHE.append(path)
     return path
 
 

@@ -569,7 +569,7 @@ def test_run_directory_names_stay_short():
     assert name.startswith("model=oracle,seed=1,+1-") and len(name) <= 150
 
 
-def test_compile_cache_keeps_a_cache_the_process_configured(tmp_path, monkeypatch):
+def test_compile_cache_keeps_a_cache_the_process_configured(tmp_path):
     """``compile_cache`` applies when the process has no cache of its own (the CLI); a cache the
     embedding process configured (this test session's, tests/conftest.py) is kept with its threshold."""
     import jax
@@ -582,14 +582,14 @@ def test_compile_cache_keeps_a_cache_the_process_configured(tmp_path, monkeypatc
     assert app.use_compile_cache(str(tmp_path / "c")) == before
     assert jax.config.jax_compilation_cache_dir == before and not (tmp_path / "c").exists()
     assert jax.config.jax_persistent_cache_min_compile_time_secs == threshold
-    monkeypatch.setattr(app, "_OWN_COMPILE_CACHE", [])
     try:
         jax.config.update("jax_compilation_cache_dir", None)
         got = app.use_compile_cache(str(tmp_path / "c"))
         assert got == str((tmp_path / "c").resolve()) and (tmp_path / "c").is_dir()
         assert jax.config.jax_compilation_cache_dir == got
         assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.5
-        assert app.use_compile_cache(str(tmp_path / "d")) == str((tmp_path / "d").resolve())  # a later run's own choice
+        # a later run in the same process keeps that folder (JAX opens it once)
+        assert app.use_compile_cache(str(tmp_path / "d")) == got and not (tmp_path / "d").exists()
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", threshold)
