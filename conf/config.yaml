@@ -20,7 +20,7 @@ fps_oversample: 4
 placement: aligned       # how reconstructions are placed for D2-D4 and figures: aligned (D1 alignment carried by the GT pose) | model (the model's own poses)
 batch_size: 1           # samples per kernel launch (padded so shapes stay fixed); auto: from the device's free memory (GPUs)
 chunk_size: 16          # objects per checkpoint shard (whole scenes; resume is keyed by content per model x scene)
-buckets: null           # mesh padding sizes (null = jaxeval.types.DEFAULT_BUCKETS)
+buckets: null           # surface sampling's mesh padding sizes (null = jaxeval.metrics.accuracy.SAMPLE_BUCKETS, x4 steps)
 resume: true            # reuse finished model x scene groups whose inputs and semantic config are unchanged (false: start afresh)
 progress: true
 summary_print: true

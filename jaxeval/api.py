@@ -47,15 +47,15 @@ def as_points(x, lengths=None, mask=None) -> tuple[PointBatch, bool]:
     return PointBatch(pts, jnp.broadcast_to(m, pts.shape[:2])), single
 
 
-def as_meshes(mesh) -> tuple[MeshBatch, bool]:
+def as_meshes(mesh, buckets=None) -> tuple[MeshBatch, bool]:
     """(MeshBatch, unbatched) from a MeshBatch, a ``(vertices, faces)`` pair ([V, 3]/[F, 3] or batched)
-    or a trimesh (host)."""
+    or a trimesh (host; padded to ``buckets``, default ``types.DEFAULT_BUCKETS``)."""
     if isinstance(mesh, MeshBatch):
         return mesh, False
     if hasattr(mesh, "vertices") and hasattr(mesh, "faces"):
-        from .types import mesh_batch
+        from .types import DEFAULT_BUCKETS, mesh_batch
 
-        return mesh_batch([mesh]), True
+        return mesh_batch([mesh], buckets=buckets or DEFAULT_BUCKETS), True
     v, f = mesh
     v, f = to_device(v), to_device(f, jnp.int32)
     single = v.ndim == 2
@@ -73,7 +73,9 @@ def sample_surface(mesh, key, n: int = _sampling.DEFAULT_N_POINTS, method: str =
     """Uniform-by-area surface samples of meshes (a padded ``MeshBatch`` [B, ...], a ``(vertices,
     faces)`` pair or a trimesh). Returns (PointBatch points [B, n, 3] metres with mask [B, n] False for
     meshes without area, normals [B, n, 3]); unbatched for an unbatched mesh."""
-    mb, single = as_meshes(mesh)
+    from .metrics.accuracy import SAMPLE_BUCKETS
+
+    mb, single = as_meshes(mesh, SAMPLE_BUCKETS)  # coarse padding: sampling's cost barely depends on it
     return _unbatch(_sample_surface(mb, key, n, method, fps_oversample), single)
 
 

@@ -27,7 +27,7 @@ from .runner import Evaluator
 from .settings import load_settings
 from .sources import build_sources
 from .store import ResultStore, write_json
-from .types import DEFAULT_BUCKETS
+
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 
@@ -221,7 +221,7 @@ def evaluate(cfg: DictConfig, run_dir: Path, task_overrides: list[str] | None = 
     if run.figures.enabled:
         hooks.append(OverlayMetric(run_dir / "figures", max_scenes=run.figures.max_scenes, scale=run.figures.scale,
                                    placement=run.placement))
-    buckets = tuple(run.buckets) if run.buckets else DEFAULT_BUCKETS
+    buckets = tuple(run.buckets) if run.buckets else None  # None: sampling's own ladder
     ev = Evaluator(dataset, sources, d1, plugins=plugins + hooks, seed=run.seed, batch_size=batch,
                    chunk_size=run.chunk_size, buckets=buckets, progress=run.progress, config_hash=chash)
     ev.run(store)

@@ -13,14 +13,12 @@ from __future__ import annotations
 import zlib
 from typing import Any, Iterable, Sequence
 
-import jax
 import numpy as np
 import trimesh
 
 from .datasets.base import ReconMissing, ReconUnreadable
 from .metrics import accuracy
 from .plugin import ObjectResult, WorkItem
-from .types import DEFAULT_BUCKETS, bucket_size, mesh_batch
 from .validate import mesh_columns, mesh_flags, mesh_problem
 
 
@@ -39,9 +37,10 @@ class Preparer:
     meshes per object id, ground-truth samples per instance."""
 
     def __init__(self, dataset, d1: accuracy.D1Config, *, seed: int = 0, batch_size: int = 1,
-                 buckets: Sequence[int] = DEFAULT_BUCKETS, config_hash: str = ""):
+                 buckets: Sequence[int] | None = None, config_hash: str = ""):
         self.dataset, self.d1, self.seed = dataset, d1, seed
-        self.batch_size, self.buckets, self.config_hash = max(1, int(batch_size)), tuple(buckets), config_hash
+        self.batch_size, self.config_hash = max(1, int(batch_size)), config_hash
+        self.buckets = None if buckets is None else tuple(buckets)  # sampling's padding (None: accuracy.SAMPLE_BUCKETS)
         self._gt_cache: dict[str, trimesh.Trimesh | Exception] = {}
         self._gt_samples: dict[tuple, tuple] = {}
 
@@ -88,23 +87,9 @@ class Preparer:
     # ------------------------------------------------------------------ sampling
 
     def sample(self, meshes: list[trimesh.Trimesh], seeds: list[int]) -> list[tuple]:
-        """Surface samples of each mesh: per padding bucket, fixed-size batches through
-        ``accuracy.sample_kernel``. Per mesh (points [n, 3], normals [n, 3], valid, sigmas [3]) numpy."""
-        out: list[tuple | None] = [None] * len(meshes)
-        groups: dict[tuple[int, int], list[int]] = {}
-        for i, m in enumerate(meshes):
-            key = (bucket_size(len(m.vertices), self.buckets), bucket_size(len(m.faces), self.buckets))
-            groups.setdefault(key, []).append(i)
-        for (nv, nf), idx in sorted(groups.items()):
-            for b0 in range(0, len(idx), self.batch_size):
-                part = idx[b0:b0 + self.batch_size]
-                padded = part + [part[0]] * (self.batch_size - len(part))  # fixed launch shape
-                keys = jax.vmap(jax.random.key)(np.asarray([seeds[i] for i in padded], np.uint32))
-                res = jax.device_get(accuracy.sample_kernel(keys, mesh_batch([meshes[i] for i in padded], nv, nf),
-                                                            self.d1))
-                for j, i in enumerate(part):
-                    out[i] = tuple(np.asarray(a[j]) for a in res)
-        return out  # type: ignore[return-value]
+        """Surface samples of each mesh (``accuracy.sample_meshes``: fixed launch shapes per padding
+        bucket). Per mesh (points [n, 3], normals [n, 3], valid, sigmas [3]) numpy."""
+        return accuracy.sample_meshes(meshes, seeds, self.d1, self.batch_size, self.buckets)
 
     def _gt_seed(self, it: WorkItem) -> int:
         return item_seed(self.seed, "gt", *gt_key(it))

@@ -19,7 +19,7 @@ from .keys import group_key, mesh_digest
 from .plugin import SceneResult, WorkItem
 from .prepare import Preparer
 from .store import GROUP, ResultStore
-from .types import DEFAULT_BUCKETS
+
 
 log = logging.getLogger("jaxeval")
 
@@ -29,7 +29,7 @@ class Evaluator:
     of ``dataset`` x ``sources`` into a :class:`ResultStore`."""
 
     def __init__(self, dataset, sources: Sequence, d1, *, plugins: Sequence = (), seed: int = 0,
-                 batch_size: int = 1, chunk_size: int = 16, buckets: Sequence[int] = DEFAULT_BUCKETS,
+                 batch_size: int = 1, chunk_size: int = 16, buckets: Sequence[int] | None = None,
                  progress: bool = True, config_hash: str = ""):
         from .metrics.accuracy import AccuracyPlugin
         from .plugin import RunContext

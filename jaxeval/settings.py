@@ -41,7 +41,7 @@ class RunConfig:
         1, doc="samples per kernel launch (padded); auto: from the device's free memory", semantic=False)
     chunk_size: int = field(16, doc="objects per checkpoint shard (whole scenes; the unit of work)", ge=1,
                             semantic=False)
-    buckets: Union[tuple[int, ...], None] = field(None, doc="mesh padding sizes (null: jaxeval.types.DEFAULT_BUCKETS)",
+    buckets: Union[tuple[int, ...], None] = field(None, doc="surface sampling's mesh padding sizes (null: jaxeval.metrics.accuracy.SAMPLE_BUCKETS)",
                                                   semantic=False)
     resume: bool = field(True, doc="reuse finished samples whose inputs are unchanged (false: start afresh)",
                          semantic=False)

@@ -60,6 +60,18 @@ def pow2_at_least(n: int, lo: int = 1) -> int:
     return max(int(lo), 1 << max(0, int(n - 1).bit_length()))
 
 
+# Vertex padding: kernels read vertices through the faces (a gather) or in O(V) passes (PCA, a camera
+# transform), so padding vertices costs next to nothing; a coarse ladder (16,384, then x4) keeps the
+# number of distinct shapes, i.e. of compiles, small. Face padding, which the kernels pay for, keeps
+# DEFAULT_BUCKETS' finer steps.
+VERTEX_BUCKETS: tuple[int, ...] = tuple(16384 * 4 ** k for k in range(6))
+
+
+def vertex_bucket(n: int) -> int:
+    """The vertex padding of a mesh with ``n`` vertices (``VERTEX_BUCKETS``)."""
+    return bucket_size(n, VERTEX_BUCKETS)
+
+
 def bucket_size(n: int, buckets: Sequence[int] = DEFAULT_BUCKETS) -> int:
     """The smallest bucket >= n (n itself rounded up to a multiple of 1024 beyond the largest)."""
     for b in buckets:
@@ -88,8 +100,9 @@ def mesh_batch(meshes: Sequence, v_size: int | None = None, f_size: int | None =
                buckets: Sequence[int] = DEFAULT_BUCKETS) -> MeshBatch:
     """Host: stack trimesh-like meshes (``.vertices``, ``.faces``) into one padded MeshBatch [B, ...].
 
-    Without explicit sizes, pads to the bucket of the largest mesh."""
-    v_size = v_size or bucket_size(max(len(m.vertices) for m in meshes), buckets)
+    Without explicit sizes, pads faces to the ``buckets`` size of the largest mesh and vertices to its
+    ``vertex_bucket``."""
+    v_size = v_size or vertex_bucket(max(len(m.vertices) for m in meshes))
     f_size = f_size or bucket_size(max(len(m.faces) for m in meshes), buckets)
     items = [pad_mesh(np.asarray(m.vertices), np.asarray(m.faces), v_size, f_size) for m in meshes]
     return MeshBatch(**{k: to_device(np.stack([it[k] for it in items])) for k in items[0]})
@@ -108,9 +121,9 @@ def point_batch(clouds: Sequence[np.ndarray], n_size: int | None = None,
 
 
 def bucket_indices(meshes: Sequence, buckets: Sequence[int] = DEFAULT_BUCKETS) -> dict[tuple[int, int], list[int]]:
-    """Host: group mesh indices by their (vertex bucket, face bucket)."""
+    """Host: group mesh indices by their (vertex bucket, face bucket): ``vertex_bucket`` and ``buckets``."""
     groups: dict[tuple[int, int], list[int]] = {}
     for i, m in enumerate(meshes):
-        key = (bucket_size(len(m.vertices), buckets), bucket_size(len(m.faces), buckets))
+        key = (vertex_bucket(len(m.vertices)), bucket_size(len(m.faces), buckets))
         groups.setdefault(key, []).append(i)
     return groups

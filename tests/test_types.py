@@ -30,7 +30,7 @@ def test_mesh_batch_pads_and_masks(ycb):
     np.testing.assert_allclose(np.asarray(mb.vertices[0, : len(a.vertices)]), a.vertices, atol=1e-7)
     groups = bucket_indices([a, b, a])
     assert sorted(i for g in groups.values() for i in g) == [0, 1, 2]
-    assert any(len(g) == 2 for g in groups.values())  # both bricks share one bucket
+    assert any({0, 2} <= set(g) for g in groups.values())  # both bricks share one bucket
 
 
 def test_padding_does_not_change_samples():

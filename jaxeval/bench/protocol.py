@@ -18,7 +18,6 @@ import numpy as np
 
 from ..geometry import align as A
 from ..metrics import accuracy
-from ..types import bucket_size, mesh_batch
 
 PROBE_ORDER = ("oracle", "noisy", "smoothed", "inflated", "convex_hull", "flat_base_removed")
 
@@ -67,19 +66,8 @@ def protocol_set(models: dict, n: int = 177) -> list[Item]:
 
 
 def sample_set(meshes: list, seeds: list[int], cfg: accuracy.D1Config, batch: int = 16) -> list[np.ndarray]:
-    """(points [n, N, 3], normals, valid [n], sigmas [n, 3]) numpy, sampled per padding bucket."""
-    out: list = [None] * len(meshes)
-    groups: dict = {}
-    for i, m in enumerate(meshes):
-        groups.setdefault((bucket_size(len(m.vertices)), bucket_size(len(m.faces))), []).append(i)
-    for (nv, nf), idx in sorted(groups.items()):
-        for b0 in range(0, len(idx), batch):
-            part = idx[b0:b0 + batch]
-            padded = part + [part[0]] * (batch - len(part))
-            keys = jax.vmap(jax.random.key)(np.asarray([seeds[i] for i in padded], np.uint32))
-            res = jax.device_get(accuracy.sample_kernel(keys, mesh_batch([meshes[i] for i in padded], nv, nf), cfg))
-            for j, i in enumerate(part):
-                out[i] = tuple(np.asarray(a[j]) for a in res)
+    """(points [n, N, 3], normals, valid [n], sigmas [n, 3]) numpy, sampled as the runner does."""
+    out = accuracy.sample_meshes(meshes, seeds, cfg, batch)
     return [np.stack([o[f] for o in out]) for f in range(4)]
 
 

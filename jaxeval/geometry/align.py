@@ -580,6 +580,29 @@ def _subset(points, mask, n: int):
     return points[idx], mask[idx]
 
 
+@jax.jit
+def _centred(rec, rec_mask, gt, gt_mask, s):
+    """Both clouds about their masked means, the reconstruction scaled: (c_rec, c_gt, src, tgt)."""
+    c_rec = _masked_mean_point(rec, rec_mask)
+    c_gt = _masked_mean_point(gt, gt_mask)
+    return c_rec, c_gt, s * (rec - c_rec), gt - c_gt
+
+
+@jax.jit
+def _winner(r, t, rmse, iters, start_ids, s, c_rec, c_gt):
+    """The lowest-RMSE start as an Alignment of the uncentred clouds:
+    y = R (s (x - c_rec)) + t_c + c_gt  =>  y = s R x + (t_c + c_gt - s R c_rec)."""
+    best = jnp.argmin(rmse)
+    rb, tb = r[best], t[best]
+    trans = tb + c_gt - s * jnp.matmul(rb, c_rec, precision=HI)
+    return Alignment(scale=s, rotation=rb, translation=trans, rmse=rmse[best], start=start_ids[best],
+                     iters=iters[best])
+
+
+_pca_scale = jax.jit(pca_scale)
+_start_rotations = jax.jit(quat_to_matrix)
+
+
 def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=None,
                  gt_vertices=None, gt_vertex_mask=None, config: AlignConfig = AlignConfig(),
                  scale=None, stats=None) -> Alignment:
@@ -589,29 +612,25 @@ def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=
     masks) for the paper's vertex-PCA scale, or a precomputed ``scale`` (scalar). Returns an
     unbatched Alignment. ``stats`` (dict, optional): the exhaustive host engine's search counts.
     With ``config.loop == "host"`` (the CPU k-d tree default) it runs eagerly
-    and cannot be traced by jit/vmap; use ``loop="device"`` for that."""
+    and cannot be traced by jit/vmap; use ``loop="device"`` for that. The eager glue around the ICP
+    (centring, starts, the winner) is jitted in a few programs: eager jnp ops compile one program each."""
     config = config.resolved(traced=isinstance(rec, jax.core.Tracer))
     dtype = rec.dtype
     if scale is not None:
         s = to_device(scale, dtype)
     elif config.estimate_scale:
         if config.scale_from == "vertices" and rec_vertices is not None and gt_vertices is not None:
-            s = pca_scale(gt_vertices, gt_vertex_mask, rec_vertices, rec_vertex_mask)
+            s = _pca_scale(gt_vertices, gt_vertex_mask, rec_vertices, rec_vertex_mask)
         else:
-            s = pca_scale(gt, gt_mask, rec, rec_mask)
+            s = _pca_scale(gt, gt_mask, rec, rec_mask)
     else:
         s = to_device(1.0, dtype)
-    c_rec = _masked_mean_point(rec, rec_mask)
-    c_gt = _masked_mean_point(gt, gt_mask)
-    src = s * (rec - c_rec)
-    tgt = gt - c_gt
+    c_rec, c_gt, src, tgt = _centred(rec, rec_mask, gt, gt_mask, s)
 
-    q = to_device(super_fibonacci(config.n_starts), dtype)
-    r_starts = quat_to_matrix(q)
+    r_starts = _start_rotations(to_device(super_fibonacci(config.n_starts), dtype))
     r = r_starts
-    t = jnp.zeros((config.n_starts, 3), dtype)
-    start_ids = jnp.arange(config.n_starts, dtype=jnp.int32)
-    iters = jnp.zeros((config.n_starts,), jnp.int32)
+    t = to_device(np.zeros((config.n_starts, 3), dtype))
+    start_ids = to_device(np.arange(config.n_starts, dtype=np.int32))
     rmse = None
     dedupe = math.radians(config.dedupe_deg)
     if config.engine_resolved() == "exhaustive":  # every start at full resolution, to convergence
@@ -620,11 +639,7 @@ def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=
         r, t, rmse, iters = icp_exhaustive(src, rec_mask, tgt, gt_mask, r, t, last.max_iters, tol, config, stats)
         if stats is not None and not isinstance(rmse, jax.core.Tracer):
             stats["rmse_all"] = np.asarray(rmse)  # every start's final RMSE (benchmarks)
-        best = jnp.argmin(rmse)
-        rb, tb = r[best], t[best]
-        trans = tb + c_gt - s * jnp.matmul(rb, c_rec, precision=HI)
-        return Alignment(scale=s, rotation=rb, translation=trans, rmse=rmse[best], start=start_ids[best],
-                         iters=iters[best])
+        return _winner(r, t, rmse, iters, start_ids, s, c_rec, c_gt)
     for stage in config.stages:
         if stage.restart:  # rank starts, do not move them: survivors rerun from their own start
             r, t = r_starts[start_ids], jnp.zeros_like(t)
@@ -638,12 +653,7 @@ def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=
     last = config.stages[-1]
     if last.n_source != 0 or last.n_target != 0:  # re-score survivors at full resolution
         _, rmse = _correspond(src, rec_mask, tgt, gt_mask, r, t, config.tile, config.nn_method)
-    best = jnp.argmin(rmse)
-    rb, tb = r[best], t[best]
-    # y = R (s (x - c_rec)) + t_c + c_gt  =>  y = s R x + (t_c + c_gt - s R c_rec)
-    trans = tb + c_gt - s * jnp.matmul(rb, c_rec, precision=HI)
-    return Alignment(scale=s, rotation=rb, translation=trans, rmse=rmse[best], start=start_ids[best],
-                     iters=iters[best])
+    return _winner(r, t, rmse, iters, start_ids, s, c_rec, c_gt)
 
 
 def align(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=None, gt_vertices=None,

@@ -3,8 +3,9 @@
 Kernels (no I/O; host code pads the meshes, see ``jaxeval.metrics.grasp``):
 
 - ``first_hit(origins, dirs, tris, face_mask, t_min, t_max, tile)``: the nearest intersection of each
-  ray with one padded mesh (Moller-Trumbore, two-sided), ``lax.scan`` over tiles of ``tile`` faces so
-  memory stays [R, tile]. ``first_hit_batched`` vmaps it over a leading mesh axis.
+  ray with one padded mesh (Moller-Trumbore, two-sided), a loop over tiles of ``tile`` faces (memory
+  stays [R, tile]) that stops after the last valid face, so padding costs nothing.
+  ``first_hit_batched`` vmaps it over a leading mesh axis.
 - ``antipodal_candidates(key, tris, face_mask, n, ...)``: PROTOCOL.md 7 sampling on one mesh:
   ``n`` area-uniform surface points, the approach into the surface along the inward normal jittered
   inside a cone of ``cone_rad`` (uniform solid angle), the second contact the first hit of that ray
@@ -72,23 +73,30 @@ def first_hit(origins, dirs, tris, face_mask, t_min=0.0, t_max=jnp.inf, tile: in
     """origins, dirs: [R, 3] (dirs need not be unit: t is in units of |dir|); tris: [F, 3, 3];
     face_mask: [F] bool -> (t [R] (inf where nothing is hit in (t_min, t_max)), face [R] int32, -1 on a miss).
 
-    Two-sided: a triangle is hit from either side. Determinant threshold 1e-12 (m^2 scale edges)."""
+    Two-sided: a triangle is hit from either side. Determinant threshold 1e-12 (m^2 scale edges).
+
+    The loop runs over the tiles up to the last valid face only (a dynamic trip count), so a mesh
+    padded to a coarse capacity costs what its own faces cost: callers pad to few sizes (one compile
+    each) without paying for the padding. Skipped tiles hold no valid face, so the answer is the
+    full loop's, bit for bit."""
     tt, mm, n_t = pad_tiles(tris, face_mask, tile)
     r = origins.shape[0]
+    last = jnp.max(jnp.where(face_mask, jnp.arange(face_mask.shape[0], dtype=jnp.int32), -1))
+    n_live = (last + tile) // tile  # tiles up to and including the last valid face (0 if none)
 
-    def body(carry, x):
+    def body(k, carry):
         best_t, best_f = carry
-        tri, m, k = x
+        tri = jax.lax.dynamic_index_in_dim(tt, k, keepdims=False)
+        m = jax.lax.dynamic_index_in_dim(mm, k, keepdims=False)
         t = _mt(origins, dirs, tri, 1e-18)
         t = jnp.where(m[None] & (t > t_min) & (t < t_max), t, jnp.inf)
         tj = jnp.min(t, axis=1)
         j = jnp.argmin(t, axis=1)
         better = tj < best_t
-        return (jnp.where(better, tj, best_t), jnp.where(better, k * tile + j.astype(jnp.int32), best_f)), None
+        return jnp.where(better, tj, best_t), jnp.where(better, k * tile + j.astype(jnp.int32), best_f)
 
     init = (jnp.full((r,), jnp.inf, origins.dtype), jnp.full((r,), -1, jnp.int32))
-    (t, f), _ = jax.lax.scan(body, init, (tt, mm, jnp.arange(n_t, dtype=jnp.int32)))
-    return t, f
+    return jax.lax.fori_loop(0, n_live, body, init)
 
 
 def first_hit_batched(origins, dirs, tris, face_mask, t_min=0.0, t_max=jnp.inf, tile: int = DEFAULT_TILE):

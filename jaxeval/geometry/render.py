@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..types import bucket_size, pad_mesh
+from ..types import bucket_size, pad_mesh, vertex_bucket
 
 HI = jax.lax.Precision.HIGHEST
 ID_BITS = 10  # up to 1023 objects per scene
@@ -274,7 +274,7 @@ def _render_padded(verts, faces, poses_cam, K, image_size, plane, object_mask, w
     n_obj = max(1, max(len(m) for m in verts))
     if n_obj > MAX_OBJECTS:
         raise ValueError(f"at most {MAX_OBJECTS} objects per scene, got {n_obj}")
-    v_size = bucket_size(max((len(v) for vs in verts for v in vs), default=3))
+    v_size = vertex_bucket(max((len(v) for vs in verts for v in vs), default=3))
     f_size = bucket_size(max((len(f) for fs in faces for f in fs), default=1))
     V = np.zeros((n_scenes, n_obj, v_size, 3), np.float32)
     F = np.zeros((n_scenes, n_obj, f_size, 3), np.int32)

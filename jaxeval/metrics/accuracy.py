@@ -17,8 +17,7 @@ from ..geometry.align import AlignConfig, align_single, pca_sigmas, scale_from_s
 from ..geometry.chamfer import chamfer_single
 from ..geometry.sampling import farthest_point_sampling, sample_surface_single
 from ..config import field
-from ..types import MeshBatch
-from ..types import to_device
+from ..types import VERTEX_BUCKETS, MeshBatch, bucket_indices, mesh_batch, to_device
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +59,39 @@ def sample_kernel(keys, mesh: MeshBatch, cfg: D1Config):
         return pts, nrm, ok, sig
 
     return jax.vmap(one)(keys, mesh.vertices, mesh.vertex_mask, mesh.faces, mesh.face_mask)
+
+
+# Sampling pads faces on the vertices' coarse ladder (16,384 then x4; YCB models have 16,384 faces): its
+# cost is linear in the padded faces (a cumsum) plus n log F (a binary search), so coarse padding is
+# nearly free and saves compiles (one per bucket pair that occurs).
+SAMPLE_BUCKETS: tuple[int, ...] = VERTEX_BUCKETS
+
+
+def sampling_config(cfg: D1Config) -> D1Config:
+    """``cfg`` with only the fields ``sample_kernel`` reads (its static argument): configs that sample
+    alike share one compile (e.g. D1's and the scene level's, whose alignment settings differ)."""
+    return D1Config(n_points=cfg.n_points, sampling=cfg.sampling, fps_oversample=cfg.fps_oversample,
+                    align=AlignConfig(scale_from=cfg.align.scale_from))
+
+
+def sample_meshes(meshes, seeds, cfg: D1Config, batch_size: int = 1, buckets=None) -> list[tuple]:
+    """Host launcher of ``sample_kernel``: trimesh-like meshes and int seeds -> per mesh (points [n, 3],
+    normals [n, 3], valid, sigmas [3]) numpy. Meshes are grouped by padding bucket (``buckets``, default
+    ``SAMPLE_BUCKETS``) and launched ``batch_size`` at a time (the last launch padded with copies:
+    fixed shapes); a mesh's samples follow from its seed, not from the grouping."""
+    out: list = [None] * len(meshes)
+    groups = bucket_indices(meshes, SAMPLE_BUCKETS if buckets is None else tuple(buckets))
+    b = max(1, int(batch_size))
+    scfg = sampling_config(cfg)
+    for (nv, nf), idx in sorted(groups.items()):
+        for b0 in range(0, len(idx), b):
+            part = idx[b0:b0 + b]
+            padded = part + [part[0]] * (b - len(part))
+            keys = jax.vmap(jax.random.key)(np.asarray([seeds[i] for i in padded], np.uint32))
+            res = jax.device_get(sample_kernel(keys, mesh_batch([meshes[i] for i in padded], nv, nf), scfg))
+            for j, i in enumerate(part):
+                out[i] = tuple(np.asarray(a[j]) for a in res)
+    return out
 
 
 def _score_single(rec, rec_n, rec_ok, rec_sig, gt, gt_n, gt_ok, gt_sig, cfg: D1Config):

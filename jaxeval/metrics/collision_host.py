@@ -22,7 +22,7 @@ from typing import Sequence
 import numpy as np
 import trimesh
 
-from ..types import bucket_size
+from ..types import bucket_size, vertex_bucket
 from . import fcl_pool as FP
 
 # ----------------------------------------------------------------------------- placement
@@ -86,7 +86,7 @@ class MeshGeometry:
             self.samples = np.asarray(trimesh.sample.sample_surface(tm, cfg.n_samples, seed=seed)[0], np.float64)
         else:
             self.samples = np.zeros((0, 3))
-        self.v_size = bucket_size(len(self.vertices))
+        self.v_size = vertex_bucket(len(self.vertices))
         self.f_size = bucket_size(len(self.faces))
         self.faces32 = np.zeros((self.f_size, 3), np.int32)
         self.faces32[: len(self.faces)] = self.faces

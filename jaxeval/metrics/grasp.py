@@ -27,7 +27,7 @@ import logging
 from typing import Any
 
 import numpy as np
-from ..types import to_device
+from ..types import pow2_at_least, to_device
 
 log = logging.getLogger("jaxeval")
 
@@ -122,11 +122,17 @@ def _pad_tris(tris: np.ndarray, mask: np.ndarray, size: int) -> tuple[np.ndarray
     return (np.concatenate([tris, np.repeat(tris[:1], size - n, 0)]), np.concatenate([mask, np.zeros(size - n, bool)]))
 
 
-def _bucket(n: int) -> int:
-    b = 1024
+def _bucket(n: int, factor: int = 2, lo: int = 1024) -> int:
+    """Face padding: the smallest ``lo * factor**k >= n``. The hand's collision kernel costs what its
+    padded faces cost (factor 2 from 1,024); the ray kernels stop after the last real face
+    (``raycast.first_hit``), so they pad coarsely (``RAY_PAD``: fewer shapes, fewer compiles)."""
+    b = lo
     while b < n:
-        b *= 2
+        b *= factor
     return b
+
+
+RAY_PAD = {"factor": 4, "lo": 16384}  # 16,384 faces (a YCB model's), then x4
 
 
 def hand_boxes():
@@ -195,7 +201,8 @@ def sample_grasps(mesh, cfg: GraspConfig, key) -> dict[str, np.ndarray]:
     from ..geometry import raycast
 
     tris, mask = _tris(mesh)
-    tris, mask = _pad_tris(tris, mask, _bucket(len(tris)))
+    hand = _pad_tris(tris, mask, _bucket(len(tris)))  # the collision kernel's padding
+    tris, mask = _pad_tris(tris, mask, _bucket(len(tris), **RAY_PAD))
     c = raycast.antipodal_candidates(key, to_device(tris), to_device(mask), n=cfg.n_samples,
                                      cone_rad=float(np.deg2rad(cfg.cone_deg)), depth_jitter=cfg.depth_jitter,
                                      max_width=cfg.max_width, friction_deg=cfg.friction_deg, tile=cfg.tile)
@@ -224,7 +231,7 @@ def sample_grasps(mesh, cfg: GraspConfig, key) -> dict[str, np.ndarray]:
             sel = ids[open_]
             roll = c["roll0"][sel] + 2 * np.pi * r / cfg.n_rolls
             R, t = _frames(c, sel, roll, block)
-            free = ~collide_open_hand(R, t, tris, mask, cfg).any(1)
+            free = ~collide_open_hand(R, t, *hand, cfg).any(1)
             first[open_[free]] = r
             open_ = open_[~free]
             # decided prefix: accepted candidates before the first undecided one
@@ -267,13 +274,18 @@ def contacts_on(R: np.ndarray, t: np.ndarray, mesh, cfg: GraspConfig) -> dict[st
     o1 = t - ax * panda.MAX_OPENING / 2
     o2 = t + ax * panda.MAX_OPENING / 2
     tris, mask = _tris(mesh)
-    tris, mask = _pad_tris(tris, mask, _bucket(len(tris)))
+    nf = len(tris)
+    tris, mask = _pad_tris(tris, mask, _bucket(nf, **RAY_PAD))
+    rays = 2 * pow2_at_least(g, 8)  # fixed launch sizes: padding rows repeat the first ray
     o = np.concatenate([o1, o2]).astype(np.float32)
     d = np.concatenate([ax, -ax]).astype(np.float32)
+    o, d = (np.concatenate([a, np.repeat(a[:1], rays - 2 * g, 0)]) for a in (o, d))
     tt, ff = raycast.first_hit(to_device(o), to_device(d), to_device(tris), to_device(mask), 0.0,
                                float(panda.MAX_OPENING), tile=cfg.tile)
-    tt, ff = np.asarray(tt, np.float64), np.asarray(ff)
-    nrm = np.asarray(raycast.face_normals(to_device(tris)))[np.clip(ff, 0, None)]
+    tt, ff = np.asarray(tt, np.float64)[:2 * g], np.asarray(ff)[:2 * g]
+    cr = np.cross(tris[:nf, 1] - tris[:nf, 0], tris[:nf, 2] - tris[:nf, 0]).astype(np.float64)
+    ln = np.linalg.norm(cr, axis=1, keepdims=True)
+    nrm = (cr / np.where(ln > 0, ln, 1.0))[np.clip(ff, 0, None)]  # raycast.face_normals, on the host
     hit = np.isfinite(tt[:g]) & np.isfinite(tt[g:])
     c1 = o1 + np.where(np.isfinite(tt[:g]), tt[:g], np.nan)[:, None] * ax
     c2 = o2 - np.where(np.isfinite(tt[g:]), tt[g:], np.nan)[:, None] * ax

@@ -45,7 +45,6 @@ import trimesh
 
 from ..config import field
 from ..plugin import RunContext, SceneResult, Tables
-from ..types import mesh_batch
 from . import accuracy
 
 SCENE_KEYS = ("model", "dataset", "scene_id")
@@ -103,13 +102,8 @@ def whole_scene_chamfer(gt: trimesh.Trimesh, rec: trimesh.Trimesh, d1: accuracy.
     """D1 on two scene unions (camera frame, metres): sample ``d1.n_points`` points on each, PCA scale,
     ICP from ``d1.align.n_starts`` starts, Chamfer family. Returns ``scene_*`` fields (and, with
     ``return_samples``, ``_gt_points`` [n, 3], ``_rec_points`` [n, 3] and ``_similarity`` [4, 4])."""
-    keys = jax.vmap(jax.random.key)(np.asarray([_seed(seed, "gt"), _seed(seed, "rec")], np.uint32))
-    nv = max(len(gt.vertices), len(rec.vertices))
-    nf = max(len(gt.faces), len(rec.faces))
-    from ..types import bucket_size
-
-    batch = mesh_batch([gt, rec], bucket_size(nv), bucket_size(nf))
-    pts, nrm, ok, sig = (np.asarray(a) for a in jax.device_get(accuracy.sample_kernel(keys, batch, d1)))
+    got = accuracy.sample_meshes([gt, rec], [_seed(seed, "gt"), _seed(seed, "rec")], d1)
+    pts, nrm, ok, sig = (np.stack([g[f] for g in got]) for f in range(4))
     out = accuracy.score(pts[1:2], nrm[1:2], ok[1:2], sig[1:2], pts[0:1], nrm[0:1], ok[0:1], sig[0:1], cfg=d1,
                          mesh=None)
     cols = accuracy.columns(out, 0, d1)
