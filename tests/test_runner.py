@@ -434,18 +434,34 @@ def test_missing_dataset_root_is_a_dataset_error(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
-@pytest.mark.parametrize("args, message", [
-    (["sampling=bogus"], "sampling='bogus' must be one of ['area', 'fps']"),
-    (["+collision.threadz=2"], "unknown config key collision.threadz"),
-    (["dataset=folder", "dataset.root=/nonexistent/dir"], "dataset root /nonexistent/dir is not a directory"),
-    (["n_points=many"], "n_points='many' is not an integer"),
+@pytest.mark.parametrize("args, message, via", [
+    (["sampling=bogus"], "sampling='bogus' must be one of ['area', 'fps']", "console"),
+    (["+collision.threadz=2"], "unknown config key collision.threadz", "main"),
+    (["dataset=folder", "dataset.root=/nonexistent/dir"], "dataset root /nonexistent/dir is not a directory", "main"),
+    (["n_points=many"], "n_points='many' is not an integer", "main"),
 ])
-def test_console_script_exits_2_with_message(tmp_path, args, message):
+def test_console_script_exits_2_with_message(tmp_path, monkeypatch, capsys, args, message, via):
+    """A bad value ends the run with exit status 2 and one ``jaxeval: error:`` line, no traceback and
+    no outputs. One case runs the installed console script in a new process; the others call its entry
+    point (``jaxeval.app.main``, the same Hydra application) in this process, which skips the new
+    process's ~15 s of imports."""
     run_dir = tmp_path / "run"
-    res = _cli(SMALL_CLI + args + [f"hydra.run.dir={run_dir}"], tmp_path, timeout=120)
-    assert res.returncode == 2, (res.returncode, res.stderr[-3000:])
-    assert "jaxeval: error: " in res.stderr and message in res.stderr, res.stderr[-3000:]
-    assert "Traceback" not in res.stderr
+    argv = SMALL_CLI + args + [f"hydra.run.dir={run_dir}"]
+    if via == "console":
+        res = _cli(argv, tmp_path, timeout=120)
+        code, stderr = res.returncode, res.stderr
+    else:
+        from jaxeval import app
+
+        monkeypatch.chdir(tmp_path)
+        monkeypatch.setattr(sys, "argv", ["jaxeval"] + argv + [f"compile_cache={JIT_CACHE}",
+                                                               "hydra/job_logging=none", "hydra/hydra_logging=none"])
+        with pytest.raises(SystemExit) as exc:
+            app.main()
+        code, stderr = exc.value.code, capsys.readouterr().err
+    assert code == 2, (code, stderr[-3000:])
+    assert "jaxeval: error: " in stderr and message in stderr, stderr[-3000:]
+    assert "Traceback" not in stderr
     assert not (run_dir / "protocol.json").exists() and not (run_dir / "shards").exists()
 
 
