@@ -50,8 +50,9 @@ class MeshBatch:
     face_mask: jax.Array
 
 
-# Bucket sizes: every mesh is padded up to the next size in this list, so a dataset compiles once per
-# (vertex bucket, face bucket) pair that occurs, a handful of times in all.
+# Face bucket sizes: every mesh's faces are padded up to the next size in this list (vertices: the
+# coarser ``VERTEX_BUCKETS``), so a dataset compiles once per (vertex bucket, face bucket) pair that
+# occurs, a handful of times in all.
 DEFAULT_BUCKETS: tuple[int, ...] = tuple(int(1024 * 2 ** (k / 2)) // 256 * 256 for k in range(0, 17))
 
 
