@@ -153,3 +153,32 @@ def test_query_order_changes_no_answer():
     assert knn.stats["skipped"] > 0 and knn.stats["searched"] > 0
     with pytest.raises(ValueError):
         host_nn.WarmKNN(tgt, np.ones(1200, bool), 2, 400, order=np.zeros(400, int))
+
+
+def test_masked_icp_forward_rows_are_exact_for_live_starts(ycb):
+    """``masked_align._forward_rows``, the masked ICP's forward search on the host (one WarmKNN for all
+    starts): per live start the float64 nearest visible target point, over moves as ICP makes them;
+    rows of done starts come back 0, and padded source points 0."""
+    from jaxeval.geometry import masked_align as MA
+
+    pts, _ = jaxeval.sample_surface(jaxeval.mesh_batch([ycb("025_mug")]), jax.random.key(1), n=1200)
+    g = np.asarray(pts.points[0])
+    g = g - g.mean(0)
+    rng = np.random.default_rng(1)
+    tmask = rng.random(len(g)) < 0.6  # a "visible" subset of the target
+    src = (g[rng.permutation(len(g))[:400]] + rng.normal(scale=0.002, size=(400, 3))).astype(np.float32)
+    smask = np.arange(len(src)) < 380
+    s_ = 4
+    rows = MA._forward_rows(g, tmask, src, smask, s_, True, "kdtree", 256)
+    axes = rng.normal(size=(s_, 3))
+    for it in range(6):
+        moved = np.stack([src @ _rot(0.3 * (k + 1) / (it + 1), axes[k]).T + 0.001 * it for k in range(s_)])
+        live = np.array([True, it < 3, True, it % 2 == 0])
+        idx = np.asarray(rows(moved.astype(np.float32), live))
+        for k in range(s_):
+            if not live[k]:
+                assert (idx[k] == 0).all()
+                continue
+            want = _brute(g, tmask, moved[k].astype(np.float32))
+            np.testing.assert_array_equal(idx[k][smask], want[smask])
+            assert (idx[k][~smask] == 0).all()

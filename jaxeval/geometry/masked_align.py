@@ -72,7 +72,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import masked_kernels as K
-from .align import AlignConfig, Alignment, _bucket, select_candidates
+from .align import AlignConfig, Alignment, _bucket, _host_threads, select_candidates
 from .masked_kernels import View, gt_visible_disc, occluders, selection_score  # noqa: F401  (public here)
 from .nn import safe_sqrt, search_each, searcher
 from .rotations import quat_to_matrix, super_fibonacci
@@ -126,6 +126,34 @@ def _rows(search, moved, live, host: bool):
     if live.any():
         idx[live] = np.asarray(search(np.asarray(moved)[live].reshape(-1, 3))).reshape(-1, n)
     return to_device(idx)
+
+
+def _forward_rows(tgt, tgt_mask, src, src_mask, n_starts: int, host: bool, method: str, tile: int,
+                  warm: bool = True):
+    """The forward correspondences of ``n_starts`` starts: ``rows(moved [S, n, 3], live [S]) -> idx
+    [S, n]`` (``_rows``' contract; row s is start s, so the state must not be compacted). On the host
+    with the k-d tree and numba (``warm``): one ``host_nn.WarmKNN`` for all starts and iterations, the
+    D1 host engine's search (per start and point a list of its nearest target points, re-used while
+    the move since the last search certifies it: exact, float64 distances, lowest index on ties),
+    since ICP moves most points little from one iteration to the next; else a plain ``searcher``."""
+    from . import host_nn
+
+    if host and warm and method == "kdtree" and host_nn.AVAILABLE:
+        n = src.shape[0]
+        knn = host_nn.WarmKNN(tgt, tgt_mask, n_starts, n, order=host_nn.query_order(np.asarray(src)))
+        valid = np.asarray(src_mask, bool)
+
+        def rows(moved, live):
+            live = np.flatnonzero(np.asarray(live, bool))
+            idx = np.zeros((n_starts, n), np.int32)
+            if len(live):
+                with _host_threads(len(live) * n):  # one numba thread for small launches (align's rule)
+                    idx[live] = knn.step(np.asarray(moved)[live], live, valid)
+            return to_device(idx)
+
+        return rows
+    fwd = searcher(tgt, tgt_mask, method, tile)
+    return lambda moved, live: _rows(fwd, moved, live, host)
 
 
 def _drive(step, state, max_iters: int, host: bool, compact: bool, block: int, done_at: int):
@@ -191,14 +219,14 @@ def masked_icp(src, nrm, mask, tgt, tgt_mask, r0, t0, view: View, need, max_iter
     vcfg = cfg.visibility
     occ = occluders(src, nrm, mask) if occ is None else occ
     s_ = r0.shape[0]
-    fwd = searcher(tgt, tgt_mask, method, cfg.align.tile)
+    fwd = _forward_rows(tgt, tgt_mask, src, mask, s_, host, method, cfg.align.tile)
     moved, vis = K.see(src, nrm, mask, occ, r0, t0, view, vcfg)
-    idx = _rows(fwd, moved, np.ones(s_, bool), host)
+    idx = fwd(moved, np.ones(s_, bool))
     state = (r0, t0, idx, vis, K.masked_rmse_jit(moved, tgt, idx, vis), jnp.zeros(s_, bool), jnp.zeros(s_, jnp.int32))
 
     def step(st):
         r_new, t_new, moved, vis_new = K.fit_and_see(src, nrm, mask, occ, tgt, st[2], st[3], view, vcfg)
-        idx_new = _rows(fwd, moved, ~st[5], host)
+        idx_new = fwd(moved, ~st[5])
         rmse_new, fixed_new = K.forward_scores(moved, tgt, idx_new, vis_new, st[3])
         return K.forward_accept(st, r_new, t_new, idx_new, vis_new, rmse_new, fixed_new, rel_tol=rel_tol)
 
@@ -236,7 +264,7 @@ def refine_symmetric(src, nrm, mask, tgt, tvis, r0, t0, view: View, need, max_it
     occ = occluders(src, nrm, mask) if occ is None else occ
     s_ = r0.shape[0]
     tau = to_device(tau, src.dtype)
-    fwd = searcher(tgt, tvis if fwd_mask is None else fwd_mask, method, tile)
+    fwd = _forward_rows(tgt, tvis if fwd_mask is None else fwd_mask, src, mask, s_, host, method, tile, warm=not compact)
 
     def rev(moved, vis, live):
         return search_each(tgt, tvis, moved, vis & to_device(live)[:, None], method, tile)
@@ -246,7 +274,7 @@ def refine_symmetric(src, nrm, mask, tgt, tvis, r0, t0, view: View, need, max_it
         live = ~done
         r_new, t_new = K.sym_fit(src, tgt, tvis, vis, fidx, ridx, r, t, tau)
         moved, vis_new = K.see(src, nrm, mask, occ, r_new, t_new, view, vcfg)
-        fidx_new = _rows(fwd, moved, live, host)
+        fidx_new = fwd(moved, live)
         f_old, r_old = K.sym_terms(moved, tgt, tvis, vis, fidx_new, rev(moved, vis, live), tau)
         ridx_new = rev(moved, vis_new, live)
         f_new, r_new_ = K.sym_terms(moved, tgt, tvis, vis_new, fidx_new, ridx_new, tau)
@@ -255,7 +283,7 @@ def refine_symmetric(src, nrm, mask, tgt, tvis, r0, t0, view: View, need, max_it
 
     moved, vis = K.see(src, nrm, mask, occ, r0, t0, view, vcfg)
     live = np.ones(s_, bool)
-    fidx, ridx = _rows(fwd, moved, live, host), rev(moved, vis, live)
+    fidx, ridx = fwd(moved, live), rev(moved, vis, live)
     f0, rv0 = K.sym_terms(moved, tgt, tvis, vis, fidx, ridx, tau)
     st = (r0, t0, vis, fidx, ridx, 0.5 * (f0 + rv0), jnp.zeros(s_, bool), jnp.zeros(s_, jnp.int32))
     r, t, vis, fidx, _, obj, _, iters = _drive(step, st, max_iters, host, compact, cfg.align.block, 6)
