@@ -51,7 +51,7 @@ class MeshBatch:
 
 
 # Face bucket sizes: every mesh's faces are padded up to the next size in this list (vertices: the
-# coarser ``VERTEX_BUCKETS``), so a dataset compiles once per (vertex bucket, face bucket) pair that
+# coarser ``COARSE_BUCKETS``), so a dataset compiles once per (vertex bucket, face bucket) pair that
 # occurs, a handful of times in all.
 DEFAULT_BUCKETS: tuple[int, ...] = tuple(int(1024 * 2 ** (k / 2)) // 256 * 256 for k in range(0, 17))
 
@@ -61,16 +61,17 @@ def pow2_at_least(n: int, lo: int = 1) -> int:
     return max(int(lo), 1 << max(0, int(n - 1).bit_length()))
 
 
-# Vertex padding: kernels read vertices through the faces (a gather) or in O(V) passes (PCA, a camera
-# transform), so padding vertices costs next to nothing; a coarse ladder (16,384, then x4) keeps the
-# number of distinct shapes, i.e. of compiles, small. Face padding, which the kernels pay for, keeps
-# DEFAULT_BUCKETS' finer steps.
-VERTEX_BUCKETS: tuple[int, ...] = tuple(16384 * 4 ** k for k in range(6))
+# The coarse ladder (16,384, then x4) for padding whose cost is next to nothing, so that few distinct
+# shapes (i.e. compiles) occur: vertices (kernels read them through the faces, a gather, or in O(V)
+# passes: PCA, a camera transform), and the faces of kernels whose work does not grow with the padding
+# (sampling's cumsum, the ray loops that stop after the last real face). Face padding that kernels pay
+# for keeps DEFAULT_BUCKETS' finer steps.
+COARSE_BUCKETS: tuple[int, ...] = tuple(16384 * 4 ** k for k in range(6))
 
 
 def vertex_bucket(n: int) -> int:
-    """The vertex padding of a mesh with ``n`` vertices (``VERTEX_BUCKETS``)."""
-    return bucket_size(n, VERTEX_BUCKETS)
+    """The vertex padding of a mesh with ``n`` vertices (``COARSE_BUCKETS``)."""
+    return bucket_size(n, COARSE_BUCKETS)
 
 
 def bucket_size(n: int, buckets: Sequence[int] = DEFAULT_BUCKETS) -> int:

@@ -22,6 +22,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .sampling import sample_surface_single
 
@@ -79,7 +80,7 @@ def first_hit(origins, dirs, tris, face_mask, t_min=0.0, t_max=jnp.inf, tile: in
     padded to a coarse capacity costs what its own faces cost: callers pad to few sizes (one compile
     each) without paying for the padding. Skipped tiles hold no valid face, so the answer is the
     full loop's, bit for bit."""
-    tt, mm, n_t = pad_tiles(tris, face_mask, tile)
+    tt, mm, _ = pad_tiles(tris, face_mask, tile)
     r = origins.shape[0]
     last = jnp.max(jnp.where(face_mask, jnp.arange(face_mask.shape[0], dtype=jnp.int32), -1))
     n_live = (last + tile) // tile  # tiles up to and including the last valid face (0 if none)
@@ -105,10 +106,12 @@ def first_hit_batched(origins, dirs, tris, face_mask, t_min=0.0, t_max=jnp.inf, 
 
 
 def face_normals(tris):
-    """tris [..., F, 3, 3] -> unit normals [..., F, 3] from the winding (zero for degenerate faces)."""
-    c = jnp.cross(tris[..., 1, :] - tris[..., 0, :], tris[..., 2, :] - tris[..., 0, :])
-    n = jnp.linalg.norm(c, axis=-1, keepdims=True)
-    return c / jnp.where(n > 0, n, 1.0)
+    """tris [..., F, 3, 3] -> unit normals [..., F, 3] from the winding (zero for degenerate faces); works
+    on numpy (host callers: nothing to compile) or jax arrays."""
+    xp = np if isinstance(tris, np.ndarray) else jnp
+    c = xp.cross(tris[..., 1, :] - tris[..., 0, :], tris[..., 2, :] - tris[..., 0, :])
+    n = xp.linalg.norm(c, axis=-1, keepdims=True)
+    return c / xp.where(n > 0, n, 1.0)
 
 
 def _perp_basis(a):

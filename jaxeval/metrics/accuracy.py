@@ -17,7 +17,7 @@ from ..geometry.align import AlignConfig, align_single, pca_sigmas, scale_from_s
 from ..geometry.chamfer import chamfer_single
 from ..geometry.sampling import farthest_point_sampling, sample_surface_single
 from ..config import field
-from ..types import VERTEX_BUCKETS, MeshBatch, bucket_indices, mesh_batch, to_device
+from ..types import COARSE_BUCKETS, MeshBatch, bucket_indices, mesh_batch, to_device
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,10 +61,10 @@ def sample_kernel(keys, mesh: MeshBatch, cfg: D1Config):
     return jax.vmap(one)(keys, mesh.vertices, mesh.vertex_mask, mesh.faces, mesh.face_mask)
 
 
-# Sampling pads faces on the vertices' coarse ladder (16,384 then x4; YCB models have 16,384 faces): its
-# cost is linear in the padded faces (a cumsum) plus n log F (a binary search), so coarse padding is
-# nearly free and saves compiles (one per bucket pair that occurs).
-SAMPLE_BUCKETS: tuple[int, ...] = VERTEX_BUCKETS
+# Sampling pads faces on the coarse ladder (16,384 then x4; YCB models have 16,384 faces): its cost is
+# linear in the padded faces (a cumsum) plus n log F (a binary search), so coarse padding is nearly
+# free and saves compiles (one per bucket pair that occurs).
+SAMPLE_BUCKETS: tuple[int, ...] = COARSE_BUCKETS
 
 
 def sampling_config(cfg: D1Config) -> D1Config:

@@ -27,7 +27,7 @@ import logging
 from typing import Any
 
 import numpy as np
-from ..types import pow2_at_least, to_device
+from ..types import COARSE_BUCKETS, bucket_size, pow2_at_least, to_device
 
 log = logging.getLogger("jaxeval")
 
@@ -122,17 +122,18 @@ def _pad_tris(tris: np.ndarray, mask: np.ndarray, size: int) -> tuple[np.ndarray
     return (np.concatenate([tris, np.repeat(tris[:1], size - n, 0)]), np.concatenate([mask, np.zeros(size - n, bool)]))
 
 
-def _bucket(n: int, factor: int = 2, lo: int = 1024) -> int:
-    """Face padding: the smallest ``lo * factor**k >= n``. The hand's collision kernel costs what its
-    padded faces cost (factor 2 from 1,024); the ray kernels stop after the last real face
-    (``raycast.first_hit``), so they pad coarsely (``RAY_PAD``: fewer shapes, fewer compiles)."""
-    b = lo
+def _bucket(n: int) -> int:
+    """The hand collision kernel's face padding (its cost grows with it): the smallest 1024 * 2**k >= n."""
+    b = 1024
     while b < n:
-        b *= factor
+        b *= 2
     return b
 
 
-RAY_PAD = {"factor": 4, "lo": 16384}  # 16,384 faces (a YCB model's), then x4
+def _ray_bucket(n: int) -> int:
+    """The ray kernels' face padding: ``types.COARSE_BUCKETS`` (``raycast.first_hit`` stops after the
+    last real face, so coarse padding costs nothing and saves compiles)."""
+    return bucket_size(n, COARSE_BUCKETS)
 
 
 def hand_boxes():
@@ -202,7 +203,7 @@ def sample_grasps(mesh, cfg: GraspConfig, key) -> dict[str, np.ndarray]:
 
     tris, mask = _tris(mesh)
     hand = _pad_tris(tris, mask, _bucket(len(tris)))  # the collision kernel's padding
-    tris, mask = _pad_tris(tris, mask, _bucket(len(tris), **RAY_PAD))
+    tris, mask = _pad_tris(tris, mask, _ray_bucket(len(tris)))
     c = raycast.antipodal_candidates(key, to_device(tris), to_device(mask), n=cfg.n_samples,
                                      cone_rad=float(np.deg2rad(cfg.cone_deg)), depth_jitter=cfg.depth_jitter,
                                      max_width=cfg.max_width, friction_deg=cfg.friction_deg, tile=cfg.tile)
@@ -275,7 +276,7 @@ def contacts_on(R: np.ndarray, t: np.ndarray, mesh, cfg: GraspConfig) -> dict[st
     o2 = t + ax * panda.MAX_OPENING / 2
     tris, mask = _tris(mesh)
     nf = len(tris)
-    tris, mask = _pad_tris(tris, mask, _bucket(nf, **RAY_PAD))
+    tris, mask = _pad_tris(tris, mask, _ray_bucket(nf))
     rays = 2 * pow2_at_least(g, 8)  # fixed launch sizes: padding rows repeat the first ray
     o = np.concatenate([o1, o2]).astype(np.float32)
     d = np.concatenate([ax, -ax]).astype(np.float32)
@@ -283,9 +284,7 @@ def contacts_on(R: np.ndarray, t: np.ndarray, mesh, cfg: GraspConfig) -> dict[st
     tt, ff = raycast.first_hit(to_device(o), to_device(d), to_device(tris), to_device(mask), 0.0,
                                float(panda.MAX_OPENING), tile=cfg.tile)
     tt, ff = np.asarray(tt, np.float64)[:2 * g], np.asarray(ff)[:2 * g]
-    cr = np.cross(tris[:nf, 1] - tris[:nf, 0], tris[:nf, 2] - tris[:nf, 0]).astype(np.float64)
-    ln = np.linalg.norm(cr, axis=1, keepdims=True)
-    nrm = (cr / np.where(ln > 0, ln, 1.0))[np.clip(ff, 0, None)]  # raycast.face_normals, on the host
+    nrm = raycast.face_normals(tris[:nf])[np.clip(ff, 0, None)]  # numpy in, numpy out: no compile
     hit = np.isfinite(tt[:g]) & np.isfinite(tt[g:])
     c1 = o1 + np.where(np.isfinite(tt[:g]), tt[:g], np.nan)[:, None] * ax
     c2 = o2 - np.where(np.isfinite(tt[g:]), tt[g:], np.nan)[:, None] * ax
