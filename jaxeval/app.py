@@ -161,10 +161,13 @@ def folder_default_model(plain: dict, task_overrides: list[str] | None) -> dict:
 
 def use_compile_cache(folder: str) -> str:
     """Point JAX's persistent compilation cache at ``folder`` (created; entries for compiles of
-    >= 0.5 s) unless the process already has one, and return the folder in use. JAX opens the folder
-    once, at its first compile, so a cache already configured (by the embedding process: a test
-    session, a notebook, a training loop; or by an earlier run in this process) is kept with its own
-    threshold: switching would only raise the threshold and drop smaller entries (the tests' 0.2 s)."""
+    >= 0.5 s, or of the seconds in ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` when that is set)
+    unless the process already has one, and return the folder in use. JAX opens the folder once, at
+    its first compile, so a cache already configured (by the embedding process: a test session, a
+    notebook, a training loop; or by an earlier run in this process) is kept with its own threshold:
+    switching would only raise the threshold and drop smaller entries (the tests keep every entry)."""
+    import os
+
     import jax
 
     current = jax.config.jax_compilation_cache_dir
@@ -175,7 +178,8 @@ def use_compile_cache(folder: str) -> str:
     path = str(Path(folder).resolve())
     Path(path).mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:  # else jax read it already
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     return path
 
 

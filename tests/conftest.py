@@ -28,18 +28,27 @@ SHARED = ROOT.parent / "shared" / "data"
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # tests/reference.py
 
 
+MIN_COMPILE_ENV = "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"
+
+
 def _persistent_jit_cache() -> None:
     """One on-disk XLA compilation cache for the whole test run, shared by the xdist workers and kept
     across modules (``_release_memory_between_modules`` clears the in-memory caches; a recompile then
-    loads from disk instead of compiling again). ``JAXEVAL_TEST_JIT_CACHE`` overrides the folder."""
+    loads from disk instead of compiling again). ``JAXEVAL_TEST_JIT_CACHE`` overrides the folder.
+    Every program is kept, however small (the environment variable, so the CLI runs the tests start
+    inherit it: ``app.use_compile_cache``): an eager op or a small jitted glue program compiles in
+    40-75 ms on this box and loads from the cache in ~18 ms, and each module (after ``clear_caches``),
+    each worker and each subprocess would otherwise compile the same few hundred again."""
     import os
+
+    os.environ.setdefault(MIN_COMPILE_ENV, "0")
 
     import jax
 
     path = os.environ.get("JAXEVAL_TEST_JIT_CACHE", str(ROOT / ".cache" / "jax-tests"))
     Path(path).mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(os.environ[MIN_COMPILE_ENV]))
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 

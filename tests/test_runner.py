@@ -585,9 +585,10 @@ def test_run_directory_names_stay_short():
     assert name.startswith("model=oracle,seed=1,+1-") and len(name) <= 150
 
 
-def test_compile_cache_keeps_a_cache_the_process_configured(tmp_path):
+def test_compile_cache_keeps_a_cache_the_process_configured(tmp_path, monkeypatch):
     """``compile_cache`` applies when the process has no cache of its own (the CLI); a cache the
-    embedding process configured (this test session's, tests/conftest.py) is kept with its threshold."""
+    embedding process configured (this test session's, tests/conftest.py) is kept with its threshold;
+    the threshold is 0.5 s unless JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS says otherwise."""
     import jax
 
     from jaxeval import app
@@ -603,6 +604,10 @@ def test_compile_cache_keeps_a_cache_the_process_configured(tmp_path):
         got = app.use_compile_cache(str(tmp_path / "c"))
         assert got == str((tmp_path / "c").resolve()) and (tmp_path / "c").is_dir()
         assert jax.config.jax_compilation_cache_dir == got
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == threshold  # the variable is set here
+        jax.config.update("jax_compilation_cache_dir", None)
+        monkeypatch.delenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")
+        assert app.use_compile_cache(str(tmp_path / "c")) == got
         assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.5
         # a later run in the same process keeps that folder (JAX opens it once)
         assert app.use_compile_cache(str(tmp_path / "d")) == got and not (tmp_path / "d").exists()
