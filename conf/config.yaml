@@ -26,6 +26,7 @@ progress: true
 summary_print: true
 profile_name: custom    # set by conf/profile/*.yaml
 compile_cache: data/cache/jax  # persistent XLA compilation cache (a rerun or sweep point skips compiles); null: off; a cache the process configured itself is kept
+xla_cpu_fast_compile: true  # XLA's older CPU code generator: ~30% faster compiles, some CPU kernels slower (jaxeval/xla_flags.py; profile=paper: false)
 figures:                # per-scene PNGs (depth, masks, placed reconstructions) under <run dir>/figures
   enabled: true
   max_scenes: 4

@@ -27,6 +27,7 @@ from .runner import Evaluator
 from .settings import load_settings
 from .sources import build_sources
 from .store import ResultStore, write_json
+from .xla_flags import cpu_fast_compile
 
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
@@ -191,6 +192,7 @@ def evaluate(cfg: DictConfig, run_dir: Path, task_overrides: list[str] | None = 
     plain = folder_default_model(OmegaConf.to_container(cfg, resolve=True), task_overrides)
     settings = load_settings(plain)
     run = settings.run
+    cpu_fast_compile(run.xla_cpu_fast_compile)  # before the first computation starts a backend
     if run.compile_cache:
         use_compile_cache(run.compile_cache)
     d1 = settings.d1

@@ -51,6 +51,9 @@ class RunConfig:
     compile_cache: Union[str, None] = field("data/cache/jax", doc="persistent XLA compilation cache folder "
                                             "(relative to the working directory; null: off; a cache the embedding process "
                                             "configured itself is kept: app.use_compile_cache)", semantic=False)
+    xla_cpu_fast_compile: bool = field(True, doc="XLA's older CPU fusion code generator (jaxeval.xla_flags): ~30% "
+                                       "faster compiles, some compute-bound CPU kernels up to 2x slower; set before "
+                                       "the process's first computation", semantic=False)
     figures: FiguresConfig = field(default_factory=FiguresConfig, semantic=False)
 
     def __post_init__(self):

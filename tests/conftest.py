@@ -22,7 +22,20 @@ def _one_core_per_worker() -> None:
         os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_multi_thread_eigen=false").strip()
 
 
+def _fast_cpu_compiles() -> None:
+    """The tests are compile-bound (~40% of their time is XLA compiling): XLA's older CPU code
+    generator compiles ~30% faster (jaxeval/xla_flags.py, as the quick-profile CLI uses it). Inherited
+    by the CLI runs the tests start. ``JAXEVAL_TEST_XLA_DEFAULTS=1`` keeps XLA's defaults."""
+    import os
+
+    if os.environ.get("JAXEVAL_TEST_XLA_DEFAULTS") != "1":
+        from jaxeval.xla_flags import cpu_fast_compile
+
+        cpu_fast_compile(True)
+
+
 _one_core_per_worker()
+_fast_cpu_compiles()
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # tests/reference.py

@@ -102,3 +102,45 @@ def test_bottom_modules_import_nothing_of_jaxeval():
     for rel in ("errors.py", "config.py", "stats.py"):
         got = {i for i in _imports(PKG / rel) if i.startswith("jaxeval") and not i.startswith("jaxeval.errors")}
         assert not got, (rel, got)
+
+
+def test_importing_jaxeval_starts_no_jax_backend():
+    """No module computes at import time (e.g. a module-level ``jnp.array``): XLA reads XLA_FLAGS when
+    the first computation starts a backend, and the CLI sets ``xla_cpu_fast_compile`` after importing
+    (jaxeval/xla_flags.py). A fresh interpreter imports every module, then checks."""
+    import subprocess
+    import sys
+
+    mods = sorted(m for m in _graph() if not m.endswith("__main__") and ".bench.device_runs" not in m)
+    code = ("import importlib, sys\n"
+            f"for m in {mods!r}:\n"
+            "    try:\n        importlib.import_module(m)\n"
+            "    except ImportError as e:\n        print('skip', m, e)\n"
+            "from jax._src import xla_bridge as xb\n"
+            "print('BACKENDS', sorted(xb._backends))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "BACKENDS []" in out.stdout, out.stdout[-2000:]
+
+
+def test_cpu_fast_compile_flag(monkeypatch):
+    """The option is added once, never over a user's own setting of it, and only for verified jaxlibs."""
+    from jaxeval import xla_flags as X
+
+    monkeypatch.setattr(X, "_backends_started", lambda: False)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+    monkeypatch.setattr(X, "_jaxlib_version", lambda: "0.10.2")
+    assert X.cpu_fast_compile(True)
+    assert X.cpu_fast_compile(True)  # idempotent
+    import os
+
+    assert os.environ["XLA_FLAGS"].count("xla_cpu_use_fusion_emitters") == 1
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
+    assert not X.cpu_fast_compile(True) and os.environ["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
+    monkeypatch.setenv("XLA_FLAGS", "")
+    assert not X.cpu_fast_compile(False) and os.environ["XLA_FLAGS"] == ""
+    monkeypatch.setattr(X, "_jaxlib_version", lambda: "0.99.0")
+    assert not X.cpu_fast_compile(True) and os.environ["XLA_FLAGS"] == ""
+    monkeypatch.setattr(X, "_jaxlib_version", lambda: "0.11.2")
+    monkeypatch.setattr(X, "_backends_started", lambda: True)
+    assert not X.cpu_fast_compile(True) and os.environ["XLA_FLAGS"] == ""

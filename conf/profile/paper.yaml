@@ -7,6 +7,7 @@
 defaults:
   - override /align: exhaustive
 profile_name: paper
+xla_cpu_fast_compile: false  # compute-bound: XLA's default CPU code generator (jaxeval/xla_flags.py)
 occlusion:
   engine: exhaustive         # every start refined at full resolution to convergence (no ranking on subsets)
   refine_iters: 100          # the D1 exhaustive budget (at 50 the mug's winner stopped at the cap)

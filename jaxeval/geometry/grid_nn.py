@@ -35,6 +35,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .nn import DEFAULT_TILE
 
@@ -133,7 +134,7 @@ def build(ref, ref_mask, spec: GridSpec = GridSpec(), cell: float | None = None)
     return Grid(origin=lo, h=h, dims=dims, table=table, count=count, ref=refp, ref_mask=ref_mask)
 
 
-_OCT = jnp.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], jnp.int32)  # [8, 3]
+_OCT = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.int32)  # [8, 3] (numpy: importing starts no backend)
 
 
 def _block_search(grid: Grid, q):

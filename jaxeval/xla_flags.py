@@ -1,0 +1,58 @@
+"""Process-level XLA options, set before the first computation initialises JAX's backends.
+
+One option today: ``--xla_cpu_use_fusion_emitters=false`` (XLA's older CPU fusion code generator).
+Measured on the 2-core CPU box (session 11): the default ``jaxeval`` run 151 -> 127 s cold (user time
+200 -> 162 s) with every verdict equal (MJX rollout tilts move by float32 noise), the tilt-gradient
+test's XLA compile 19.3 -> 13.4 s; but a compute-bound XLA kernel, the tiled brute-force Chamfer
+(``bench chamfer --pairs 8``), runs 1.9x slower. So it suits compile-bound work (the quick profile, the
+tests), not long compute-bound CPU runs (``profile=paper`` turns it off).
+
+XLA aborts the process on an unknown flag, so the option is only added for jaxlib versions where it
+was checked to exist (``VERIFIED``); any other version runs with XLA's defaults. Flags already in
+``XLA_FLAGS`` always win. Only the CPU backend reads the option (on a GPU machine it affects the few
+host-side CPU compiles).
+"""
+from __future__ import annotations
+
+import logging
+import os
+from importlib import metadata
+
+log = logging.getLogger(__name__)
+
+FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
+VERIFIED = ("0.10.", "0.11.")  # jaxlib versions whose CPU backend knows the flag (0.10.2 here, 0.11.2 on the H100)
+
+
+def _jaxlib_version() -> str:
+    try:
+        return metadata.version("jaxlib")
+    except metadata.PackageNotFoundError:
+        return ""
+
+
+def _backends_started() -> bool:
+    import sys
+
+    xb = sys.modules.get("jax._src.xla_bridge")
+    return bool(xb is not None and getattr(xb, "_backends", None))
+
+
+def cpu_fast_compile(enabled: bool = True) -> bool:
+    """Add ``FAST_COMPILE_FLAG`` to ``XLA_FLAGS`` when ``enabled``, no XLA_FLAGS entry names the option,
+    the installed jaxlib is ``VERIFIED`` and no JAX backend has started yet (XLA reads the variable
+    once). Returns whether the option is in effect for this process's (future) backends."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    name = FAST_COMPILE_FLAG.split("=")[0]
+    if name in flags:
+        return FAST_COMPILE_FLAG in flags
+    if not enabled:
+        return False
+    if not _jaxlib_version().startswith(VERIFIED):
+        log.debug("jaxlib %s: XLA's default CPU code generator kept", _jaxlib_version() or "(none)")
+        return False
+    if _backends_started():
+        log.info("xla_cpu_fast_compile: JAX's backend already started in this process; XLA flags unchanged")
+        return False
+    os.environ["XLA_FLAGS"] = (flags + " " + FAST_COMPILE_FLAG).strip()
+    return True
