@@ -335,7 +335,8 @@ def bench_d1(args) -> dict:
         out = P.d1_pipeline(items, cfg, batch)
         warm.append(time.perf_counter() - t0)
     n = len(items)
-    rows["jaxeval (sample + scale + align + Chamfer)"] = [w / n for w in warm]
+    # --repeat 0: only the first call, compile included (a device call too short for two passes)
+    rows["jaxeval (sample + scale + align + Chamfer)"] = [w / n for w in warm] or [t_first / n]
     mem["jaxeval (sample + scale + align + Chamfer)"] = _peak_bytes()
     result = {"workload": "d1", "objects": n, "stages": [dataclasses.astuple(s_) for s_ in cfg.align.stages],
               "nn_blocks": os.environ.get("JAXEVAL_PALLAS_BLOCKS", "default"), "points": args.points, "starts": args.starts, "batch": batch,
