@@ -8,7 +8,8 @@ test's XLA compile 19.3 -> 13.4 s; but a compute-bound XLA kernel, the tiled bru
 tests), not long compute-bound CPU runs (``profile=paper`` turns it off).
 
 XLA aborts the process on an unknown flag, so the option is only added for jaxlib versions where it
-was checked to exist (``VERIFIED``); any other version runs with XLA's defaults. Flags already in
+was checked to exist (``VERIFIED``); any other version runs with XLA's defaults. jaxlib 0.11.2 (the
+GPU machine's, session 11) has dropped it ("Unknown flag in XLA_FLAGS"), so there this is a no-op. Flags already in
 ``XLA_FLAGS`` always win. Only the CPU backend reads the option (on a GPU machine it affects the few
 host-side CPU compiles).
 """
@@ -21,7 +22,7 @@ from importlib import metadata
 log = logging.getLogger(__name__)
 
 FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
-VERIFIED = ("0.10.", "0.11.")  # jaxlib versions whose CPU backend knows the flag (0.10.2 here, 0.11.2 on the H100)
+VERIFIED = ("0.10.",)  # jaxlib versions whose XLA knows the flag: 0.10.2 here; 0.11.2 (the H100 machine) aborts on it
 
 
 def _jaxlib_version() -> str:

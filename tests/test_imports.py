@@ -141,6 +141,8 @@ def test_cpu_fast_compile_flag(monkeypatch):
     assert not X.cpu_fast_compile(False) and os.environ["XLA_FLAGS"] == ""
     monkeypatch.setattr(X, "_jaxlib_version", lambda: "0.99.0")
     assert not X.cpu_fast_compile(True) and os.environ["XLA_FLAGS"] == ""
-    monkeypatch.setattr(X, "_jaxlib_version", lambda: "0.11.2")
+    monkeypatch.setattr(X, "_jaxlib_version", lambda: "0.11.2")  # its XLA aborts on the flag (H100 machine)
+    assert not X.cpu_fast_compile(True) and os.environ["XLA_FLAGS"] == ""
+    monkeypatch.setattr(X, "_jaxlib_version", lambda: "0.10.2")
     monkeypatch.setattr(X, "_backends_started", lambda: True)
     assert not X.cpu_fast_compile(True) and os.environ["XLA_FLAGS"] == ""

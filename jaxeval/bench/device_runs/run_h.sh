@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Session 11's second device call: (1) XLA on this jaxlib knows --xla_cpu_use_fusion_emitters
-# (jaxeval/xla_flags.py adds it only for verified versions); (2) the exhaustive D1 pipeline with the
+# Session 11's second device call: (1) whether XLA on this jaxlib knows --xla_cpu_use_fusion_emitters
+# (jaxeval/xla_flags.py adds it only for verified versions; jaxlib 0.11.2 aborts on it); (2) the exhaustive D1 pipeline with the
 # fused Pallas search over all 177 objects of the protocol set, one pass (compile included).
 cd "$(dirname "$0")/../../.."
 . jaxeval/bench/device_runs/env.sh  # the carried wheels on the path, $O, log
