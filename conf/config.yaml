@@ -45,4 +45,4 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [resume, progress, summary_print, dataset, hydra.verbose, compile_cache]
+        exclude_keys: [resume, progress, summary_print, dataset, hydra.verbose, compile_cache, xla_cpu_fast_compile]
