@@ -1,10 +1,11 @@
 """Process-level XLA options, set before the first computation initialises JAX's backends.
 
 One option today: ``--xla_cpu_use_fusion_emitters=false`` (XLA's older CPU fusion code generator).
-Measured on the 2-core CPU box (session 11): the default ``jaxeval`` run 151 -> 127 s cold (user time
-200 -> 162 s) with every verdict equal (MJX rollout tilts move by float32 noise), the tilt-gradient
-test's XLA compile 19.3 -> 13.4 s; but a compute-bound XLA kernel, the tiled brute-force Chamfer
-(``bench chamfer --pairs 8``), runs 1.9x slower. So it suits compile-bound work (the quick profile, the
+Measured on the 2-core CPU box in back-to-back pairs (session 11, PERFORMANCE.md): the tilt-gradient
+test's XLA compile 22 -> 14 s; a fresh-clone ``bash .ci/run`` 10:19 -> 8:14; the default ``jaxeval``
+run cold 2:38 -> 2:14 and 2:31 -> 2:07 with every verdict equal (a third pair, while the box slowed,
+2:45 -> 2:52); but a compute-bound XLA kernel, the tiled brute-force Chamfer (``bench chamfer
+--pairs 8``), runs 1.9x slower. So it suits compile-bound work (the quick profile, the
 tests), not long compute-bound CPU runs (``profile=paper`` turns it off).
 
 XLA aborts the process on an unknown flag, so the option is only added for jaxlib versions where it
@@ -35,8 +36,8 @@ def _jaxlib_version() -> str:
 def _backends_started() -> bool:
     import sys
 
-    xb = sys.modules.get("jax._src.xla_bridge")
-    return bool(xb is not None and getattr(xb, "_backends", None))
+    xb = sys.modules.get("jax._src.xla_bridge")  # not imported yet: nothing can have started
+    return bool(xb is not None and xb.backends_are_initialized())
 
 
 def cpu_fast_compile(enabled: bool = True) -> bool:

@@ -117,10 +117,10 @@ def test_importing_jaxeval_starts_no_jax_backend():
             "    try:\n        importlib.import_module(m)\n"
             "    except ImportError as e:\n        print('skip', m, e)\n"
             "from jax._src import xla_bridge as xb\n"
-            "print('BACKENDS', sorted(xb._backends))\n")
+            "print('BACKENDS', xb.backends_are_initialized())\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "BACKENDS []" in out.stdout, out.stdout[-2000:]
+    assert "BACKENDS False" in out.stdout, out.stdout[-2000:]
 
 
 def test_cpu_fast_compile_flag(monkeypatch):

@@ -124,10 +124,7 @@ def _pad_tris(tris: np.ndarray, mask: np.ndarray, size: int) -> tuple[np.ndarray
 
 def _bucket(n: int) -> int:
     """The hand collision kernel's face padding (its cost grows with it): the smallest 1024 * 2**k >= n."""
-    b = 1024
-    while b < n:
-        b *= 2
-    return b
+    return pow2_at_least(n, 1024)
 
 
 def _ray_bucket(n: int) -> int:
