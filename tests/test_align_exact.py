@@ -60,7 +60,7 @@ def test_exhaustive_winner_matches_float64_reference_paper_size(ycb, name):
 
 
 def test_device_engines_equal_host_engine(ycb):
-    """The jittable compacted loop (tiled brute force, uniform grid) gives every start the result of
+    """The jittable compacted loop (tiled brute force, uniform grid, the bounded Pallas kernel) gives every start the result of
     the host engine's pykdtree path (the same float32 jitted step, the same exact neighbours); the
     default host engine (numba k-d tree with certified re-use, float64 Kabsch sums and RMSE) gives
     every start the float64 scipy reference's RMSE and iteration count, and the float32 engines'
@@ -81,10 +81,17 @@ def test_device_engines_equal_host_engine(ycb):
     tree = A.icp_exhaustive_host(src, m, tgt, m, r0, t0, 60, REL_TOL, search="tree")
     np.testing.assert_allclose(np.asarray(tree[2]), np.asarray(host[2]), rtol=1e-5)
     assert np.max(np.abs(np.asarray(tree[3]) - np.asarray(host[3]))) <= 1
-    for nn in ("brute", "grid"):
-        dev = jax.jit(lambda a, b, nn=nn: A.icp_exhaustive_device(a, m, b, m, r0, t0, 60, REL_TOL, nn, block=5))(src, tgt)
-        np.testing.assert_allclose(np.asarray(dev[2]), np.asarray(tree[2]), rtol=1e-5, err_msg=nn)
-        np.testing.assert_array_equal(np.asarray(dev[3]), np.asarray(tree[3]), err_msg=nn)
+    dev = {}
+    for nn in ("brute", "grid", "pallas"):  # pallas: the tile-culling kernel bounded by previous neighbours
+        dev[nn] = jax.jit(lambda a, b, nn=nn: A.icp_exhaustive_device(a, m, b, m, r0, t0, 60, REL_TOL, nn, block=5,
+                                                                      with_stats=True))(src, tgt)
+        np.testing.assert_allclose(np.asarray(dev[nn][2]), np.asarray(tree[2]), rtol=1e-5, err_msg=nn)
+        np.testing.assert_array_equal(np.asarray(dev[nn][3]), np.asarray(tree[3]), err_msg=nn)
+    for k in range(4):  # the bounded search returns the brute force's neighbours: the same starts bitwise
+        np.testing.assert_array_equal(np.asarray(dev["pallas"][k]), np.asarray(dev["brute"][k]))
+    queries, candidates = float(dev["pallas"][4]), float(dev["pallas"][5])
+    assert queries == float(dev["brute"][4]) > 0 and float(dev["brute"][5]) == -1.0
+    assert 0 < candidates < queries * 400  # fewer candidates than the brute force's 400 per query
     assert len(set(np.asarray(host[3]).tolist())) > 1  # starts converge at different iterations
 
 

@@ -278,6 +278,56 @@ def test_pallas_argmin_matches_exact_neighbours(ycb):
     np.testing.assert_array_equal(np.asarray(iv), np.stack([idx, idx[::-1]]))
 
 
+def test_bounded_argmin_is_the_brute_force_answer(ycb):
+    """The tile-culling kernel (nn_bounded, Pallas interpreter) returns the plain fused kernel's and
+    cKDTree's neighbours for bounds from previous neighbours near and far, no bound, unordered and far
+    queries, masked references and queries; its tile counts show the culling works (a known answer:
+    exact previous neighbours cull more than perturbed ones, no bound evaluates every tile)."""
+    from scipy.spatial import cKDTree
+
+    from jaxeval.geometry import nn_bounded as NB
+    from jaxeval.geometry import nn_pallas as NP
+
+    g, _ = samples(ycb("025_mug"), 2000, 0)
+    q, _ = samples(ycb("025_mug"), 1000, 1)
+    rng = np.random.default_rng(0)
+    q = (q + rng.normal(scale=0.002, size=q.shape)).astype(np.float32)
+    mask = np.arange(2000) < 1900  # masked references are never chosen
+    tiles = NB.prepare(jnp.asarray(g), jnp.asarray(mask))
+    n_tiles = tiles.lo.shape[0]
+    tree = cKDTree(g[:1900].astype(np.float64))
+    order = np.asarray(NB.spatial_order(jnp.asarray(q), jnp.ones(1000, bool)))
+    qs = q[order]
+    full = np.asarray(NP.nn_index_pallas(jnp.asarray(qs), jnp.asarray(g), jnp.asarray(mask), interpret=True))
+    d_ref, i_ref = tree.query(qs.astype(np.float64))
+    near = tree.query(qs + rng.normal(scale=0.001, size=qs.shape))[1].astype(np.int32)  # previous neighbours
+    counts = {}
+    for name, prev in (("exact", i_ref.astype(np.int32)), ("near", near), ("none", None),
+                       ("seed", np.asarray(NB.seed(tiles, jnp.asarray(qs)))),
+                       ("far", rng.integers(0, 1900, 1000).astype(np.int32))):
+        idx, cnt = NB.search(tiles, jnp.asarray(qs), None if prev is None else jnp.asarray(prev), interpret=True)
+        idx = np.asarray(idx)
+        np.testing.assert_array_equal(idx, full, err_msg=name)
+        np.testing.assert_allclose(np.linalg.norm(qs - g[idx], axis=1), d_ref, rtol=0, atol=2e-7, err_msg=name)
+        counts[name] = float(np.asarray(cnt).mean())
+    assert counts["none"] == n_tiles and counts["exact"] < counts["near"] < counts["far"] <= n_tiles
+    assert counts["near"] < counts["seed"] < counts["none"]  # a first search bounded by tile representatives
+    assert counts["exact"] < 0.5 * n_tiles, counts  # 2,000 points: 63 tiles of 32; 10k points cull far more
+    # unordered queries, queries 30 cm away, masked queries (ignored), and no valid reference
+    inv = np.argsort(order)
+    i_un, _ = NB.search(tiles, jnp.asarray(q), jnp.asarray(near[inv]), interpret=True)
+    np.testing.assert_array_equal(np.asarray(i_un), full[inv])
+    far = qs + np.float32([0.3, 0.0, 0.0])
+    i_far, _ = NB.search(tiles, jnp.asarray(far), jnp.asarray(near), interpret=True)
+    np.testing.assert_array_equal(np.asarray(i_far), tree.query(far)[1])
+    qm = np.arange(1000) % 3 > 0
+    i_m, c_m = NB.search(tiles, jnp.asarray(qs), jnp.asarray(near), jnp.asarray(qm), interpret=True)
+    np.testing.assert_array_equal(np.asarray(i_m)[qm], full[qm])
+    assert float(np.asarray(c_m).mean()) <= counts["near"]
+    none = NB.search(NB.prepare(jnp.asarray(g), jnp.zeros(2000, bool)), jnp.asarray(qs[:40]), interpret=True)[0]
+    np.testing.assert_array_equal(np.asarray(none), 0)
+
+
 def test_chamfer_pallas_matches_ckdtree_float64_with_gradients(ycb):
     g, _ = samples(ycb("006_mustard_bottle"), 1500, 0)
     p, _ = samples(ycb("006_mustard_bottle"), 1200, 1)

@@ -189,15 +189,31 @@ def bench_align(args) -> dict:
                 t = statistics.median(_timeit(lambda: f(rec, gt, scale), args.repeat))
                 return f(rec, gt, scale), t, float("nan"), (l0, os.getloadavg()[0])
 
-            al, t_exh, c_exh, ld = run_one(exh, stats)
+            if not on_cpu:  # the device engine's search counts, from one eager call
+                A.align_single(rec, ones, gt, ones, config=exh.resolved(), scale=scale, stats=stats)
+            al, t_exh, c_exh, ld = run_one(exh)
             rows["jaxeval exhaustive"].append(t_exh)
+            if not on_cpu and exh.resolved(traced=True).nn_method == "pallas":  # A/B: the unbounded fused kernel
+                A.PALLAS_BOUNDED = False
+                try:
+                    al_p, t_p, _, _ = run_one(exh)
+                finally:
+                    A.PALLAS_BOUNDED = True
+                rows.setdefault("jaxeval exhaustive, unbounded fused kernel", []).append(t_p)
+                rec_o["exhaustive_unbounded"] = {"rmse": float(al_p.rmse), "start": int(al_p.start), "wall_s": t_p}
+                print(f"{name}/{probe} exhaustive, unbounded kernel: {t_p:.2f} s, rmse {float(al_p.rmse):.6e}, "
+                      f"start {int(al_p.start)}", flush=True)
             rec_o["exhaustive"] = {"rmse": float(al.rmse), "start": int(al.start), "wall_s": t_exh, "cpu_s": c_exh,
                                    "load1": ld}
             rmse_all = stats.pop("rmse_all", None)
             stats.pop("per_iteration", None)
             print(f"{name}/{probe} exhaustive: {t_exh:.1f} s (cpu {c_exh:.1f} s, load {ld[0]:.1f}/{ld[1]:.1f}), "
                   f"rmse {float(al.rmse):.6e}, start {int(al.start)}, {stats}", flush=True)
-            if stats:
+            if "candidates" in stats:  # device engine
+                rec_o["start_iterations"] = stats["queries"] / int(ones.sum())
+                if stats["candidates"] >= 0:
+                    rec_o["candidates_per_query"] = stats["candidates"] / stats["queries"]
+            elif stats:
                 nv = int(ones.sum())
                 pts = stats["steps"] * nv + args.starts * nv
                 rec_o["searched_share"] = stats["searched"] / pts  # point-iterations that ran a tree search
@@ -341,7 +357,17 @@ def bench_d1(args) -> dict:
     result = {"workload": "d1", "objects": n, "stages": [dataclasses.astuple(s_) for s_ in cfg.align.stages],
               "nn_blocks": os.environ.get("JAXEVAL_PALLAS_BLOCKS", "default"), "points": args.points, "starts": args.starts, "batch": batch,
               "unit": "seconds per object", "first_run_s_incl_compile": t_first, "probe_build_s": t_prep,
-              "cd_median": float(np.median(out["cd"]))}
+              "cd_median": float(np.median(out["cd"])),
+              "winners": [{"object": f"{it.object_id}/{it.probe}/{it.seed}", "start": int(out["align_start"][k]),
+                           "rmse": float(out["align_rmse"][k])} for k, it in enumerate(items)]}
+    if args.winners_from:  # the same protocol set run elsewhere (another engine, card or commit)
+        theirs = {w["object"]: w for w in json.load(open(args.winners_from))["winners"]}
+        mine = [w for w in result["winners"] if w["object"] in theirs]
+        rel = np.array([(w["rmse"] - theirs[w["object"]]["rmse"]) / theirs[w["object"]]["rmse"] for w in mine])
+        result["winners_vs"] = {"file": args.winners_from, "objects": len(mine),
+                                "same_start": int(sum(w["start"] == theirs[w["object"]]["start"] for w in mine)),
+                                "max_abs_rel_gap": float(np.max(np.abs(rel))) if len(rel) else None,
+                                "over_0p1pct": int(np.sum(np.abs(rel) > 1e-3))}
     sub = items[: args.ref_objects]
     if args.naive and sub:  # the same pipeline with XLA's tiled brute force
         ncfg = dataclasses.replace(cfg, align=dataclasses.replace(cfg.align, nn_method="brute"))
@@ -477,6 +503,7 @@ def main(argv=None) -> None:
                     "(default: AlignConfig's)")
     ap.add_argument("--exhaustive-from", default="", help="d1: reference per-start RMSEs from a schedule study "
                     "(same objects, samples and scales) instead of --check-exhaustive")
+    ap.add_argument("--winners-from", default="", help="d1: compare every winner with a bench_d1 JSON of the same set")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--models", default=os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))
     ap.add_argument("--out", default=None, help="JSON output path (default bench_<workload>.json)")

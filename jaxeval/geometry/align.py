@@ -493,66 +493,123 @@ def device_searcher(tgt, tgt_mask, nn_method: str, tile: int = DEFAULT_TILE):
     return searcher(tgt, tgt_mask, nn_method, tile)
 
 
+def _bounded_rows(src, src_mask, tgt, tgt_mask):
+    """The exhaustive engine's neighbour search with the fused Pallas kernel: ``rows(moved [B, n, 3],
+    prev [B, n] | None) -> (idx [B, n], candidates evaluated)``. Each start's points go to the kernel in
+    the source cloud's Morton order (padded per start to whole query blocks, so no program straddles two
+    starts) and are bounded by their previous neighbours (a first search: by ``nn_bounded.seed``); the
+    answer is the brute force's (``nn_bounded``)."""
+    from . import nn_bounded as NB
+
+    n = src.shape[0]
+    tiles = NB.prepare(tgt, tgt_mask)
+    order = NB.spatial_order(src, src_mask)
+    inv = jnp.argsort(order)
+    pad = (-n) % NB.BLOCK_Q
+    valid = jnp.pad(src_mask[order], (0, pad))
+    width = tiles.cols[0].shape[0] // tiles.lo.shape[0]
+    interpret = jax.default_backend() == "cpu"
+
+    def rows(moved, prev=None):
+        b = moved.shape[0]
+        q = jnp.pad(moved[:, order], ((0, 0), (0, pad), (0, 0))).reshape(-1, 3)
+        qm = jnp.broadcast_to(valid, (b, n + pad)).reshape(-1)
+        if prev is None:  # a first search: bounded by the nearest tile representative
+            p = NB.seed(tiles, q)
+        else:
+            p = jnp.pad(prev[:, order], ((0, 0), (0, pad)), constant_values=-1).reshape(-1)
+        idx, cnt = NB.search(tiles, q, p, qm, interpret=interpret)
+        evaluated = jnp.sum(jnp.where(qm, cnt, 0).astype(jnp.float32)) * width
+        return idx.reshape(b, n + pad)[:, :n][:, inv], evaluated
+
+    return rows
+
+
+# the device engine's search with nn_method="pallas": the bounded kernel (True) or the plain fused brute
+# force (JAXEVAL_PALLAS_BOUNDED=0, for A/B benchmarks; the same neighbours up to exact ties)
+PALLAS_BOUNDED = os.environ.get("JAXEVAL_PALLAS_BOUNDED", "1") != "0"
+
+
 def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float,
-                          nn_method: str = "grid", block: int = 64, tile: int = DEFAULT_TILE):
+                          nn_method: str = "grid", block: int = 64, tile: int = DEFAULT_TILE,
+                          with_stats: bool = False):
     """The exhaustive engine as one jittable loop: every iteration sorts the live starts to the front
     and runs the ICP step (``_fit`` -> search -> ``_rmse`` -> ``_accept``) on ``ceil(live / block)``
     blocks of ``block`` starts only, so converged starts leave the launch. The target's search
-    structure (``device_searcher``) is built once. Same arguments and returns as ``icp``."""
+    structure (``device_searcher``) is built once; with ``nn_method="pallas"`` each search is bounded by
+    the start's previous neighbours (``nn_bounded``). Same arguments and returns as ``icp``; with
+    ``with_stats`` also (queries searched, reference candidates evaluated) as float32 totals (the
+    candidates only for the bounded search, else -1)."""
     s_, n = r0.shape[0], src.shape[0]
     b = min(block, s_)
     nb_max = -(-s_ // b)
-    search = device_searcher(tgt, tgt_mask, nn_method, tile)
+    w = src_mask.astype(jnp.float32)
+    if nn_method == "pallas" and PALLAS_BOUNDED:
+        nn_rows = _bounded_rows(src, src_mask, tgt, tgt_mask)
+    else:
+        search = device_searcher(tgt, tgt_mask, nn_method, tile)
 
-    def nn_rows(moved):  # [B, n, 3] -> [B, n]
-        return search(moved.reshape(-1, 3)).reshape(moved.shape[:2])
+        def nn_rows(moved, prev=None):  # [B, n, 3] -> [B, n]
+            return search(moved.reshape(-1, 3)).reshape(moved.shape[:2]), jnp.float32(-1.0)
 
     def first(blk):  # initial correspondences of one block of starts
         rr, tt = blk
         moved = _move(src, rr, tt)
-        idx = nn_rows(moved)
-        return idx, _rmse(moved, tgt, idx, src_mask)
+        idx, ev = nn_rows(moved)
+        return idx, _rmse(moved, tgt, idx, src_mask), ev
 
     pad = nb_max * b - s_
     r_p = jnp.concatenate([r0, jnp.broadcast_to(jnp.eye(3, dtype=r0.dtype), (pad, 3, 3))]) if pad else r0
     t_p = jnp.concatenate([t0, jnp.zeros((pad, 3), t0.dtype)]) if pad else t0
-    idx0, rmse0 = jax.lax.map(first, (r_p.reshape(nb_max, b, 3, 3), t_p.reshape(nb_max, b, 3)))
+    idx0, rmse0, ev0 = jax.lax.map(first, (r_p.reshape(nb_max, b, 3, 3), t_p.reshape(nb_max, b, 3)))
+    counts = jnp.stack([jnp.sum(w) * nb_max * b, jnp.sum(ev0)])
     state = (jnp.int32(0), r_p, t_p, idx0.reshape(-1, n), rmse0.reshape(-1),
              jnp.arange(nb_max * b) >= s_, jnp.zeros(nb_max * b, jnp.int32))
 
     def one_block(j, carry):
-        st, order = carry
+        st, order, cnt = carry
         k, r, t, idx, rmse, done, iters = st
         ids = jax.lax.dynamic_slice(order, (j * b,), (b,))
         r_new, t_new, moved = _fit(src, src_mask, tgt, idx[ids])
-        idx_new = nn_rows(moved)
+        idx_new, ev = nn_rows(moved, idx[ids])
         sub = (k, r[ids], t[ids], idx[ids], rmse[ids], done[ids], iters[ids])
         _, r_s, t_s, idx_s, rmse_s, done_s, it_s = _accept(sub, r_new, t_new, idx_new,
                                                            _rmse(moved, tgt, idx_new, src_mask), rel_tol)
         st = (k, r.at[ids].set(r_s), t.at[ids].set(t_s), idx.at[ids].set(idx_s), rmse.at[ids].set(rmse_s),
               done.at[ids].set(done_s), iters.at[ids].set(it_s))
-        return st, order
+        return st, order, cnt + jnp.stack([jnp.sum(w) * b, ev])
 
-    def step(st):
+    def step(carry):
+        st, cnt = carry
         done = st[5]
         order = jnp.argsort(done, stable=True).astype(jnp.int32)  # live starts first
         n_blocks = (jnp.sum(~done) + b - 1) // b
-        st, _ = jax.lax.fori_loop(0, n_blocks, one_block, (st, order))
-        return (st[0] + 1,) + st[1:]
+        st, _, cnt = jax.lax.fori_loop(0, n_blocks, one_block, (st, order, cnt))
+        return (st[0] + 1,) + st[1:], cnt
 
-    state = jax.lax.while_loop(lambda st: (st[0] < max_iters) & ~jnp.all(st[5]), step, state)
+    state, counts = jax.lax.while_loop(lambda c: (c[0][0] < max_iters) & ~jnp.all(c[0][5]), step, (state, counts))
     _, r, t, _, rmse, _, iters = state
-    return r[:s_], t[:s_], rmse[:s_], iters[:s_]
+    out = r[:s_], t[:s_], rmse[:s_], iters[:s_]
+    if with_stats:
+        return out + (counts[0], counts[1] if nn_method == "pallas" and PALLAS_BOUNDED else jnp.float32(-1.0))
+    return out
 
 
 def icp_exhaustive(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, config: "AlignConfig",
                    stats=None):
     """The exhaustive engine with ``config``'s (resolved) backend: the host engine for the k-d tree
-    (eager only), else the jittable device engine (``nn_method="auto"`` on an accelerator: the grid)."""
+    (eager only), else the jittable device engine (``nn_method="auto"`` on a GPU: the bounded Pallas
+    kernel). ``stats`` (dict): the host engine's search counts, or the device engine's queries and
+    candidates evaluated (eager calls)."""
     if config.loop == "host":
         return icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters, rel_tol, stats)
-    return icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters, rel_tol, config.nn_method,
-                                 config.block, config.tile)
+    out = icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters, rel_tol, config.nn_method,
+                                config.block, config.tile, with_stats=stats is not None)
+    if stats is None:
+        return out
+    if not isinstance(out[4], jax.core.Tracer):  # eager callers (benchmarks): the search counts
+        stats.update(queries=float(out[4]), candidates=float(out[5]))
+    return out[:4]
 
 
 def select_candidates(rmse, r, k: int, dedupe_rad: float):

@@ -1,0 +1,81 @@
+"""Device check of the tile-culling kernel (``geometry/nn_bounded.py``) against the unbounded fused
+kernel (``geometry/nn_pallas.py``) on real YCB clouds, and a block-size sweep. Usage:
+``python3 jaxeval/bench/device_runs/bounded_check.py OUT.json`` (models from $JAXEVAL_YCB_MODELS).
+
+Query sets per object (10,000 target samples; 64 x 10,000 queries, one launch block of the engine):
+``near``: target samples of another seed plus 1 mm noise, each bounded by the neighbour of a 0.2 mm
+perturbed copy (late ICP iterations); ``start``: the scaled reconstruction under 64 of the 512 start
+rotations (a first search, bounded by ``nn_bounded.seed``). Prints and writes equality with the
+unbounded kernel, candidates per query and median milliseconds per launch."""
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxeval
+from jaxeval.bench import protocol as P
+from jaxeval.geometry import align as A
+from jaxeval.geometry import nn_bounded as NB
+from jaxeval.geometry import nn_pallas as NP
+
+
+def timed(fn, repeat=5):
+    jax.block_until_ready(fn())
+    ts = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(ts)
+
+
+def main(out_path):
+    cpu = jax.default_backend() == "cpu"  # a dry run here: the Pallas interpreter, a small case
+    n, s_ = (2_000, 2) if cpu else (10_000, 64)
+    models = P.load_models(os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))
+    rows = []
+    for name in ("024_bowl", "025_mug", "035_power_drill")[: 1 if cpu else None]:
+        mb = jaxeval.mesh_batch([models[name]])
+        g = jaxeval.sample_surface(mb, jax.random.key(0), n=n)[0].points[0]
+        q0 = jaxeval.sample_surface(mb, jax.random.key(1), n=n)[0].points[0]
+        m = jnp.ones(n, bool)
+        centre, cols = NP.prepare_ref(g, m)
+        order = NB.spatial_order(q0, m)
+        key = jax.random.key(2)
+        near = (q0[order][None] + 1e-3 * jax.random.normal(key, (s_, n, 3))).reshape(-1, 3)
+        pert = near + 2e-4 * jax.random.normal(jax.random.key(3), near.shape)
+        plain = jax.jit(lambda q: NP.argmin_prepared(q, centre, cols, interpret=cpu))
+        prev_near = plain(pert)
+        rots = A.quat_to_matrix(jnp.asarray(A.super_fibonacci(512), jnp.float32))[:: 512 // s_]
+        qc = q0[order] - q0.mean(0)
+        start = (jnp.einsum("sij,nj->sni", rots, qc) + g.mean(0)).reshape(-1, 3)
+        for bq, br, w in ((32, 32, 4), (64, 64, 4), (32, 64, 4), (64, 32, 4), (16, 32, 2), (32, 16, 2), (16, 16, 1))[: 2 if cpu else None]:
+            tiles = NB.prepare(g, m, br)
+            for label, q, prev in (("near", near, prev_near), ("start", start, None)):
+                p = NB.seed(tiles, q) if prev is None else prev
+                f = jax.jit(lambda q, p, bq=bq, w=w, tiles=tiles: NB.search(tiles, q, p, block_q=bq, num_warps=w, interpret=cpu))
+                try:
+                    idx, cnt = f(q, p)
+                    ref = plain(q)
+                    row = {"object": name, "set": label, "block_q": bq, "block_r": br, "warps": w,
+                           "equal_share": float(jnp.mean(idx == ref)),
+                           "candidates_per_query": float(jnp.mean(cnt)) * br,
+                           "ms_bounded": timed(lambda: f(q, p)), "ms_unbounded": timed(lambda: plain(q))}
+                    row["speedup"] = row["ms_unbounded"] / row["ms_bounded"]
+                except Exception as e:  # a block shape Triton refuses: recorded, the sweep goes on
+                    row = {"object": name, "set": label, "block_q": bq, "block_r": br, "warps": w, "error": repr(e)[:300]}
+                print(row, flush=True)
+                rows.append(row)
+    json.dump({"device": str(jax.devices()[0].device_kind), "jax": jax.__version__, "rows": rows},
+              open(out_path, "w"), indent=1)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])

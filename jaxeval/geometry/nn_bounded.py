@@ -1,0 +1,219 @@
+"""Fused exact nearest-neighbour argmin that skips reference tiles a per-query bound rules out (Pallas).
+
+The brute-force kernel of ``nn_pallas`` evaluates every (query, reference) pair. Inside an ICP loop
+each query already knows a valid reference point from the last iteration (its previous neighbour),
+so its nearest neighbour lies within ``ub = |q - r_prev|``. This kernel uses that:
+
+- **Tiles.** ``prepare`` sorts the valid reference points along a Morton (Z-order) curve and cuts
+  them into tiles of ``block_r`` consecutive points, each with its tight bounding box. Queries are
+  expected in a spatially coherent order too (``spatial_order`` of the source cloud: a rigid move
+  keeps it coherent), so the ``block_q`` queries of one program span a small box.
+- **Culling.** A program computes its queries' box and the largest bound ``B`` of its queries, then
+  walks the tiles and evaluates only those whose box is within ``B`` of the query box (one scalar test
+  per tile; the rest of the loop body is skipped for the whole program). Every point of a skipped
+  tile is farther than every query's bound, hence farther than its nearest neighbour.
+- **Same answer as the brute force, by construction.** The bound is inflated by a float32 rounding
+  term (``8 * 2^-23 * (|q| + max|r|)^2``, twice: the evaluated ``d' = |r|^2 - 2 q.r`` of any skipped
+  point then exceeds that of the true nearest neighbour) and the box test is shrunk by a relative
+  1e-6, so the minimum of the evaluated tiles is the minimum over all tiles: the index equals
+  ``nn_pallas``'s up to exact ties (which resolve to the lowest index in Morton order here, in
+  input order there). A query with no previous neighbour (``prev < 0``) has bound +inf and makes its
+  program evaluate every tile; a masked-out query (``query_mask`` False) takes no part in the box
+  or the bound, and its index is meaningless (0 when its whole program is masked).
+
+Per query the kernel also reports how many reference tiles its program evaluated (``tiles``), so
+``tiles * block_r`` is the candidates per query that the benchmarks report.
+
+Shapes: ref [M, 3] metres, ref_mask [M]; query [Q, 3], prev [Q] int32 (indices into ref, < 0: none),
+query_mask [Q] -> idx [Q] int32 into ref, tiles [Q] int32. Float32 throughout; no gradient flows
+through the index. On a CPU the kernel runs through the Pallas interpreter (tests only).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+
+from .nn_pallas import _compiler_params
+
+U32 = 2.0 ** -23  # float32 unit of least precision at 1
+SHRINK = 1.0 - 1e-6  # the box test's relative slack (the gap's own float32 rounding is ~4 ulp)
+
+
+def _env_blocks():
+    """(block_q, block_r, num_warps, num_stages); JAXEVAL_CULL_BLOCKS="32,32,4,1" overrides."""
+    try:
+        bq, br, w, ns = (int(x) for x in os.environ.get("JAXEVAL_CULL_BLOCKS", "").split(","))
+        return bq, br, w, ns
+    except ValueError:
+        return 32, 32, 4, 1
+
+
+BLOCK_Q, BLOCK_R, WARPS, STAGES = _env_blocks()
+
+
+def _spread10(v):
+    """uint32 [..] < 1024 -> its 10 bits spread to every third bit (Morton interleave)."""
+    v = v & 0x3FF
+    v = (v | (v << 16)) & 0x030000FF
+    v = (v | (v << 8)) & 0x0300F00F
+    v = (v | (v << 4)) & 0x030C30C3
+    v = (v | (v << 2)) & 0x09249249
+    return v
+
+
+def spatial_order(points, mask):
+    """points [N, 3], mask [N] -> order [N] int32: the valid points along a Morton curve of their
+    bounding box (10 bits per axis), then the masked ones. Invariant in meaning under rigid moves of
+    the cloud (consecutive entries stay close in space)."""
+    points = jax.lax.stop_gradient(points).astype(jnp.float32)
+    lo = jnp.min(jnp.where(mask[:, None], points, jnp.inf), 0)
+    hi = jnp.max(jnp.where(mask[:, None], points, -jnp.inf), 0)
+    ext = jnp.maximum(jnp.max(hi - lo), 1e-12)
+    cell = jnp.clip((points - lo) / ext * 1023.0, 0.0, 1023.0)
+    cell = jnp.where(mask[:, None], cell, 0.0).astype(jnp.uint32)
+    code = _spread10(cell[:, 0]) | (_spread10(cell[:, 1]) << 1) | (_spread10(cell[:, 2]) << 2)
+    code = jnp.where(mask, code, jnp.uint32(0xFFFFFFFF))
+    return jnp.argsort(code, stable=True).astype(jnp.int32)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Tiles:
+    """The reference side, built once per target cloud (``prepare``). centre [3]; ref_c [M, 3] the
+    reference centred, in input order (for the bounds); cols: (-2x, -2y, -2z, |r|^2) each [Mp] in
+    Morton order (masked and padding entries |r|^2 = +inf); lo, hi [T, 3] tile boxes (empty tiles:
+    lo = +inf, hi = -inf); orig [Mp] int32 input index of each sorted slot; rmax: max |r| (centred)."""
+
+    centre: jax.Array
+    ref_c: jax.Array
+    cols: tuple
+    lo: jax.Array
+    hi: jax.Array
+    orig: jax.Array
+    rmax: jax.Array
+
+
+def prepare(ref, ref_mask, block_r: int = BLOCK_R) -> Tiles:
+    """ref [M, 3] metres, ref_mask [M] -> ``Tiles`` with tiles of ``block_r`` Morton-consecutive points."""
+    ref = jax.lax.stop_gradient(ref).astype(jnp.float32)
+    w = ref_mask.astype(jnp.float32)
+    centre = jnp.sum(ref * w[:, None], 0) / jnp.maximum(jnp.sum(w), 1.0)
+    rc = jnp.where(ref_mask[:, None], ref - centre, 0.0)
+    order = spatial_order(rc, ref_mask)
+    m = ref.shape[0]
+    pad = (-m) % block_r
+    orig = jnp.pad(order, (0, pad))
+    valid = jnp.pad(ref_mask[order], (0, pad))
+    r = jnp.pad(rc[order], ((0, pad), (0, 0)))
+    r2 = jnp.where(valid, jnp.sum(r * r, -1), jnp.inf)
+    t = (m + pad) // block_r
+    rt, vt = r.reshape(t, block_r, 3), valid.reshape(t, block_r, 1)
+    lo = jnp.min(jnp.where(vt, rt, jnp.inf), 1)
+    hi = jnp.max(jnp.where(vt, rt, -jnp.inf), 1)
+    rmax = jnp.sqrt(jnp.max(jnp.where(ref_mask, jnp.sum(rc * rc, -1), 0.0)))
+    cols = (-2.0 * r[:, 0], -2.0 * r[:, 1], -2.0 * r[:, 2], r2)
+    return Tiles(centre, rc, cols, lo, hi, orig.astype(jnp.int32), rmax)
+
+
+def _kernel(qx_ref, qy_ref, qz_ref, qb_ref, rx_ref, ry_ref, rz_ref, r2_ref, lx_ref, ly_ref, lz_ref, hx_ref,
+            hy_ref, hz_ref, o_ref, c_ref, *, block_r: int, n_tiles: int):
+    block_q = o_ref.shape[0]
+    qx, qy, qz, qb = qx_ref[...], qy_ref[...], qz_ref[...], qb_ref[...]
+    use = qb >= 0.0
+    inf, ninf = jnp.float32(jnp.inf), jnp.float32(-jnp.inf)  # literals: Triton lowers no negated constant
+    lox, hix = jnp.min(jnp.where(use, qx, inf)), jnp.max(jnp.where(use, qx, ninf))
+    loy, hiy = jnp.min(jnp.where(use, qy, inf)), jnp.max(jnp.where(use, qy, ninf))
+    loz, hiz = jnp.min(jnp.where(use, qz, inf)), jnp.max(jnp.where(use, qz, ninf))
+    bound = jnp.max(jnp.where(use, qb, ninf))  # no query in use: -inf, every tile skipped
+    qxc, qyc, qzc = qx[:, None], qy[:, None], qz[:, None]
+
+    def tile(j, carry):
+        gx = jnp.maximum(jnp.maximum(lx_ref[j] - hix, lox - hx_ref[j]), 0.0)
+        gy = jnp.maximum(jnp.maximum(ly_ref[j] - hiy, loy - hy_ref[j]), 0.0)
+        gz = jnp.maximum(jnp.maximum(lz_ref[j] - hiz, loz - hz_ref[j]), 0.0)
+        near = (gx * gx + gy * gy + gz * gz) * SHRINK <= bound
+
+        def evaluate(c):
+            best, bj, cnt = c
+            sl = pl.ds(pl.multiple_of(j * block_r, block_r), block_r)
+            d = r2_ref[sl][None, :] + qxc * rx_ref[sl][None, :] + qyc * ry_ref[sl][None, :] \
+                + qzc * rz_ref[sl][None, :]
+            return jnp.minimum(d, best), jnp.where(d < best, j, bj), cnt + 1
+
+        return jax.lax.cond(near, evaluate, lambda c: c, carry)
+
+    best0 = jnp.full((block_q, block_r), jnp.inf, jnp.float32)
+    bj0 = jnp.zeros((block_q, block_r), jnp.int32)
+    best, bj, cnt = jax.lax.fori_loop(0, n_tiles, tile, (best0, bj0, jnp.int32(0)))
+    col = jax.lax.broadcasted_iota(jnp.int32, (block_q, block_r), 1)
+    m = jnp.min(best, axis=1)
+    got = jnp.min(jnp.where(best == m[:, None], bj * block_r + col, jnp.int32(2 ** 30)), axis=1)
+    o_ref[...] = jnp.where(got == 2 ** 30, 0, got)
+    c_ref[...] = jnp.full((block_q,), cnt, jnp.int32)
+
+
+def seed(tiles: Tiles, query):
+    """A previous neighbour for queries that have none: query [Q, 3] -> prev [Q] int32, the input index of
+    the nearest *tile representative* (each tile's first point; one [Q, T] brute force, T = M / block_r),
+    so a first search is bounded too (by about a tile's size). Any valid point gives a valid bound, so the
+    product's precision (TF32 on GPUs) only changes how tight it is."""
+    qc = jax.lax.stop_gradient(query).astype(jnp.float32) - tiles.centre
+    block_r = tiles.cols[0].shape[0] // tiles.lo.shape[0]
+    first = jnp.arange(tiles.lo.shape[0]) * block_r
+    rep = tiles.ref_c[tiles.orig[first]]
+    ok = jnp.isfinite(tiles.cols[3][first])  # a tile's first slot is valid iff the tile has a valid point
+    d = jnp.where(ok[None, :], jnp.sum(rep * rep, -1)[None, :] - 2.0 * qc @ rep.T, jnp.inf)
+    return jnp.where(jnp.any(ok), tiles.orig[first][jnp.argmin(d, 1)], -1).astype(jnp.int32)
+
+
+def bounds(tiles: Tiles, qc, prev, query_mask):
+    """Squared search bound [Q] for centred queries qc [Q, 3]: |qc - r_prev|^2 inflated by the float32
+    rounding terms (module docstring); +inf without a previous neighbour, -1 for masked queries."""
+    diff = qc - tiles.ref_c[jnp.maximum(prev, 0)]
+    ub2 = jnp.sum(diff * diff, -1)
+    qn = jnp.sqrt(jnp.sum(qc * qc, -1))
+    err = 8.0 * U32 * (qn + tiles.rmax) ** 2
+    b = ub2 * (1.0 + 1e-5) + 2.0 * err + 1e-30
+    b = jnp.where(prev >= 0, b, jnp.inf)
+    return jnp.where(query_mask, b, -1.0)
+
+
+@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "num_stages", "interpret"))
+def search(tiles: Tiles, query, prev=None, query_mask=None, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
+           num_stages: int = STAGES, interpret: bool = False):
+    """query [Q, 3] metres (spatially ordered for speed, see ``spatial_order``); prev [Q] int32 a valid
+    reference index per query or < 0 (None: all < 0, the plain brute force); query_mask [Q] bool
+    (None: all) -> (idx [Q] int32 into the input reference, tiles [Q] int32 evaluated by its program)."""
+    query = jax.lax.stop_gradient(query).astype(jnp.float32)
+    n = query.shape[0]
+    prev = jnp.full((n,), -1, jnp.int32) if prev is None else prev.astype(jnp.int32)
+    query_mask = jnp.ones((n,), bool) if query_mask is None else query_mask
+    block_r = tiles.cols[0].shape[0] // tiles.lo.shape[0]
+    n_tiles = tiles.lo.shape[0]
+    qc = query - tiles.centre
+    qb = bounds(tiles, qc, prev, query_mask)
+    pad = (-n) % block_q
+    qc = jnp.pad(qc, ((0, pad), (0, 0)))
+    qb = jnp.pad(qb, (0, pad), constant_values=-1.0)
+    npad = n + pad
+    qspec = pl.BlockSpec((block_q,), lambda i: (i,))
+    rspec = pl.BlockSpec((tiles.cols[0].shape[0],), lambda i: (0,))
+    tspec = pl.BlockSpec((n_tiles,), lambda i: (0,))
+    extra = {} if interpret else {"compiler_params": _compiler_params(num_warps, num_stages)}
+    sidx, cnt = pl.pallas_call(
+        functools.partial(_kernel, block_r=block_r, n_tiles=n_tiles),
+        grid=(npad // block_q,),
+        in_specs=[qspec] * 4 + [rspec] * 4 + [tspec] * 6,
+        out_specs=(qspec, qspec),
+        out_shape=(jax.ShapeDtypeStruct((npad,), jnp.int32), jax.ShapeDtypeStruct((npad,), jnp.int32)),
+        interpret=interpret,
+        name="nn_argmin_bounded",
+        **extra,
+    )(qc[:, 0], qc[:, 1], qc[:, 2], qb, *tiles.cols, tiles.lo[:, 0], tiles.lo[:, 1], tiles.lo[:, 2],
+      tiles.hi[:, 0], tiles.hi[:, 1], tiles.hi[:, 2])
+    return tiles.orig[sidx[:n]], cnt[:n]
