@@ -2,14 +2,15 @@
 # iterated at full resolution to the convergence test (100 iterations, rel_tol 1e-5). Nothing is
 # pruned; converged starts leave the launch, so the cost follows the live starts (README "Alignment").
 # CPU: k-d tree host engine (points whose neighbour cannot have changed are not searched again);
-# accelerators: the jittable compacted loop over the uniform-grid search (geometry/grid_nn.py).
+# GPUs: the jittable compacted loop with the fused Pallas argmin bounded by each point's previous
+# neighbour (geometry/nn_bounded.py: reference tiles that cannot hold the neighbour are skipped).
 n_starts: 512
 rel_tol: 1.0e-5
 dedupe_deg: 0.0
 scale_from: vertices
 estimate_scale: true
 tile: 1024
-nn_method: auto            # auto (kdtree on CPU; grid for this engine on accelerators) | brute | kdtree | pallas | grid
+nn_method: auto            # auto (kdtree on CPU; pallas, bounded, on GPUs) | brute | kdtree | pallas | grid
 engine: exhaustive         # exhaustive | coarse_to_fine | auto (exhaustive iff one full-resolution stage)
 block: 64                  # device loop: live starts per block of the compacted launch
 stages:
