@@ -338,17 +338,24 @@ def bench_d1(args) -> dict:
     models = P.load_models(args.models)
     t0 = time.perf_counter()
     items = P.protocol_set(models, args.objects)
+    positions, gt_seeds = None, None
+    if args.items:  # a slice of the set, e.g. 0:177:4, with the whole set's samples (winners comparable)
+        if args.ref_objects or args.check_exhaustive or args.exhaustive_from or args.naive:
+            raise SystemExit("--items compares winners only (no --ref-objects, --check-exhaustive, --exhaustive-from, --naive)")
+        gt_seeds = {g: i for i, g in enumerate(sorted({it.object_id for it in items}))}
+        positions = list(range(len(items)))[slice(*[int(x) if x else None for x in args.items.split(":")])]
+        items = [items[k] for k in positions]
     t_prep = time.perf_counter() - t0
     cfg = accuracy.D1Config(n_points=args.points, align=_align_config(args))
     batch = args.batch or auto_batch_size(cfg, len(items))
     rows, mem = {}, {}
     t0 = time.perf_counter()
-    out = P.d1_pipeline(items, cfg, batch)
+    out = P.d1_pipeline(items, cfg, batch, positions, gt_seeds)
     t_first = time.perf_counter() - t0
     warm = []
     for _ in range(args.repeat):
         t0 = time.perf_counter()
-        out = P.d1_pipeline(items, cfg, batch)
+        out = P.d1_pipeline(items, cfg, batch, positions, gt_seeds)
         warm.append(time.perf_counter() - t0)
     n = len(items)
     # --repeat 0: only the first call, compile included (a device call too short for two passes)
@@ -503,6 +510,7 @@ def main(argv=None) -> None:
                     "(default: AlignConfig's)")
     ap.add_argument("--exhaustive-from", default="", help="d1: reference per-start RMSEs from a schedule study "
                     "(same objects, samples and scales) instead of --check-exhaustive")
+    ap.add_argument("--items", default="", help="d1: only this slice start:stop:step of the protocol set")
     ap.add_argument("--winners-from", default="", help="d1: compare every winner with a bench_d1 JSON of the same set")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--models", default=os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))

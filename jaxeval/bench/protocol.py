@@ -83,14 +83,18 @@ def score_set(rec: list[np.ndarray], gt: list[np.ndarray], cfg: accuracy.D1Confi
     return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
 
 
-def d1_pipeline(items: list[Item], cfg: accuracy.D1Config, batch: int) -> dict:
-    """Sampling (ground truth once per object id) + scoring of every item, on the device."""
+def d1_pipeline(items: list[Item], cfg: accuracy.D1Config, batch: int, positions=None, gt_seeds=None) -> dict:
+    """Sampling (ground truth once per object id) + scoring of every item, on the device. Sample seeds:
+    1000 + the item's position in the protocol set (``positions``, default 0..n-1) and, for the ground
+    truth, ``gt_seeds[object_id]`` (default: its rank among the items' object ids), so a slice of the set
+    gets the samples the whole set gets."""
     gt_ids = sorted({it.object_id for it in items})
-    gsm = sample_set([next(it.gt for it in items if it.object_id == g) for g in gt_ids],
-                     list(range(len(gt_ids))), cfg, batch)
+    seeds = list(range(len(gt_ids))) if gt_seeds is None else [gt_seeds[g] for g in gt_ids]
+    gsm = sample_set([next(it.gt for it in items if it.object_id == g) for g in gt_ids], seeds, cfg, batch)
     where = {g: i for i, g in enumerate(gt_ids)}
     gi = np.array([where[it.object_id] for it in items])
-    rsm = sample_set([it.rec for it in items], [1000 + k for k in range(len(items))], cfg, batch)
+    positions = range(len(items)) if positions is None else positions
+    rsm = sample_set([it.rec for it in items], [1000 + k for k in positions], cfg, batch)
     return score_set(rsm, [a[gi] for a in gsm], cfg, batch)
 
 
