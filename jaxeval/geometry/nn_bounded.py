@@ -8,20 +8,22 @@ so its nearest neighbour lies within ``ub = |q - r_prev|``. This kernel uses tha
   them into tiles of ``block_r`` consecutive points, each with its tight bounding box. Queries are
   expected in a spatially coherent order too (``spatial_order`` of the source cloud: a rigid move
   keeps it coherent), so the ``block_q`` queries of one program span a small box.
-- **Culling.** A program computes its queries' box and the largest bound ``B`` of its queries, then
-  walks the tiles and evaluates only those whose box is within ``B`` of the query box (one scalar test
-  per tile; the rest of the loop body is skipped for the whole program). Every point of a skipped
-  tile is farther than every query's bound, hence farther than its nearest neighbour.
+- **Culling.** Before the kernel, XLA computes for every program (``block_q`` consecutive queries)
+  its queries' box and their largest bound ``B``, tests every tile's box against it (a [programs,
+  tiles] test) and compacts the tiles within ``B`` into a list per program (``tile_lists``). The
+  kernel walks only its list, in increasing tile order (a dynamic trip count; no per-tile branch
+  or scalar test inside it). Every point of an unlisted tile is farther than every query's bound,
+  hence farther than its nearest neighbour.
 - **Same answer as the brute force, by construction.** The bound is inflated by a float32 rounding
   term (``8 * 2^-23 * (|q| + max|r|)^2``, twice: the evaluated ``d' = |r|^2 - 2 q.r`` of any skipped
   point then exceeds that of the true nearest neighbour) and the box test is shrunk by a relative
-  1e-6, so the minimum of the evaluated tiles is the minimum over all tiles: the index equals
+  1e-6, so the minimum of the listed tiles is the minimum over all tiles: the index equals
   ``nn_pallas``'s up to exact ties (which resolve to the lowest index in Morton order here, in
   input order there). A query with no previous neighbour (``prev < 0``) has bound +inf and makes its
-  program evaluate every tile; a masked-out query (``query_mask`` False) takes no part in the box
-  or the bound, and its index is meaningless (0 when its whole program is masked).
+  program list every tile; a masked-out query (``query_mask`` False) takes no part in the box
+  or the bound, and its index is meaningless.
 
-Per query the kernel also reports how many reference tiles its program evaluated (``tiles``), so
+``search`` also reports per query how many reference tiles its program evaluated (``tiles``), so
 ``tiles * block_r`` is the candidates per query that the benchmarks report.
 
 Shapes: ref [M, 3] metres, ref_mask [M]; query [Q, 3], prev [Q] int32 (indices into ref, < 0: none),
@@ -120,41 +122,45 @@ def prepare(ref, ref_mask, block_r: int = BLOCK_R) -> Tiles:
     return Tiles(centre, rc, cols, lo, hi, orig.astype(jnp.int32), rmax)
 
 
-def _kernel(qx_ref, qy_ref, qz_ref, qb_ref, rx_ref, ry_ref, rz_ref, r2_ref, lx_ref, ly_ref, lz_ref, hx_ref,
-            hy_ref, hz_ref, o_ref, c_ref, *, block_r: int, n_tiles: int):
+def _kernel(qx_ref, qy_ref, qz_ref, n_ref, lst_ref, rx_ref, ry_ref, rz_ref, r2_ref, o_ref, *, block_r: int):
+    """One program: its ``block_q`` queries against the ``n`` tiles listed for it (increasing order)."""
     block_q = o_ref.shape[0]
-    qx, qy, qz, qb = qx_ref[...], qy_ref[...], qz_ref[...], qb_ref[...]
-    use = qb >= 0.0
-    inf, ninf = jnp.float32(jnp.inf), jnp.float32(-jnp.inf)  # literals: Triton lowers no negated constant
-    lox, hix = jnp.min(jnp.where(use, qx, inf)), jnp.max(jnp.where(use, qx, ninf))
-    loy, hiy = jnp.min(jnp.where(use, qy, inf)), jnp.max(jnp.where(use, qy, ninf))
-    loz, hiz = jnp.min(jnp.where(use, qz, inf)), jnp.max(jnp.where(use, qz, ninf))
-    bound = jnp.max(jnp.where(use, qb, ninf))  # no query in use: -inf, every tile skipped
-    qxc, qyc, qzc = qx[:, None], qy[:, None], qz[:, None]
+    qx, qy, qz = qx_ref[...][:, None], qy_ref[...][:, None], qz_ref[...][:, None]
 
-    def tile(j, carry):
-        gx = jnp.maximum(jnp.maximum(lx_ref[j] - hix, lox - hx_ref[j]), 0.0)
-        gy = jnp.maximum(jnp.maximum(ly_ref[j] - hiy, loy - hy_ref[j]), 0.0)
-        gz = jnp.maximum(jnp.maximum(lz_ref[j] - hiz, loz - hz_ref[j]), 0.0)
-        near = (gx * gx + gy * gy + gz * gz) * SHRINK <= bound
-
-        def evaluate(c):
-            best, bj, cnt = c
-            sl = pl.ds(pl.multiple_of(j * block_r, block_r), block_r)
-            d = r2_ref[sl][None, :] + qxc * rx_ref[sl][None, :] + qyc * ry_ref[sl][None, :] \
-                + qzc * rz_ref[sl][None, :]
-            return jnp.minimum(d, best), jnp.where(d < best, j, bj), cnt + 1
-
-        return jax.lax.cond(near, evaluate, lambda c: c, carry)
+    def tile(k, carry):
+        best, bj = carry
+        j = lst_ref[k]
+        sl = pl.ds(pl.multiple_of(j * block_r, block_r), block_r)
+        d = r2_ref[sl][None, :] + qx * rx_ref[sl][None, :] + qy * ry_ref[sl][None, :] + qz * rz_ref[sl][None, :]
+        return jnp.minimum(d, best), jnp.where(d < best, j, bj)
 
     best0 = jnp.full((block_q, block_r), jnp.inf, jnp.float32)
     bj0 = jnp.zeros((block_q, block_r), jnp.int32)
-    best, bj, cnt = jax.lax.fori_loop(0, n_tiles, tile, (best0, bj0, jnp.int32(0)))
+    best, bj = jax.lax.fori_loop(0, n_ref[0], tile, (best0, bj0))
     col = jax.lax.broadcasted_iota(jnp.int32, (block_q, block_r), 1)
     m = jnp.min(best, axis=1)
-    got = jnp.min(jnp.where(best == m[:, None], bj * block_r + col, jnp.int32(2 ** 30)), axis=1)
-    o_ref[...] = jnp.where(got == 2 ** 30, 0, got)
-    c_ref[...] = jnp.full((block_q,), cnt, jnp.int32)
+    o_ref[...] = jnp.min(jnp.where(best == m[:, None], bj * block_r + col, jnp.int32(2 ** 30)), axis=1)
+
+
+def tile_lists(tiles: Tiles, qc, qb, block_q: int):
+    """Which tiles each program evaluates (XLA, before the kernel): qc [Q, 3] centred queries and qb [Q]
+    bounds, Q a multiple of ``block_q`` -> (count [P] int32, lists [P, T] int32: the first ``count``
+    entries are the tiles, in increasing order, whose box lies within the program's largest bound of
+    its queries' box; P = Q / block_q programs). Masked queries (bound < 0) take no part."""
+    p = qc.shape[0] // block_q
+    t = tiles.lo.shape[0]
+    q = qc.reshape(p, block_q, 3)
+    b = qb.reshape(p, block_q)
+    use = (b >= 0.0)[..., None]
+    lo = jnp.min(jnp.where(use, q, jnp.inf), 1)
+    hi = jnp.max(jnp.where(use, q, -jnp.inf), 1)
+    bound = jnp.max(jnp.where(use[..., 0], b, -jnp.inf), 1)  # no query in use: -inf, no tile
+    gap = jnp.maximum(jnp.maximum(tiles.lo[None] - hi[:, None], lo[:, None] - tiles.hi[None]), 0.0)
+    near = jnp.sum(gap * gap, -1) * SHRINK <= bound[:, None]  # [P, T]
+    slot = jnp.where(near, jnp.cumsum(near, 1, dtype=jnp.int32) - 1, t)  # t: out of range, dropped
+    lists = jnp.zeros((p, t), jnp.int32).at[jnp.arange(p)[:, None], slot].set(
+        jnp.broadcast_to(jnp.arange(t, dtype=jnp.int32), (p, t)), mode="drop")
+    return jnp.sum(near, 1, dtype=jnp.int32), lists
 
 
 def seed(tiles: Tiles, query):
@@ -201,19 +207,20 @@ def search(tiles: Tiles, query, prev=None, query_mask=None, *, block_q: int = BL
     qc = jnp.pad(qc, ((0, pad), (0, 0)))
     qb = jnp.pad(qb, (0, pad), constant_values=-1.0)
     npad = n + pad
+    count, lists = tile_lists(tiles, qc, qb, block_q)
+    per_query = jnp.repeat(count, block_q)
     qspec = pl.BlockSpec((block_q,), lambda i: (i,))
+    lspec = pl.BlockSpec((n_tiles,), lambda i: (i,))
     rspec = pl.BlockSpec((tiles.cols[0].shape[0],), lambda i: (0,))
-    tspec = pl.BlockSpec((n_tiles,), lambda i: (0,))
     extra = {} if interpret else {"compiler_params": _compiler_params(num_warps, num_stages)}
-    sidx, cnt = pl.pallas_call(
-        functools.partial(_kernel, block_r=block_r, n_tiles=n_tiles),
+    sidx = pl.pallas_call(
+        functools.partial(_kernel, block_r=block_r),
         grid=(npad // block_q,),
-        in_specs=[qspec] * 4 + [rspec] * 4 + [tspec] * 6,
-        out_specs=(qspec, qspec),
-        out_shape=(jax.ShapeDtypeStruct((npad,), jnp.int32), jax.ShapeDtypeStruct((npad,), jnp.int32)),
+        in_specs=[qspec] * 4 + [lspec] + [rspec] * 4,
+        out_specs=qspec,
+        out_shape=jax.ShapeDtypeStruct((npad,), jnp.int32),
         interpret=interpret,
         name="nn_argmin_bounded",
         **extra,
-    )(qc[:, 0], qc[:, 1], qc[:, 2], qb, *tiles.cols, tiles.lo[:, 0], tiles.lo[:, 1], tiles.lo[:, 2],
-      tiles.hi[:, 0], tiles.hi[:, 1], tiles.hi[:, 2])
-    return tiles.orig[sidx[:n]], cnt[:n]
+    )(qc[:, 0], qc[:, 1], qc[:, 2], per_query, lists.reshape(-1), *tiles.cols)
+    return tiles.orig[sidx[:n]], per_query[:n]
