@@ -1,0 +1,45 @@
+"""The float64 scipy exhaustive reference (``bench.protocol.scipy_pipeline``: every start to the
+convergence test, cKDTree on all cores) on a slice of the 177-object protocol set, one JSON line per
+object as it finishes (so a timeout keeps what ran). Samples as ``bench d1 --items`` draws them
+(seeds by position in the whole set); compare with a ``bench d1`` JSON's ``winners`` afterwards.
+
+    python3 jaxeval/bench/device_runs/ref_winners.py 0:177:16 OUT.jsonl
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+import jax
+import numpy as np
+
+from jaxeval.bench import protocol as P
+from jaxeval.geometry import align as A
+from jaxeval.metrics import accuracy
+
+
+def main(items_slice: str, out_path: str):
+    models = P.load_models(os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))
+    items = P.protocol_set(models, 177)
+    gt_rank = {g: i for i, g in enumerate(sorted({it.object_id for it in items}))}
+    positions = list(range(len(items)))[slice(*[int(x) if x else None for x in items_slice.split(":")])]
+    cfg = accuracy.D1Config(n_points=10_000, align=A.AlignConfig(n_starts=512, stages=(A.Stage(0, 0, 100, 1),)))
+    with open(out_path, "a") as f:
+        for k in positions:
+            it = items[k]
+            g = P.sample_set([it.gt], [gt_rank[it.object_id]], cfg, 1)
+            r = P.sample_set([it.rec], [1000 + k], cfg, 1)
+            scale = float(A.scale_from_sigmas(jax.numpy.asarray(g[3][0]), jax.numpy.asarray(r[3][0])))
+            t0 = time.perf_counter()
+            ref = P.scipy_pipeline(r[0][0], g[0][0], scale, cfg.align)
+            row = {"object": f"{it.object_id}/{it.probe}/{it.seed}", "position": k, "start": ref["start"],
+                   "rmse": ref["rmse"], "seconds": time.perf_counter() - t0, "backend": jax.default_backend()}
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+            print(row, flush=True)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], sys.argv[2])
