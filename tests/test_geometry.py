@@ -328,6 +328,31 @@ def test_bounded_argmin_is_the_brute_force_answer(ycb):
     np.testing.assert_array_equal(np.asarray(none), 0)
 
 
+def test_pallas_kernels_lower_to_triton_without_a_gpu():
+    """Both fused kernels (unbounded and bounded) lower to a Triton custom call for CUDA on this CPU
+    machine (cross-platform lowering), vmapped as the batched D1 pipeline runs them: a Triton lowering
+    regression (an unsupported op in a kernel) fails here, not on the first GPU call."""
+    import re
+
+    from jaxeval.geometry import nn_bounded as NB
+    from jaxeval.geometry import nn_pallas as NP
+
+    ref, q = jax.ShapeDtypeStruct((2, 4000, 3), jnp.float32), jax.ShapeDtypeStruct((2, 9000, 3), jnp.float32)
+    prev = jax.ShapeDtypeStruct((2, 9000), jnp.int32)
+    m = jnp.ones(4000, bool)
+
+    def bounded(r, q, p):
+        return NB.search(NB.prepare(r, m), q, p)
+
+    def plain(r, q, p):
+        c, cols = NP.prepare_ref(r, m)
+        return NP.argmin_prepared(q, c, cols)
+
+    for f in (bounded, plain):
+        text = jax.jit(jax.vmap(f)).trace(ref, q, prev).lower(lowering_platforms=("cuda",)).as_text()
+        assert "__gpu$xla.gpu.triton" in set(re.findall(r"custom_call @([\w$.]+)", text)), f.__name__
+
+
 def test_chamfer_pallas_matches_ckdtree_float64_with_gradients(ycb):
     g, _ = samples(ycb("006_mustard_bottle"), 1500, 0)
     p, _ = samples(ycb("006_mustard_bottle"), 1200, 1)
