@@ -92,6 +92,9 @@ def test_device_engines_equal_host_engine(ycb):
     queries, candidates = float(dev["pallas"][4]), float(dev["pallas"][5])
     assert queries == float(dev["brute"][4]) > 0 and float(dev["brute"][5]) == -1.0
     assert 0 < candidates < queries * 400  # fewer candidates than the brute force's 400 per query
+    counted = jax.jit(lambda a, b: A.icp_exhaustive_device(a, m, b, m, r0, t0, 60, REL_TOL, "brute", block=5,
+                                                           with_stats=True, count_bounded=True))(src, tgt)
+    assert float(counted[5]) == candidates  # the XLA-only count is what the kernel evaluated
     assert len(set(np.asarray(host[3]).tolist())) > 1  # starts converge at different iterations
 
 

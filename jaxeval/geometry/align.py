@@ -493,12 +493,14 @@ def device_searcher(tgt, tgt_mask, nn_method: str, tile: int = DEFAULT_TILE):
     return searcher(tgt, tgt_mask, nn_method, tile)
 
 
-def _bounded_rows(src, src_mask, tgt, tgt_mask):
+def _bounded_rows(src, src_mask, tgt, tgt_mask, search=None):
     """The exhaustive engine's neighbour search with the fused Pallas kernel: ``rows(moved [B, n, 3],
     prev [B, n] | None) -> (idx [B, n], candidates evaluated)``. Each start's points go to the kernel in
     the source cloud's Morton order (padded per start to whole query blocks, so no program straddles two
     starts) and are bounded by their previous neighbours (a first search: by ``nn_bounded.seed``); the
-    answer is the brute force's (``nn_bounded``)."""
+    answer is the brute force's (``nn_bounded``). ``search`` (a ``device_searcher``): its answers
+    instead, with the tiles the bounded kernel *would* evaluate on the same queries counted (XLA only:
+    candidates per query on a CPU, where the kernel runs only through the slow Pallas interpreter)."""
     from . import nn_bounded as NB
 
     n = src.shape[0]
@@ -518,7 +520,10 @@ def _bounded_rows(src, src_mask, tgt, tgt_mask):
             p = NB.seed(tiles, q)
         else:
             p = jnp.pad(prev[:, order], ((0, 0), (0, pad)), constant_values=-1).reshape(-1)
-        idx, cnt = NB.search(tiles, q, p, qm, interpret=interpret)
+        if search is None:
+            idx, cnt = NB.search(tiles, q, p, qm, interpret=interpret)
+        else:
+            idx, cnt = search(q), NB.tiles_evaluated(tiles, q, p, qm)
         evaluated = jnp.sum(jnp.where(qm, cnt, 0).astype(jnp.float32)) * width
         return idx.reshape(b, n + pad)[:, :n][:, inv], evaluated
 
@@ -532,20 +537,23 @@ PALLAS_BOUNDED = os.environ.get("JAXEVAL_PALLAS_BOUNDED", "1") != "0"
 
 def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float,
                           nn_method: str = "grid", block: int = 64, tile: int = DEFAULT_TILE,
-                          with_stats: bool = False):
+                          with_stats: bool = False, count_bounded: bool = False):
     """The exhaustive engine as one jittable loop: every iteration sorts the live starts to the front
     and runs the ICP step (``_fit`` -> search -> ``_rmse`` -> ``_accept``) on ``ceil(live / block)``
     blocks of ``block`` starts only, so converged starts leave the launch. The target's search
     structure (``device_searcher``) is built once; with ``nn_method="pallas"`` each search is bounded by
     the start's previous neighbours (``nn_bounded``). Same arguments and returns as ``icp``; with
     ``with_stats`` also (queries searched, reference candidates evaluated) as float32 totals (the
-    candidates only for the bounded search, else -1)."""
+    candidates only for the bounded search, else -1; ``count_bounded``: also for another ``nn_method``,
+    counting what the bounded kernel would evaluate on the same queries)."""
     s_, n = r0.shape[0], src.shape[0]
     b = min(block, s_)
     nb_max = -(-s_ // b)
     w = src_mask.astype(jnp.float32)
-    if nn_method == "pallas" and PALLAS_BOUNDED:
-        nn_rows = _bounded_rows(src, src_mask, tgt, tgt_mask)
+    bounded = (nn_method == "pallas" and PALLAS_BOUNDED) or count_bounded
+    if bounded:
+        other = None if nn_method == "pallas" and PALLAS_BOUNDED else device_searcher(tgt, tgt_mask, nn_method, tile)
+        nn_rows = _bounded_rows(src, src_mask, tgt, tgt_mask, other)
     else:
         search = device_searcher(tgt, tgt_mask, nn_method, tile)
 
@@ -591,7 +599,7 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
     _, r, t, _, rmse, _, iters = state
     out = r[:s_], t[:s_], rmse[:s_], iters[:s_]
     if with_stats:
-        return out + (counts[0], counts[1] if nn_method == "pallas" and PALLAS_BOUNDED else jnp.float32(-1.0))
+        return out + (counts[0], counts[1] if bounded else jnp.float32(-1.0))
     return out
 
 

@@ -189,25 +189,40 @@ def bounds(tiles: Tiles, qc, prev, query_mask):
     return jnp.where(query_mask, b, -1.0)
 
 
+def _plan(tiles: Tiles, query, prev, query_mask, block_q: int):
+    """(centred queries padded to whole programs [Qp, 3], count [P], lists [P, T]) for ``search``."""
+    query = jax.lax.stop_gradient(query).astype(jnp.float32)
+    n = query.shape[0]
+    prev = jnp.full((n,), -1, jnp.int32) if prev is None else prev.astype(jnp.int32)
+    query_mask = jnp.ones((n,), bool) if query_mask is None else query_mask
+    qc = query - tiles.centre
+    qb = bounds(tiles, qc, prev, query_mask)
+    pad = (-n) % block_q
+    qc = jnp.pad(qc, ((0, pad), (0, 0)))
+    qb = jnp.pad(qb, (0, pad), constant_values=-1.0)
+    count, lists = tile_lists(tiles, qc, qb, block_q)
+    return qc, count, lists
+
+
+@functools.partial(jax.jit, static_argnames=("block_q",))
+def tiles_evaluated(tiles: Tiles, query, prev=None, query_mask=None, *, block_q: int = BLOCK_Q):
+    """[Q] int32: the tiles ``search`` would evaluate for each query's program, without searching (XLA
+    only; the benchmarks' candidates per query where the kernel cannot run, e.g. on a CPU)."""
+    _, count, _ = _plan(tiles, query, prev, query_mask, block_q)
+    return jnp.repeat(count, block_q)[: query.shape[0]]
+
+
 @functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "num_stages", "interpret"))
 def search(tiles: Tiles, query, prev=None, query_mask=None, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
            num_stages: int = STAGES, interpret: bool = False):
     """query [Q, 3] metres (spatially ordered for speed, see ``spatial_order``); prev [Q] int32 a valid
     reference index per query or < 0 (None: all < 0, the plain brute force); query_mask [Q] bool
     (None: all) -> (idx [Q] int32 into the input reference, tiles [Q] int32 evaluated by its program)."""
-    query = jax.lax.stop_gradient(query).astype(jnp.float32)
     n = query.shape[0]
-    prev = jnp.full((n,), -1, jnp.int32) if prev is None else prev.astype(jnp.int32)
-    query_mask = jnp.ones((n,), bool) if query_mask is None else query_mask
     block_r = tiles.cols[0].shape[0] // tiles.lo.shape[0]
     n_tiles = tiles.lo.shape[0]
-    qc = query - tiles.centre
-    qb = bounds(tiles, qc, prev, query_mask)
-    pad = (-n) % block_q
-    qc = jnp.pad(qc, ((0, pad), (0, 0)))
-    qb = jnp.pad(qb, (0, pad), constant_values=-1.0)
-    npad = n + pad
-    count, lists = tile_lists(tiles, qc, qb, block_q)
+    qc, count, lists = _plan(tiles, query, prev, query_mask, block_q)
+    npad = qc.shape[0]
     per_query = jnp.repeat(count, block_q)
     qspec = pl.BlockSpec((block_q,), lambda i: (i,))
     lspec = pl.BlockSpec((n_tiles,), lambda i: (i,))
