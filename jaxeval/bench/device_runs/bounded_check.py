@@ -56,7 +56,7 @@ def main(out_path):
         rots = A.quat_to_matrix(jnp.asarray(A.super_fibonacci(512), jnp.float32))[:: 512 // s_]
         qc = q0[order] - q0.mean(0)
         start = (jnp.einsum("sij,nj->sni", rots, qc) + g.mean(0)).reshape(-1, 3)
-        sweep = ((32, 32, 4), (64, 64, 4), (32, 64, 4), (64, 32, 4), (16, 32, 2), (32, 16, 2), (16, 16, 1))
+        sweep = ((32, 32, 4), (64, 64, 4), (32, 64, 4), (64, 32, 4), (16, 32, 2), (32, 16, 2), (16, 16, 1), (8, 8, 1))
         for bq, br, w in sweep[: 2 if cpu or name != "024_bowl" else None]:  # the full sweep on the bowl only
             tiles = NB.prepare(g, m, br)
             for label, q, prev in (("near", near, prev_near), ("start", start, None)):
