@@ -3,7 +3,7 @@ convergence test, cKDTree on all cores) on a slice of the 177-object protocol se
 object as it finishes (so a timeout keeps what ran). Samples as ``bench d1 --items`` draws them
 (seeds by position in the whole set); compare with a ``bench d1`` JSON's ``winners`` afterwards.
 
-    python3 jaxeval/bench/device_runs/ref_winners.py 0:177:16 OUT.jsonl
+    python3 jaxeval/bench/device_runs/ref_winners.py 0:177:16 OUT.jsonl [POINTS STARTS]   # 10,000 x 512
 """
 from __future__ import annotations
 
@@ -20,12 +20,12 @@ from jaxeval.geometry import align as A
 from jaxeval.metrics import accuracy
 
 
-def main(items_slice: str, out_path: str):
+def main(items_slice: str, out_path: str, points: int = 10_000, starts: int = 512):
     models = P.load_models(os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))
     items = P.protocol_set(models, 177)
     gt_rank = {g: i for i, g in enumerate(sorted({it.object_id for it in items}))}
     positions = list(range(len(items)))[slice(*[int(x) if x else None for x in items_slice.split(":")])]
-    cfg = accuracy.D1Config(n_points=10_000, align=A.AlignConfig(n_starts=512, stages=(A.Stage(0, 0, 100, 1),)))
+    cfg = accuracy.D1Config(n_points=points, align=A.AlignConfig(n_starts=starts, stages=(A.Stage(0, 0, 100, 1),)))
     with open(out_path, "a") as f:
         for k in positions:
             it = items[k]
@@ -42,4 +42,4 @@ def main(items_slice: str, out_path: str):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2])
+    main(sys.argv[1], sys.argv[2], *[int(x) for x in sys.argv[3:5]])
