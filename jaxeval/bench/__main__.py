@@ -191,7 +191,7 @@ def bench_align(args) -> dict:
 
             if not on_cpu:  # the device engine's search counts, from one eager call
                 A.align_single(rec, ones, gt, ones, config=exh.resolved(), scale=scale, stats=stats)
-            al, t_exh, c_exh, ld = run_one(exh)
+            al, t_exh, c_exh, ld = run_one(exh, stats if on_cpu else None)
             rows["jaxeval exhaustive"].append(t_exh)
             if not on_cpu and exh.resolved(traced=True).nn_method == "pallas":  # A/B: the unbounded fused kernel
                 A.PALLAS_BOUNDED = False
