@@ -28,18 +28,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from ..types import to_device
+from .timing import timeit as _timeit
 
 WORKLOADS = ("chamfer", "align", "d1")
-
-
-def _timeit(fn, repeat: int) -> list[float]:
-    jax.block_until_ready(fn())  # compile + warm up
-    out = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        out.append(time.perf_counter() - t0)
-    return out
 
 
 def _peak_bytes() -> int | None:

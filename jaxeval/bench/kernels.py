@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import time
 
 import jax
 import jax.numpy as jnp
@@ -22,16 +21,11 @@ from ..geometry import align as A
 from ..geometry import nn as NN
 from ..geometry import nn_pallas as NP
 from ..types import to_device
+from .timing import timeit
 
 
 def _t(fn, repeat=5):
-    jax.block_until_ready(fn())
-    ts = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+    return statistics.median(timeit(fn, repeat))
 
 
 def main(argv=None) -> None:

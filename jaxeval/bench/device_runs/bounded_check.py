@@ -13,7 +13,6 @@ import json
 import os
 import statistics
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -21,19 +20,15 @@ import numpy as np
 
 import jaxeval
 from jaxeval.bench import protocol as P
+from jaxeval.bench.timing import timeit
 from jaxeval.geometry import align as A
 from jaxeval.geometry import nn_bounded as NB
 from jaxeval.geometry import nn_pallas as NP
 
 
 def timed(fn, repeat=5):
-    jax.block_until_ready(fn())
-    ts = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(ts)
+    """Median milliseconds per call."""
+    return 1e3 * statistics.median(timeit(fn, repeat))
 
 
 def main(out_path):
