@@ -509,7 +509,6 @@ def _bounded_rows(src, src_mask, tgt, tgt_mask, search=None):
     inv = jnp.argsort(order)
     pad = (-n) % NB.BLOCK_Q
     valid = jnp.pad(src_mask[order], (0, pad))
-    width = tiles.cols[0].shape[0] // tiles.lo.shape[0]
     interpret = jax.default_backend() == "cpu"
 
     def rows(moved, prev=None):
@@ -524,7 +523,7 @@ def _bounded_rows(src, src_mask, tgt, tgt_mask, search=None):
             idx, cnt = NB.search(tiles, q, p, qm, interpret=interpret)
         else:
             idx, cnt = search(q), NB.tiles_evaluated(tiles, q, p, qm)
-        evaluated = jnp.sum(jnp.where(qm, cnt, 0).astype(jnp.float32)) * width
+        evaluated = jnp.sum(jnp.where(qm, cnt, 0).astype(jnp.float32)) * tiles.block_r
         return idx.reshape(b, n + pad)[:, :n][:, inv], evaluated
 
     return rows

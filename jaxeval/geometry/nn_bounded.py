@@ -99,6 +99,11 @@ class Tiles:
     orig: jax.Array
     rmax: jax.Array
 
+    @property
+    def block_r(self) -> int:
+        """Points per tile (static: from the shapes)."""
+        return self.cols[0].shape[0] // self.lo.shape[0]
+
 
 def prepare(ref, ref_mask, block_r: int = BLOCK_R) -> Tiles:
     """ref [M, 3] metres, ref_mask [M] -> ``Tiles`` with tiles of ``block_r`` Morton-consecutive points."""
@@ -169,8 +174,7 @@ def seed(tiles: Tiles, query):
     so a first search is bounded too (by about a tile's size). Any valid point gives a valid bound, so the
     product's precision (TF32 on GPUs) only changes how tight it is."""
     qc = jax.lax.stop_gradient(query).astype(jnp.float32) - tiles.centre
-    block_r = tiles.cols[0].shape[0] // tiles.lo.shape[0]
-    first = jnp.arange(tiles.lo.shape[0]) * block_r
+    first = jnp.arange(tiles.lo.shape[0]) * tiles.block_r
     rep = tiles.ref_c[tiles.orig[first]]
     ok = jnp.isfinite(tiles.cols[3][first])  # a tile's first slot is valid iff the tile has a valid point
     d = jnp.where(ok[None, :], jnp.sum(rep * rep, -1)[None, :] - 2.0 * qc @ rep.T, jnp.inf)
@@ -219,7 +223,6 @@ def search(tiles: Tiles, query, prev=None, query_mask=None, *, block_q: int = BL
     reference index per query or < 0 (None: all < 0, the plain brute force); query_mask [Q] bool
     (None: all) -> (idx [Q] int32 into the input reference, tiles [Q] int32 evaluated by its program)."""
     n = query.shape[0]
-    block_r = tiles.cols[0].shape[0] // tiles.lo.shape[0]
     n_tiles = tiles.lo.shape[0]
     qc, count, lists = _plan(tiles, query, prev, query_mask, block_q)
     npad = qc.shape[0]
@@ -229,7 +232,7 @@ def search(tiles: Tiles, query, prev=None, query_mask=None, *, block_q: int = BL
     rspec = pl.BlockSpec((tiles.cols[0].shape[0],), lambda i: (0,))
     extra = {} if interpret else {"compiler_params": _compiler_params(num_warps, num_stages)}
     sidx = pl.pallas_call(
-        functools.partial(_kernel, block_r=block_r),
+        functools.partial(_kernel, block_r=tiles.block_r),
         grid=(npad // block_q,),
         in_specs=[qspec] * 4 + [lspec] + [rspec] * 4,
         out_specs=qspec,
