@@ -22,11 +22,27 @@ _ICP_BYTES = 4 * 2 + 12 * 3 + 16
 _SAFETY = 2.0
 
 
+def _bounded_bytes(starts: int, block: int, n: int) -> int:
+    """The exhaustive device engine's bounded search (``geometry.nn_bounded``): per launch block of
+    ``block`` starts a [programs, tiles] list with its box test and prefix sum (~16 bytes an entry), and
+    with certified re-use (``align.PALLAS_CERTIFY``) the memo of every start's points (position and
+    bound, 16 bytes a point)."""
+    from .geometry import align as A
+    from .geometry import nn_bounded as NB
+
+    if not A.PALLAS_BOUNDED:
+        return 0
+    per_start = -(-n // NB.BLOCK_Q) * NB.BLOCK_Q
+    lists = block * per_start // NB.BLOCK_Q * -(-n // NB.BLOCK_R) * 16
+    return lists + (starts * per_start * 16 if A.PALLAS_CERTIFY else 0)
+
+
 def d1_bytes_per_item(cfg) -> int:
     """Peak device bytes of one item of ``accuracy.score_kernel`` (a ``D1Config``): the largest ICP
     stage (starts in x source points x ``_ICP_BYTES``), the brute-force distance tile when the
-    neighbour search is the tiled XLA one (``tile x n_target`` float32), the samples, times a 2x
-    safety factor."""
+    neighbour search is the tiled XLA one (``tile x n_target`` float32), the bounded Pallas search's
+    tile lists and certificate memo in the exhaustive engine (``_bounded_bytes``), the samples, times a
+    2x safety factor."""
     from .geometry.nn import traced_method
 
     a = cfg.align
@@ -42,6 +58,8 @@ def d1_bytes_per_item(cfg) -> int:
             b += min(a.tile, s_in * ns) * nt * 4 * 2
         peak = max(peak, b)
         s_in = min(st.keep, s_in)
+    if nn == "pallas" and a.engine_resolved() == "exhaustive":
+        peak += _bounded_bytes(a.n_starts, min(a.block, a.n_starts), n)
     samples = 2 * n * 3 * 4 * 4  # points + normals of both clouds, and copies
     chamfer = (min(a.tile, n) * n * 4 * 2) if nn == "brute" else 4 * n * 8
     return int(_SAFETY * (max(peak, chamfer) + samples))

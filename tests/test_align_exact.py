@@ -95,6 +95,17 @@ def test_device_engines_equal_host_engine(ycb):
     counted = jax.jit(lambda a, b: A.icp_exhaustive_device(a, m, b, m, r0, t0, 60, REL_TOL, "brute", block=5,
                                                            with_stats=True, count_bounded=True))(src, tgt)
     assert float(counted[5]) == candidates  # the XLA-only count is what the kernel evaluated
+    # certified re-use: the same starts bitwise, fewer points searched and candidates evaluated; the XLA
+    # count path again counts exactly what the kernel did
+    cert = jax.jit(lambda a, b: A.icp_exhaustive_device(a, m, b, m, r0, t0, 60, REL_TOL, "pallas", block=5,
+                                                        with_stats=True, certify=True))(src, tgt)
+    for k in range(4):
+        np.testing.assert_array_equal(np.asarray(cert[k]), np.asarray(dev["brute"][k]))
+    assert float(cert[4]) == queries and float(dev["pallas"][6]) == queries
+    assert 0 < float(cert[6]) < 0.7 * queries and 0 < float(cert[5]) < candidates, [float(x) for x in cert[4:]]
+    counted = jax.jit(lambda a, b: A.icp_exhaustive_device(a, m, b, m, r0, t0, 60, REL_TOL, "brute", block=5,
+                                                           with_stats=True, count_bounded=True, certify=True))(src, tgt)
+    assert [float(x) for x in counted[4:]] == [float(x) for x in cert[4:]]
     assert len(set(np.asarray(host[3]).tolist())) > 1  # starts converge at different iterations
 
 

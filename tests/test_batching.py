@@ -35,6 +35,20 @@ def test_memory_in_use_and_exhaustive_schedule_shrink_the_batch():
     assert busy < free
     exh = dataclasses.replace(GPU, align=AlignConfig.exhaustive(nn_method="pallas"))
     assert batching.d1_bytes_per_item(exh) > batching.d1_bytes_per_item(GPU)
+    # the bounded search's tile lists (64 starts x 313 blocks x 313 tiles, ~16 B each), and the certificate
+    # memo of all 512 x 10,016 points (16 B each) when certified re-use is on
+    from jaxeval.geometry import align as A
+
+    lists = 64 * 313 * 313 * 16
+    assert batching._bounded_bytes(512, 64, 10_000) == lists
+    was = A.PALLAS_CERTIFY
+    try:
+        A.PALLAS_CERTIFY = True
+        assert batching._bounded_bytes(512, 64, 10_000) == lists + 512 * 10_016 * 16
+        assert batching.d1_bytes_per_item(exh) == batching.d1_bytes_per_item(
+            dataclasses.replace(exh, align=dataclasses.replace(exh.align, nn_method="grid"))) + 2 * (lists + 512 * 10_016 * 16)
+    finally:
+        A.PALLAS_CERTIFY = was
     assert batching.auto_batch_size(exh, stats=[card(24)]) <= free
     # the tiled XLA brute force holds tile x M distances per item on top
     brute = dataclasses.replace(GPU, align=AlignConfig(nn_method="brute"))

@@ -328,6 +328,54 @@ def test_bounded_argmin_is_the_brute_force_answer(ycb):
     np.testing.assert_array_equal(np.asarray(none), 0)
 
 
+def test_bounded_second_minimum_and_certificate(ycb):
+    """The bounded kernel's second minimum (``search(second=True)``, Pallas interpreter) is a lower bound
+    on every other reference point's squared distance, tight to float32 rounding where the program's
+    bound does not cap it (known answer: cKDTree's second neighbour); the XLA count path returns the same
+    bits; and a certified query keeps cKDTree's nearest neighbour after any move (none wrongly certified
+    over moves from 10 um to 1 cm, nearly all certified at 10 um, none after a 1 cm move)."""
+    from scipy.spatial import cKDTree
+
+    from jaxeval.geometry import nn_bounded as NB
+
+    g, _ = samples(ycb("025_mug"), 2000, 0)
+    q, _ = samples(ycb("025_mug"), 1000, 1)
+    rng = np.random.default_rng(0)
+    q = (q + rng.normal(scale=0.002, size=q.shape)).astype(np.float32)
+    mask = np.arange(2000) < 1900
+    tiles = NB.prepare(jnp.asarray(g), jnp.asarray(mask))
+    qs = q[np.asarray(NB.spatial_order(jnp.asarray(q), jnp.ones(1000, bool)))]
+    tree = cKDTree(g[:1900].astype(np.float64))
+    d, i = tree.query(qs.astype(np.float64), k=2)
+    near = tree.query(qs + rng.normal(scale=0.001, size=qs.shape))[1].astype(np.int32)
+    plain = NB.search(tiles, jnp.asarray(qs), jnp.asarray(near), interpret=True)
+    idx, cnt, others = NB.search(tiles, jnp.asarray(qs), jnp.asarray(near), interpret=True, second=True)
+    np.testing.assert_array_equal(np.asarray(idx), np.asarray(plain[0]))
+    np.testing.assert_array_equal(np.asarray(cnt), np.asarray(plain[1]))
+    np.testing.assert_array_equal(np.asarray(idx), i[:, 0])
+    ratio = np.asarray(others, np.float64) / d[:, 1] ** 2
+    assert np.all(ratio <= 1.0) and np.median(ratio) > 0.99 and np.min(ratio) > 0.1, np.percentile(ratio, [0, 50])
+    cnt_x, others_x = NB.tiles_evaluated(tiles, jnp.asarray(qs), jnp.asarray(near), None, idx, second=True)
+    np.testing.assert_array_equal(np.asarray(cnt_x), np.asarray(cnt))
+    np.testing.assert_array_equal(np.asarray(others_x), np.asarray(others))
+    shares = []
+    for scale in (1e-5, 1e-4, 5e-4, 2e-3, 1e-2):
+        moved = (qs + rng.normal(scale=scale, size=qs.shape)).astype(np.float32)
+        ok = np.asarray(NB.certified(tiles, jnp.asarray(moved), idx, jnp.asarray(qs), others))
+        truth = tree.query(moved.astype(np.float64))[1]
+        assert not np.any(ok & (truth != np.asarray(idx))), scale
+        shares.append(ok.mean())
+    assert shares[0] > 0.9 and all(a >= b for a, b in zip(shares, shares[1:])) and shares[-1] < 0.01, shares
+    # a query moved onto another reference point is not certified; with one valid reference, every one is
+    onto = g[np.asarray(idx)[::-1]]
+    assert not np.any(np.asarray(NB.certified(tiles, jnp.asarray(onto), idx, jnp.asarray(qs), others))
+                      & (np.asarray(idx)[::-1] != np.asarray(idx)))
+    one = NB.prepare(jnp.asarray(g), jnp.arange(2000) == 7)
+    i1, _, o1 = NB.search(one, jnp.asarray(qs[:64]), None, interpret=True, second=True)
+    assert np.all(np.asarray(i1) == 7) and np.all(np.isinf(np.asarray(o1)))
+    assert np.all(np.asarray(NB.certified(one, jnp.asarray(qs[:64] + 0.05), i1, jnp.asarray(qs[:64]), o1)))
+
+
 def test_pallas_kernels_lower_to_triton_without_a_gpu():
     """Both fused kernels (unbounded and bounded) lower to a Triton custom call for CUDA on this CPU
     machine (cross-platform lowering), vmapped as the batched D1 pipeline runs them: a Triton lowering
@@ -344,11 +392,14 @@ def test_pallas_kernels_lower_to_triton_without_a_gpu():
     def bounded(r, q, p):
         return NB.search(NB.prepare(r, m), q, p)
 
+    def bounded_second(r, q, p):  # the variant that keeps a second minimum (certified re-use)
+        return NB.search(NB.prepare(r, m), q, p, second=True)
+
     def plain(r, q, p):
         c, cols = NP.prepare_ref(r, m)
         return NP.argmin_prepared(q, c, cols)
 
-    for f in (bounded, plain):
+    for f in (bounded, bounded_second, plain):
         text = jax.jit(jax.vmap(f)).trace(ref, q, prev).lower(lowering_platforms=("cuda",)).as_text()
         assert "__gpu$xla.gpu.triton" in set(re.findall(r"custom_call @([\w$.]+)", text)), f.__name__
 

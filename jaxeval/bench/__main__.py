@@ -194,6 +194,19 @@ def bench_align(args) -> dict:
                 rec_o["exhaustive_unbounded"] = {"rmse": float(al_p.rmse), "start": int(al_p.start), "wall_s": t_p}
                 print(f"{name}/{probe} exhaustive, unbounded kernel: {t_p:.2f} s, rmse {float(al_p.rmse):.6e}, "
                       f"start {int(al_p.start)}", flush=True)
+                # and C: the bounded kernel with certified re-use (A.PALLAS_CERTIFY), its counts from one eager call
+                A.PALLAS_CERTIFY, was = True, A.PALLAS_CERTIFY
+                try:
+                    st_c = {}
+                    A.align_single(rec, ones, gt, ones, config=exh.resolved(), scale=scale, stats=st_c)
+                    al_c, t_c, _, _ = run_one(exh)
+                finally:
+                    A.PALLAS_CERTIFY = was
+                rows.setdefault("jaxeval exhaustive, bounded + certified re-use", []).append(t_c)
+                rec_o["exhaustive_certified"] = {"rmse": float(al_c.rmse), "start": int(al_c.start), "wall_s": t_c,
+                                                 "searched_share": st_c["searched"] / st_c["queries"],
+                                                 "candidates_per_query": st_c["candidates"] / st_c["queries"]}
+                print(f"{name}/{probe} exhaustive, certified re-use: {rec_o['exhaustive_certified']}", flush=True)
             rec_o["exhaustive"] = {"rmse": float(al.rmse), "start": int(al.start), "wall_s": t_exh, "cpu_s": c_exh,
                                    "load1": ld}
             rmse_all = stats.pop("rmse_all", None)
@@ -204,6 +217,7 @@ def bench_align(args) -> dict:
                 rec_o["start_iterations"] = stats["queries"] / int(ones.sum())
                 if stats["candidates"] >= 0:
                     rec_o["candidates_per_query"] = stats["candidates"] / stats["queries"]
+                    rec_o["searched_share"] = stats["searched"] / stats["queries"]
             elif stats:
                 nv = int(ones.sum())
                 pts = stats["steps"] * nv + args.starts * nv

@@ -493,14 +493,20 @@ def device_searcher(tgt, tgt_mask, nn_method: str, tile: int = DEFAULT_TILE):
     return searcher(tgt, tgt_mask, nn_method, tile)
 
 
-def _bounded_rows(src, src_mask, tgt, tgt_mask, search=None):
+def _bounded_rows(src, src_mask, tgt, tgt_mask, search=None, certify: bool = False):
     """The exhaustive engine's neighbour search with the fused Pallas kernel: ``rows(moved [B, n, 3],
-    prev [B, n] | None) -> (idx [B, n], candidates evaluated)``. Each start's points go to the kernel in
-    the source cloud's Morton order (padded per start to whole query blocks, so no program straddles two
-    starts) and are bounded by their previous neighbours (a first search: by ``nn_bounded.seed``); the
-    answer is the brute force's (``nn_bounded``). ``search`` (a ``device_searcher``): its answers
-    instead, with the tiles the bounded kernel *would* evaluate on the same queries counted (XLA only:
-    candidates per query on a CPU, where the kernel runs only through the slow Pallas interpreter)."""
+    prev [B, n] | None, memo) -> (idx [B, n], candidates evaluated, queries searched, memo)``. Each
+    start's points go to the kernel in the source cloud's Morton order (padded per start to whole query
+    blocks, so no program straddles two starts) and are bounded by their previous neighbours (a first
+    search: by ``nn_bounded.seed``); the answer is the brute force's (``nn_bounded``).
+    ``certify``: ``memo`` (per start and padded slot: the centred position of the point's last search
+    [B, np, 3] and that search's bound on every other point [B, np]; None without) lets a point whose
+    move since its last search cannot have changed its neighbour keep it unsearched
+    (``nn_bounded.certified``); it takes no part in its block's box or bound, and a block of only such
+    points evaluates no tile. Without ``certify`` the memo is None.
+    ``search`` (a ``device_searcher``): its answers instead, with the tiles the bounded kernel *would*
+    evaluate on the same queries counted (XLA only: candidates per query on a CPU, where the kernel
+    runs only through the slow Pallas interpreter)."""
     from . import nn_bounded as NB
 
     n = src.shape[0]
@@ -511,7 +517,7 @@ def _bounded_rows(src, src_mask, tgt, tgt_mask, search=None):
     valid = jnp.pad(src_mask[order], (0, pad))
     interpret = jax.default_backend() == "cpu"
 
-    def rows(moved, prev=None):
+    def rows(moved, prev=None, memo=None):
         b = moved.shape[0]
         q = jnp.pad(moved[:, order], ((0, 0), (0, pad), (0, 0))).reshape(-1, 3)
         qm = jnp.broadcast_to(valid, (b, n + pad)).reshape(-1)
@@ -519,12 +525,28 @@ def _bounded_rows(src, src_mask, tgt, tgt_mask, search=None):
             p = NB.seed(tiles, q)
         else:
             p = jnp.pad(prev[:, order], ((0, 0), (0, pad)), constant_values=-1).reshape(-1)
+        use = qm
+        if certify and memo is not None:
+            use = qm & ~NB.certified(tiles, q, p, memo[0].reshape(-1, 3), memo[1].reshape(-1))
         if search is None:
-            idx, cnt = NB.search(tiles, q, p, qm, interpret=interpret)
+            got = NB.search(tiles, q, p, use, interpret=interpret, second=certify)
         else:
-            idx, cnt = search(q), NB.tiles_evaluated(tiles, q, p, qm)
+            idx = search(q)
+            got = (idx,) + ((NB.tiles_evaluated(tiles, q, p, use, idx, second=True)) if certify else
+                            (NB.tiles_evaluated(tiles, q, p, use),))
+        idx, cnt = got[0], got[1]
         evaluated = jnp.sum(jnp.where(qm, cnt, 0).astype(jnp.float32)) * tiles.block_r
-        return idx.reshape(b, n + pad)[:, :n][:, inv], evaluated
+        searched = jnp.sum(use.astype(jnp.float32))
+        new_memo = None
+        if certify:
+            qc = (q - tiles.centre).reshape(b, n + pad, 3)
+            u = use.reshape(b, n + pad)
+            others = got[2].reshape(b, n + pad)
+            if memo is not None:
+                idx = jnp.where(use, idx, p)
+                qc, others = jnp.where(u[..., None], qc, memo[0]), jnp.where(u, others, memo[1])
+            new_memo = (qc, others)
+        return idx.reshape(b, n + pad)[:, :n][:, inv], evaluated, searched, new_memo
 
     return rows
 
@@ -532,73 +554,86 @@ def _bounded_rows(src, src_mask, tgt, tgt_mask, search=None):
 # the device engine's search with nn_method="pallas": the bounded kernel (True) or the plain fused brute
 # force (JAXEVAL_PALLAS_BOUNDED=0, for A/B benchmarks; the same neighbours up to exact ties)
 PALLAS_BOUNDED = os.environ.get("JAXEVAL_PALLAS_BOUNDED", "1") != "0"
+# ... and whether it skips points whose neighbour a certificate proves unchanged (JAXEVAL_PALLAS_CERTIFY=1;
+# the same neighbours; off until a GPU measures it: the kernel then also keeps a second minimum)
+PALLAS_CERTIFY = os.environ.get("JAXEVAL_PALLAS_CERTIFY", "0") == "1"
 
 
 def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float,
                           nn_method: str = "grid", block: int = 64, tile: int = DEFAULT_TILE,
-                          with_stats: bool = False, count_bounded: bool = False):
+                          with_stats: bool = False, count_bounded: bool = False, certify: bool | None = None):
     """The exhaustive engine as one jittable loop: every iteration sorts the live starts to the front
     and runs the ICP step (``_fit`` -> search -> ``_rmse`` -> ``_accept``) on ``ceil(live / block)``
     blocks of ``block`` starts only, so converged starts leave the launch. The target's search
     structure (``device_searcher``) is built once; with ``nn_method="pallas"`` each search is bounded by
-    the start's previous neighbours (``nn_bounded``). Same arguments and returns as ``icp``; with
-    ``with_stats`` also (queries searched, reference candidates evaluated) as float32 totals (the
-    candidates only for the bounded search, else -1; ``count_bounded``: also for another ``nn_method``,
-    counting what the bounded kernel would evaluate on the same queries)."""
+    the start's previous neighbours (``nn_bounded``), and with ``certify`` (None: ``PALLAS_CERTIFY``)
+    points whose neighbour provably did not change are not searched (``_bounded_rows``). Same arguments
+    and returns as ``icp``; with ``with_stats`` also (point-iterations, reference candidates evaluated,
+    queries searched) as float32 totals (the candidates only for the bounded search, else -1;
+    ``count_bounded``: also for another ``nn_method``, counting what the bounded kernel would evaluate
+    on the same queries)."""
     s_, n = r0.shape[0], src.shape[0]
     b = min(block, s_)
     nb_max = -(-s_ // b)
     w = src_mask.astype(jnp.float32)
     bounded = (nn_method == "pallas" and PALLAS_BOUNDED) or count_bounded
+    certify = bounded and (PALLAS_CERTIFY if certify is None else certify)
     if bounded:
         other = None if nn_method == "pallas" and PALLAS_BOUNDED else device_searcher(tgt, tgt_mask, nn_method, tile)
-        nn_rows = _bounded_rows(src, src_mask, tgt, tgt_mask, other)
+        nn_rows = _bounded_rows(src, src_mask, tgt, tgt_mask, other, certify)
     else:
         search = device_searcher(tgt, tgt_mask, nn_method, tile)
 
-        def nn_rows(moved, prev=None):  # [B, n, 3] -> [B, n]
-            return search(moved.reshape(-1, 3)).reshape(moved.shape[:2]), jnp.float32(-1.0)
+        def nn_rows(moved, prev=None, memo=None):  # [B, n, 3] -> [B, n]
+            idx = search(moved.reshape(-1, 3)).reshape(moved.shape[:2])
+            return idx, jnp.float32(-1.0), jnp.sum(w) * moved.shape[0], None
 
     def first(blk):  # initial correspondences of one block of starts
         rr, tt = blk
         moved = _move(src, rr, tt)
-        idx, ev = nn_rows(moved)
-        return idx, _rmse(moved, tgt, idx, src_mask), ev
+        idx, ev, sr, memo = nn_rows(moved)
+        return idx, _rmse(moved, tgt, idx, src_mask), ev, sr, memo
 
     pad = nb_max * b - s_
     r_p = jnp.concatenate([r0, jnp.broadcast_to(jnp.eye(3, dtype=r0.dtype), (pad, 3, 3))]) if pad else r0
     t_p = jnp.concatenate([t0, jnp.zeros((pad, 3), t0.dtype)]) if pad else t0
-    idx0, rmse0, ev0 = jax.lax.map(first, (r_p.reshape(nb_max, b, 3, 3), t_p.reshape(nb_max, b, 3)))
-    counts = jnp.stack([jnp.sum(w) * nb_max * b, jnp.sum(ev0)])
+    idx0, rmse0, ev0, sr0, memo = jax.lax.map(first, (r_p.reshape(nb_max, b, 3, 3), t_p.reshape(nb_max, b, 3)))
+    if memo is not None:  # [nb_max, b, ...] -> [starts, ...]
+        memo = jax.tree_util.tree_map(lambda x: x.reshape((nb_max * b,) + x.shape[2:]), memo)
+    counts = jnp.stack([jnp.sum(w) * nb_max * b, jnp.sum(ev0), jnp.sum(sr0)])
     state = (jnp.int32(0), r_p, t_p, idx0.reshape(-1, n), rmse0.reshape(-1),
              jnp.arange(nb_max * b) >= s_, jnp.zeros(nb_max * b, jnp.int32))
 
     def one_block(j, carry):
-        st, order, cnt = carry
+        st, order, cnt, memo = carry
         k, r, t, idx, rmse, done, iters = st
         ids = jax.lax.dynamic_slice(order, (j * b,), (b,))
         r_new, t_new, moved = _fit(src, src_mask, tgt, idx[ids])
-        idx_new, ev = nn_rows(moved, idx[ids])
+        sub_memo = None if memo is None else jax.tree_util.tree_map(lambda x: x[ids], memo)
+        idx_new, ev, sr, sub_memo = nn_rows(moved, idx[ids], sub_memo)
+        if memo is not None:  # a rejected step ends its start, so its memo is never read again
+            memo = jax.tree_util.tree_map(lambda x, y: x.at[ids].set(y), memo, sub_memo)
         sub = (k, r[ids], t[ids], idx[ids], rmse[ids], done[ids], iters[ids])
         _, r_s, t_s, idx_s, rmse_s, done_s, it_s = _accept(sub, r_new, t_new, idx_new,
                                                            _rmse(moved, tgt, idx_new, src_mask), rel_tol)
         st = (k, r.at[ids].set(r_s), t.at[ids].set(t_s), idx.at[ids].set(idx_s), rmse.at[ids].set(rmse_s),
               done.at[ids].set(done_s), iters.at[ids].set(it_s))
-        return st, order, cnt + jnp.stack([jnp.sum(w) * b, ev])
+        return st, order, cnt + jnp.stack([jnp.sum(w) * b, ev, sr]), memo
 
     def step(carry):
-        st, cnt = carry
+        st, cnt, memo = carry
         done = st[5]
         order = jnp.argsort(done, stable=True).astype(jnp.int32)  # live starts first
         n_blocks = (jnp.sum(~done) + b - 1) // b
-        st, _, cnt = jax.lax.fori_loop(0, n_blocks, one_block, (st, order, cnt))
-        return (st[0] + 1,) + st[1:], cnt
+        st, _, cnt, memo = jax.lax.fori_loop(0, n_blocks, one_block, (st, order, cnt, memo))
+        return (st[0] + 1,) + st[1:], cnt, memo
 
-    state, counts = jax.lax.while_loop(lambda c: (c[0][0] < max_iters) & ~jnp.all(c[0][5]), step, (state, counts))
+    state, counts, _ = jax.lax.while_loop(lambda c: (c[0][0] < max_iters) & ~jnp.all(c[0][5]), step,
+                                          (state, counts, memo))
     _, r, t, _, rmse, _, iters = state
     out = r[:s_], t[:s_], rmse[:s_], iters[:s_]
     if with_stats:
-        return out + (counts[0], counts[1] if bounded else jnp.float32(-1.0))
+        return out + (counts[0], counts[1] if bounded else jnp.float32(-1.0), counts[2])
     return out
 
 
@@ -615,7 +650,7 @@ def icp_exhaustive(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol
     if stats is None:
         return out
     if not isinstance(out[4], jax.core.Tracer):  # eager callers (benchmarks): the search counts
-        stats.update(queries=float(out[4]), candidates=float(out[5]))
+        stats.update(queries=float(out[4]), candidates=float(out[5]), searched=float(out[6]))
     return out[:4]
 
 

@@ -127,31 +127,42 @@ def prepare(ref, ref_mask, block_r: int = BLOCK_R) -> Tiles:
     return Tiles(centre, rc, cols, lo, hi, orig.astype(jnp.int32), rmax)
 
 
-def _kernel(qx_ref, qy_ref, qz_ref, n_ref, lst_ref, rx_ref, ry_ref, rz_ref, r2_ref, o_ref, *, block_r: int):
-    """One program: its ``block_q`` queries against the ``n`` tiles listed for it (increasing order)."""
+def _kernel(qx_ref, qy_ref, qz_ref, n_ref, lst_ref, rx_ref, ry_ref, rz_ref, r2_ref, o_ref, *s_ref, block_r: int):
+    """One program: its ``block_q`` queries against the ``n`` tiles listed for it (increasing order). With
+    a second output (``s_ref``) also each query's second-smallest evaluated d' (the smallest over every
+    listed point but the chosen one), from a running second minimum per [query, column] cell."""
     block_q = o_ref.shape[0]
+    second = bool(s_ref)
     qx, qy, qz = qx_ref[...][:, None], qy_ref[...][:, None], qz_ref[...][:, None]
 
     def tile(k, carry):
-        best, bj = carry
+        best, bj, sec = carry
         j = lst_ref[k]
         sl = pl.ds(pl.multiple_of(j * block_r, block_r), block_r)
         d = r2_ref[sl][None, :] + qx * rx_ref[sl][None, :] + qy * ry_ref[sl][None, :] + qz * rz_ref[sl][None, :]
-        return jnp.minimum(d, best), jnp.where(d < best, j, bj)
+        if second:
+            sec = jnp.minimum(sec, jnp.maximum(best, d))
+        return jnp.minimum(d, best), jnp.where(d < best, j, bj), sec
 
     best0 = jnp.full((block_q, block_r), jnp.inf, jnp.float32)
     bj0 = jnp.zeros((block_q, block_r), jnp.int32)
-    best, bj = jax.lax.fori_loop(0, n_ref[0], tile, (best0, bj0))
+    best, bj, sec = jax.lax.fori_loop(0, n_ref[0], tile, (best0, bj0, best0 if second else None))
     col = jax.lax.broadcasted_iota(jnp.int32, (block_q, block_r), 1)
     m = jnp.min(best, axis=1)
-    o_ref[...] = jnp.min(jnp.where(best == m[:, None], bj * block_r + col, jnp.int32(2 ** 30)), axis=1)
+    o = jnp.min(jnp.where(best == m[:, None], bj * block_r + col, jnp.int32(2 ** 30)), axis=1)
+    o_ref[...] = o
+    if second:  # the chosen point's cell keeps its second minimum, every other cell its minimum
+        at = col == (o % block_r)[:, None]
+        s_ref[0][...] = jnp.minimum(jnp.min(jnp.where(at, jnp.inf, best), axis=1),
+                                    jnp.min(jnp.where(at, sec, jnp.inf), axis=1))
 
 
 def tile_lists(tiles: Tiles, qc, qb, block_q: int):
     """Which tiles each program evaluates (XLA, before the kernel): qc [Q, 3] centred queries and qb [Q]
     bounds, Q a multiple of ``block_q`` -> (count [P] int32, lists [P, T] int32: the first ``count``
     entries are the tiles, in increasing order, whose box lies within the program's largest bound of
-    its queries' box; P = Q / block_q programs). Masked queries (bound < 0) take no part."""
+    its queries' box; bound [P] that largest bound, squared metres; near [P, T] bool the listed tiles;
+    P = Q / block_q programs). Masked queries (bound < 0) take no part."""
     p = qc.shape[0] // block_q
     t = tiles.lo.shape[0]
     q = qc.reshape(p, block_q, 3)
@@ -165,7 +176,7 @@ def tile_lists(tiles: Tiles, qc, qb, block_q: int):
     slot = jnp.where(near, jnp.cumsum(near, 1, dtype=jnp.int32) - 1, t)  # t: out of range, dropped
     lists = jnp.zeros((p, t), jnp.int32).at[jnp.arange(p)[:, None], slot].set(
         jnp.broadcast_to(jnp.arange(t, dtype=jnp.int32), (p, t)), mode="drop")
-    return jnp.sum(near, 1, dtype=jnp.int32), lists
+    return jnp.sum(near, 1, dtype=jnp.int32), lists, bound, near
 
 
 def seed(tiles: Tiles, query):
@@ -181,20 +192,24 @@ def seed(tiles: Tiles, query):
     return jnp.where(jnp.any(ok), tiles.orig[first][jnp.argmin(d, 1)], -1).astype(jnp.int32)
 
 
+def _rounding(tiles: Tiles, qc):
+    """[Q] a bound on the float32 error of one evaluated d' = |r|^2 - 2 q.r for centred queries qc [Q, 3]."""
+    return 8.0 * U32 * (jnp.sqrt(jnp.sum(qc * qc, -1)) + tiles.rmax) ** 2
+
+
 def bounds(tiles: Tiles, qc, prev, query_mask):
     """Squared search bound [Q] for centred queries qc [Q, 3]: |qc - r_prev|^2 inflated by the float32
     rounding terms (module docstring); +inf without a previous neighbour, -1 for masked queries."""
     diff = qc - tiles.ref_c[jnp.maximum(prev, 0)]
     ub2 = jnp.sum(diff * diff, -1)
-    qn = jnp.sqrt(jnp.sum(qc * qc, -1))
-    err = 8.0 * U32 * (qn + tiles.rmax) ** 2
-    b = ub2 * (1.0 + 1e-5) + 2.0 * err + 1e-30
+    b = ub2 * (1.0 + 1e-5) + 2.0 * _rounding(tiles, qc) + 1e-30
     b = jnp.where(prev >= 0, b, jnp.inf)
     return jnp.where(query_mask, b, -1.0)
 
 
 def _plan(tiles: Tiles, query, prev, query_mask, block_q: int):
-    """(centred queries padded to whole programs [Qp, 3], count [P], lists [P, T]) for ``search``."""
+    """(centred queries padded to whole programs [Qp, 3], count [P], lists [P, T], bound [P], near [P, T])
+    for ``search`` (``tile_lists``)."""
     query = jax.lax.stop_gradient(query).astype(jnp.float32)
     n = query.shape[0]
     prev = jnp.full((n,), -1, jnp.int32) if prev is None else prev.astype(jnp.int32)
@@ -204,41 +219,92 @@ def _plan(tiles: Tiles, query, prev, query_mask, block_q: int):
     pad = (-n) % block_q
     qc = jnp.pad(qc, ((0, pad), (0, 0)))
     qb = jnp.pad(qb, (0, pad), constant_values=-1.0)
-    count, lists = tile_lists(tiles, qc, qb, block_q)
-    return qc, count, lists
+    return (qc,) + tile_lists(tiles, qc, qb, block_q)
 
 
-@functools.partial(jax.jit, static_argnames=("block_q",))
-def tiles_evaluated(tiles: Tiles, query, prev=None, query_mask=None, *, block_q: int = BLOCK_Q):
+def _others(tiles: Tiles, qc, second, bound, block_q: int):
+    """Lower bound [Q] on the squared distance (m^2) from each centred query qc [Q, 3] to every valid
+    reference point but its chosen neighbour: its second-smallest listed d' (``second``) made a distance
+    and lowered by the rounding terms, capped by its program's bound [P] (every point of an unlisted tile
+    lies beyond it). +inf where no other point exists."""
+    n = qc.shape[0]
+    listed = second + jnp.sum(qc * qc, -1) - 2.0 * _rounding(tiles, qc)
+    return jnp.minimum(listed, jnp.repeat(bound, block_q)[:n] * SHRINK)
+
+
+@functools.partial(jax.jit, static_argnames=("block_q", "second"))
+def tiles_evaluated(tiles: Tiles, query, prev=None, query_mask=None, idx=None, *, block_q: int = BLOCK_Q,
+                    second: bool = False):
     """[Q] int32: the tiles ``search`` would evaluate for each query's program, without searching (XLA
-    only; the benchmarks' candidates per query where the kernel cannot run, e.g. on a CPU)."""
-    _, count, _ = _plan(tiles, query, prev, query_mask, block_q)
-    return jnp.repeat(count, block_q)[: query.shape[0]]
+    only; the benchmarks' candidates per query where the kernel cannot run, e.g. on a CPU). With
+    ``second`` (and ``idx`` [Q], the neighbours found by another exact search) also what
+    ``search(second=True)`` returns as ``others``, computed by an XLA brute force over the listed tiles."""
+    qc, count, _, bound, near = _plan(tiles, query, prev, query_mask, block_q)
+    n = query.shape[0]
+    per_query = jnp.repeat(count, block_q)[:n]
+    if not second:
+        return per_query
+    m = tiles.ref_c.shape[0]  # sorted slot of each input index (the slots past m are padding)
+    slot = jnp.zeros(m, jnp.int32).at[tiles.orig[:m]].set(jnp.arange(m, dtype=jnp.int32))
+    cols = jnp.stack(tiles.cols)  # [4, Mp]
+    br = tiles.block_r
+
+    def one(args):  # one program's queries against its listed tiles' points
+        q, nr, own = args  # [block_q, 3], [T], [block_q] sorted slot of the chosen neighbour
+        d = cols[3][None] + q[:, 0:1] * cols[0][None] + q[:, 1:2] * cols[1][None] + q[:, 2:3] * cols[2][None]
+        keep = jnp.repeat(nr, br)[None] & (jnp.arange(cols.shape[1])[None] != own[:, None])
+        return jnp.min(jnp.where(keep, d, jnp.inf), axis=1)
+
+    own = jnp.pad(slot[jnp.maximum(idx, 0)], (0, qc.shape[0] - n)).reshape(-1, block_q)
+    sec = jax.lax.map(one, (qc.reshape(-1, block_q, 3), near, own)).reshape(-1)[:n]
+    return per_query, _others(tiles, qc[:n], sec, bound, block_q)
 
 
-@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "num_stages", "interpret"))
+def certified(tiles: Tiles, query, prev, at, others):
+    """Which queries keep their neighbour without a search: query [Q, 3] metres now, prev [Q] int32 the
+    neighbour found at the last search, from position ``at`` [Q, 3] metres, ``others`` [Q] that search's
+    lower bound on the squared distance to every other point (``search(second=True)``). By the triangle
+    inequality every other point lies at least ``sqrt(others) - |query - at|`` away; True where that
+    exceeds ``|query - r_prev|`` by more than twice the float32 rounding of d' (so the brute force, too,
+    returns ``prev``, ties aside) -> [Q] bool."""
+    query = jax.lax.stop_gradient(query).astype(jnp.float32)
+    qc = query - tiles.centre
+    a2 = jnp.sum(jnp.square(qc - tiles.ref_c[jnp.maximum(prev, 0)]), -1)
+    delta = jnp.sqrt(jnp.sum(jnp.square(query - at), -1))
+    lo = jnp.sqrt(jnp.maximum(others, 0.0)) * (1.0 - 1e-6) - delta * (1.0 + 1e-6) - 1e-9
+    return (prev >= 0) & (lo > 0.0) & (lo * lo * (1.0 - 1e-5) > a2 * (1.0 + 1e-5) + 2.0 * _rounding(tiles, qc) + 1e-30)
+
+
+@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "num_stages", "interpret", "second"))
 def search(tiles: Tiles, query, prev=None, query_mask=None, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
-           num_stages: int = STAGES, interpret: bool = False):
+           num_stages: int = STAGES, interpret: bool = False, second: bool = False):
     """query [Q, 3] metres (spatially ordered for speed, see ``spatial_order``); prev [Q] int32 a valid
     reference index per query or < 0 (None: all < 0, the plain brute force); query_mask [Q] bool
-    (None: all) -> (idx [Q] int32 into the input reference, tiles [Q] int32 evaluated by its program)."""
+    (None: all) -> (idx [Q] int32 into the input reference, tiles [Q] int32 evaluated by its program);
+    with ``second`` also ``others`` [Q]: a lower bound on the squared distance (m^2) from each query to
+    every valid reference point but ``idx`` (for ``certified``; the kernel then keeps a second minimum)."""
     n = query.shape[0]
     n_tiles = tiles.lo.shape[0]
-    qc, count, lists = _plan(tiles, query, prev, query_mask, block_q)
+    qc, count, lists, bound, _ = _plan(tiles, query, prev, query_mask, block_q)
     npad = qc.shape[0]
     per_query = jnp.repeat(count, block_q)
     qspec = pl.BlockSpec((block_q,), lambda i: (i,))
     lspec = pl.BlockSpec((n_tiles,), lambda i: (i,))
     rspec = pl.BlockSpec((tiles.cols[0].shape[0],), lambda i: (0,))
     extra = {} if interpret else {"compiler_params": _compiler_params(num_warps, num_stages)}
-    sidx = pl.pallas_call(
+    shape = jax.ShapeDtypeStruct((npad,), jnp.int32)
+    out = pl.pallas_call(
         functools.partial(_kernel, block_r=tiles.block_r),
         grid=(npad // block_q,),
         in_specs=[qspec] * 4 + [lspec] + [rspec] * 4,
-        out_specs=qspec,
-        out_shape=jax.ShapeDtypeStruct((npad,), jnp.int32),
+        out_specs=[qspec, qspec] if second else qspec,
+        out_shape=[shape, jax.ShapeDtypeStruct((npad,), jnp.float32)] if second else shape,
         interpret=interpret,
-        name="nn_argmin_bounded",
+        name="nn_argmin_bounded2" if second else "nn_argmin_bounded",
         **extra,
     )(qc[:, 0], qc[:, 1], qc[:, 2], per_query, lists.reshape(-1), *tiles.cols)
-    return tiles.orig[sidx[:n]], per_query[:n]
+    sidx = out[0] if second else out
+    idx = tiles.orig[sidx[:n]]
+    if not second:
+        return idx, per_query[:n]
+    return idx, per_query[:n], _others(tiles, qc[:n], out[1][:n], bound, block_q)

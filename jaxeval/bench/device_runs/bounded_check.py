@@ -65,6 +65,10 @@ def main(out_path):
                            "candidates_per_query": float(jnp.mean(cnt)) * br,
                            "ms_bounded": timed(lambda: f(q, p)), "ms_unbounded": timed(lambda: plain(q))}
                     row["speedup"] = row["ms_unbounded"] / row["ms_bounded"]
+                    if (bq, br, w) == (32, 32, 4):  # the kernel that also keeps a second minimum (certified re-use)
+                        f2 = jax.jit(lambda q, p, tiles=tiles: NB.search(tiles, q, p, interpret=cpu, second=True))
+                        row["equal_share_second"] = float(jnp.mean(f2(q, p)[0] == ref))
+                        row["ms_second"] = timed(lambda: f2(q, p))
                 except Exception as e:  # a block shape Triton refuses: recorded, the sweep goes on
                     row = {"object": name, "set": label, "block_q": bq, "block_r": br, "warps": w, "error": repr(e)[:300]}
                 print(row, flush=True)
