@@ -502,8 +502,9 @@ def _bounded_rows(src, src_mask, tgt, tgt_mask, search=None, certify: bool = Fal
     ``certify``: ``memo`` (per start and padded slot: the centred position of the point's last search
     [B, np, 3] and that search's bound on every other point [B, np]; None without) lets a point whose
     move since its last search cannot have changed its neighbour keep it unsearched
-    (``nn_bounded.certified``); it takes no part in its block's box or bound, and a block of only such
-    points evaluates no tile. Without ``certify`` the memo is None.
+    (``nn_bounded.certified``); the points left are compacted, in order, to the front of the launch,
+    so its query blocks hold only points to search and the blocks past them evaluate no tile. Without
+    ``certify`` the memo is None.
     ``search`` (a ``device_searcher``): its answers instead, with the tiles the bounded kernel *would*
     evaluate on the same queries counted (XLA only: candidates per query on a CPU, where the kernel
     runs only through the slow Pallas interpreter)."""
@@ -517,6 +518,14 @@ def _bounded_rows(src, src_mask, tgt, tgt_mask, search=None, certify: bool = Fal
     valid = jnp.pad(src_mask[order], (0, pad))
     interpret = jax.default_backend() == "cpu"
 
+    def find(q, p, use):  # (idx, tiles evaluated per query, others | None) for the queries in use
+        if search is None:
+            return NB.search(tiles, q, p, use, interpret=interpret, second=certify) + ((None,) if not certify else ())
+        idx = search(q)
+        if certify:
+            return (idx,) + NB.tiles_evaluated(tiles, q, p, use, idx, second=True)
+        return idx, NB.tiles_evaluated(tiles, q, p, use), None
+
     def rows(moved, prev=None, memo=None):
         b = moved.shape[0]
         q = jnp.pad(moved[:, order], ((0, 0), (0, pad), (0, 0))).reshape(-1, 3)
@@ -525,26 +534,28 @@ def _bounded_rows(src, src_mask, tgt, tgt_mask, search=None, certify: bool = Fal
             p = NB.seed(tiles, q)
         else:
             p = jnp.pad(prev[:, order], ((0, 0), (0, pad)), constant_values=-1).reshape(-1)
-        use = qm
-        if certify and memo is not None:
+        if not (certify and memo is not None):
+            use = qm
+            idx, cnt, others = find(q, p, use)
+            evaluated = jnp.sum(jnp.where(qm, cnt, 0).astype(jnp.float32)) * tiles.block_r
+        else:  # the uncertified points, compacted in order to the front: blocks of only points to search
             use = qm & ~NB.certified(tiles, q, p, memo[0].reshape(-1, 3), memo[1].reshape(-1))
-        if search is None:
-            got = NB.search(tiles, q, p, use, interpret=interpret, second=certify)
-        else:
-            idx = search(q)
-            got = (idx,) + ((NB.tiles_evaluated(tiles, q, p, use, idx, second=True)) if certify else
-                            (NB.tiles_evaluated(tiles, q, p, use),))
-        idx, cnt = got[0], got[1]
-        evaluated = jnp.sum(jnp.where(qm, cnt, 0).astype(jnp.float32)) * tiles.block_r
+            total = q.shape[0]
+            dest = jnp.where(use, jnp.cumsum(use, dtype=jnp.int32) - 1, total)  # total: out of range, dropped
+            live = jnp.arange(total) < jnp.sum(use, dtype=jnp.int32)
+            idx_c, cnt, oth_c = find(jnp.zeros_like(q).at[dest].set(q, mode="drop"),
+                                     jnp.full((total,), -1, jnp.int32).at[dest].set(p, mode="drop"), live)
+            back = jnp.minimum(dest, total - 1)
+            idx = jnp.where(use, idx_c[back], p)
+            others = jnp.where(use, oth_c[back], memo[1].reshape(-1))
+            evaluated = jnp.sum(jnp.where(live, cnt, 0).astype(jnp.float32)) * tiles.block_r
         searched = jnp.sum(use.astype(jnp.float32))
         new_memo = None
         if certify:
             qc = (q - tiles.centre).reshape(b, n + pad, 3)
-            u = use.reshape(b, n + pad)
-            others = got[2].reshape(b, n + pad)
+            others = others.reshape(b, n + pad)
             if memo is not None:
-                idx = jnp.where(use, idx, p)
-                qc, others = jnp.where(u[..., None], qc, memo[0]), jnp.where(u, others, memo[1])
+                qc = jnp.where(use.reshape(b, n + pad)[..., None], qc, memo[0])
             new_memo = (qc, others)
         return idx.reshape(b, n + pad)[:, :n][:, inv], evaluated, searched, new_memo
 

@@ -26,6 +26,15 @@ so its nearest neighbour lies within ``ub = |q - r_prev|``. This kernel uses tha
 ``search`` also reports per query how many reference tiles its program evaluated (``tiles``), so
 ``tiles * block_r`` is the candidates per query that the benchmarks report.
 
+**Certified re-use** (``search(second=True)``, ``certified``). The kernel can also keep a running
+second minimum per [query, column] cell, giving each query's second-smallest listed d'. Made a
+distance, lowered by the rounding terms and capped by its program's bound (every point of an
+unlisted tile lies beyond it), it bounds from below the distance to every point but the chosen one
+(``others``). After a move of ``delta`` every other point is at least ``sqrt(others) - delta`` away
+(triangle inequality), so where that exceeds the distance to the old neighbour by more than twice the
+rounding of d', the old neighbour is still the nearest and the brute force also returns it (ties
+aside): the query needs no search. ``align._bounded_rows`` uses this between ICP iterations.
+
 Shapes: ref [M, 3] metres, ref_mask [M]; query [Q, 3], prev [Q] int32 (indices into ref, < 0: none),
 query_mask [Q] -> idx [Q] int32 into ref, tiles [Q] int32. Float32 throughout; no gradient flows
 through the index. On a CPU the kernel runs through the Pallas interpreter (tests only).
