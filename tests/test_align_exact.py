@@ -106,6 +106,16 @@ def test_device_engines_equal_host_engine(ycb):
     counted = jax.jit(lambda a, b: A.icp_exhaustive_device(a, m, b, m, r0, t0, 60, REL_TOL, "brute", block=5,
                                                            with_stats=True, count_bounded=True, certify=True))(src, tgt)
     assert [float(x) for x in counted[4:]] == [float(x) for x in cert[4:]]
+    # clouds off the origin (the kernel works in the target's centred frame, the memo in the caller's):
+    # the same starts as without certificates (here the tiled brute force, on uncentred coordinates,
+    # parts from both kernels at a near tie: 8e-8 m, iteration 41 of start 4), and as many certified
+    off = jnp.float32([0.05, -0.03, 0.02])
+    kern_o, cert_o = (jax.jit(lambda a, b, c=c: A.icp_exhaustive_device(a, m, b, m, r0, t0, 60, REL_TOL, "pallas",
+                                                                         block=5, with_stats=True, certify=c))(
+        src + off, tgt + off) for c in (False, True))
+    for k in range(4):
+        np.testing.assert_array_equal(np.asarray(cert_o[k]), np.asarray(kern_o[k]))
+    assert float(cert_o[6]) < 0.7 * float(cert_o[4]), [float(x) for x in cert_o[4:]]
     assert len(set(np.asarray(host[3]).tolist())) > 1  # starts converge at different iterations
 
 

@@ -366,6 +366,15 @@ def test_bounded_second_minimum_and_certificate(ycb):
         assert not np.any(ok & (truth != np.asarray(idx))), scale
         shares.append(ok.mean())
     assert shares[0] > 0.9 and all(a >= b for a, b in zip(shares, shares[1:])) and shares[-1] < 0.01, shares
+    # the same scene 30 cm away (positions in any frame; the kernel works in the target's centred one)
+    off = np.float32([0.3, -0.2, 0.1])
+    far = NB.prepare(jnp.asarray(g + off), jnp.asarray(mask))
+    i_o, _, o_o = NB.search(far, jnp.asarray(qs + off), jnp.asarray(near), interpret=True, second=True)
+    np.testing.assert_array_equal(np.asarray(i_o), np.asarray(idx))
+    moved = (qs + rng.normal(scale=1e-4, size=qs.shape)).astype(np.float32)
+    ok_o = np.asarray(NB.certified(far, jnp.asarray(moved + off), i_o, jnp.asarray(qs + off), o_o))
+    ok = np.asarray(NB.certified(tiles, jnp.asarray(moved), idx, jnp.asarray(qs), others))
+    assert abs(ok_o.mean() - ok.mean()) < 0.01 and ok.mean() > 0.5, (ok_o.mean(), ok.mean())
     # a query moved onto another reference point is not certified; with one valid reference, every one is
     onto = g[np.asarray(idx)[::-1]]
     assert not np.any(np.asarray(NB.certified(tiles, jnp.asarray(onto), idx, jnp.asarray(qs), others))

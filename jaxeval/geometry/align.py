@@ -499,8 +499,8 @@ def _bounded_rows(src, src_mask, tgt, tgt_mask, search=None, certify: bool = Fal
     start's points go to the kernel in the source cloud's Morton order (padded per start to whole query
     blocks, so no program straddles two starts) and are bounded by their previous neighbours (a first
     search: by ``nn_bounded.seed``); the answer is the brute force's (``nn_bounded``).
-    ``certify``: ``memo`` (per start and padded slot: the centred position of the point's last search
-    [B, np, 3] and that search's bound on every other point [B, np]; None without) lets a point whose
+    ``certify``: ``memo`` (per start and padded slot: the position of the point's last search
+    [B, np, 3] metres and that search's bound on every other point [B, np]; None without) lets a point whose
     move since its last search cannot have changed its neighbour keep it unsearched
     (``nn_bounded.certified``); the points left are compacted, in order, to the front of the launch,
     so its query blocks hold only points to search and the blocks past them evaluate no tile. Without
@@ -552,11 +552,11 @@ def _bounded_rows(src, src_mask, tgt, tgt_mask, search=None, certify: bool = Fal
         searched = jnp.sum(use.astype(jnp.float32))
         new_memo = None
         if certify:
-            qc = (q - tiles.centre).reshape(b, n + pad, 3)
+            at = q.reshape(b, n + pad, 3)
             others = others.reshape(b, n + pad)
             if memo is not None:
-                qc = jnp.where(use.reshape(b, n + pad)[..., None], qc, memo[0])
-            new_memo = (qc, others)
+                at = jnp.where(use.reshape(b, n + pad)[..., None], at, memo[0])
+            new_memo = (at, others)
         return idx.reshape(b, n + pad)[:, :n][:, inv], evaluated, searched, new_memo
 
     return rows

@@ -276,10 +276,9 @@ def certified(tiles: Tiles, query, prev, at, others):
     inequality every other point lies at least ``sqrt(others) - |query - at|`` away; True where that
     exceeds ``|query - r_prev|`` by more than twice the float32 rounding of d' (so the brute force, too,
     returns ``prev``, ties aside) -> [Q] bool."""
-    query = jax.lax.stop_gradient(query).astype(jnp.float32)
-    qc = query - tiles.centre
+    qc = jax.lax.stop_gradient(query).astype(jnp.float32) - tiles.centre  # the kernel's (centred) frame
     a2 = jnp.sum(jnp.square(qc - tiles.ref_c[jnp.maximum(prev, 0)]), -1)
-    delta = jnp.sqrt(jnp.sum(jnp.square(query - at), -1))
+    delta = jnp.sqrt(jnp.sum(jnp.square(qc - (at.astype(jnp.float32) - tiles.centre)), -1))
     lo = jnp.sqrt(jnp.maximum(others, 0.0)) * (1.0 - 1e-6) - delta * (1.0 + 1e-6) - 1e-9
     return (prev >= 0) & (lo > 0.0) & (lo * lo * (1.0 - 1e-5) > a2 * (1.0 + 1e-5) + 2.0 * _rounding(tiles, qc) + 1e-30)
 
