@@ -29,7 +29,7 @@ def test_bigger_card_bigger_batch_and_it_fits():
         assert 2 * b * per_item > 0.6 * free or b == 256  # and is not needlessly small
 
 
-def test_memory_in_use_and_exhaustive_schedule_shrink_the_batch():
+def test_memory_in_use_and_exhaustive_schedule_shrink_the_batch(monkeypatch):
     free = batching.auto_batch_size(GPU, stats=[card(24)])
     busy = batching.auto_batch_size(GPU, stats=[card(24, 20)])
     assert busy < free
@@ -41,14 +41,11 @@ def test_memory_in_use_and_exhaustive_schedule_shrink_the_batch():
 
     lists = 64 * 313 * 313 * 16
     assert batching._bounded_bytes(512, 64, 10_000) == lists
-    was = A.PALLAS_CERTIFY
-    try:
-        A.PALLAS_CERTIFY = True
+    with monkeypatch.context() as mp:
+        mp.setattr(A, "PALLAS_CERTIFY", True)
         assert batching._bounded_bytes(512, 64, 10_000) == lists + 512 * 10_016 * 16
         assert batching.d1_bytes_per_item(exh) == batching.d1_bytes_per_item(
             dataclasses.replace(exh, align=dataclasses.replace(exh.align, nn_method="grid"))) + 2 * (lists + 512 * 10_016 * 16)
-    finally:
-        A.PALLAS_CERTIFY = was
     assert batching.auto_batch_size(exh, stats=[card(24)]) <= free
     # the tiled XLA brute force holds tile x M distances per item on top
     brute = dataclasses.replace(GPU, align=AlignConfig(nn_method="brute"))

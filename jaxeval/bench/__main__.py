@@ -15,6 +15,7 @@ Meshes: the 21 YCB models (--models: a ycb_models folder or an .npz of them), pr
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -31,6 +32,20 @@ from ..types import to_device
 from .timing import timeit as _timeit
 
 WORKLOADS = ("chamfer", "align", "d1")
+
+
+@contextlib.contextmanager
+def _switched(module, **flags):
+    """Set module-level engine switches (e.g. ``align.PALLAS_BOUNDED``) for the calls traced inside, then
+    restore their values (the A/B arms of ``bench align``)."""
+    was = {k: getattr(module, k) for k in flags}
+    for k, v in flags.items():
+        setattr(module, k, v)
+    try:
+        yield
+    finally:
+        for k, v in was.items():
+            setattr(module, k, v)
 
 
 def _peak_bytes() -> int | None:
@@ -185,23 +200,17 @@ def bench_align(args) -> dict:
             al, t_exh, c_exh, ld = run_one(exh, stats if on_cpu else None)
             rows["jaxeval exhaustive"].append(t_exh)
             if not on_cpu and exh.resolved(traced=True).nn_method == "pallas":  # A/B: the unbounded fused kernel
-                A.PALLAS_BOUNDED = False
-                try:
+                with _switched(A, PALLAS_BOUNDED=False):
                     al_p, t_p, _, _ = run_one(exh)
-                finally:
-                    A.PALLAS_BOUNDED = True
                 rows.setdefault("jaxeval exhaustive, unbounded fused kernel", []).append(t_p)
                 rec_o["exhaustive_unbounded"] = {"rmse": float(al_p.rmse), "start": int(al_p.start), "wall_s": t_p}
                 print(f"{name}/{probe} exhaustive, unbounded kernel: {t_p:.2f} s, rmse {float(al_p.rmse):.6e}, "
                       f"start {int(al_p.start)}", flush=True)
                 # and C: the bounded kernel with certified re-use (A.PALLAS_CERTIFY), its counts from one eager call
-                A.PALLAS_CERTIFY, was = True, A.PALLAS_CERTIFY
-                try:
-                    st_c = {}
+                st_c = {}
+                with _switched(A, PALLAS_CERTIFY=True):
                     A.align_single(rec, ones, gt, ones, config=exh.resolved(), scale=scale, stats=st_c)
                     al_c, t_c, _, _ = run_one(exh)
-                finally:
-                    A.PALLAS_CERTIFY = was
                 rows.setdefault("jaxeval exhaustive, bounded + certified re-use", []).append(t_c)
                 rec_o["exhaustive_certified"] = {"rmse": float(al_c.rmse), "start": int(al_c.start), "wall_s": t_c,
                                                  "searched_share": st_c["searched"] / st_c["queries"],
