@@ -288,6 +288,10 @@ def test_bounded_argmin_is_the_brute_force_answer(ycb):
     from jaxeval.geometry import nn_bounded as NB
     from jaxeval.geometry import nn_pallas as NP
 
+    near_t = np.zeros((2, 40), bool)  # the bit sets of plan="bits", a known answer: tiles 0, 31, 32, 39
+    near_t[0, [0, 31, 32, 39]] = True
+    np.testing.assert_array_equal(np.asarray(NB.words(jnp.asarray(near_t))).view(np.uint32),
+                                  [[0x80000001, 0x81], [0, 0]])
     g, _ = samples(ycb("025_mug"), 2000, 0)
     q, _ = samples(ycb("025_mug"), 1000, 1)
     rng = np.random.default_rng(0)
@@ -306,6 +310,9 @@ def test_bounded_argmin_is_the_brute_force_answer(ycb):
                        ("seed", np.asarray(NB.seed(tiles, jnp.asarray(qs)))),
                        ("far", rng.integers(0, 1900, 1000).astype(np.int32))):
         idx, cnt = NB.search(tiles, jnp.asarray(qs), None if prev is None else jnp.asarray(prev), interpret=True)
+        for got, want in zip(NB.search(tiles, jnp.asarray(qs), None if prev is None else jnp.asarray(prev),
+                                       interpret=True, plan="bits"), (idx, cnt)):  # tiles as bit sets: same tiles
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want), err_msg=name)
         idx = np.asarray(idx)
         np.testing.assert_array_equal(idx, full, err_msg=name)
         np.testing.assert_allclose(np.linalg.norm(qs - g[idx], axis=1), d_ref, rtol=0, atol=2e-7, err_msg=name)
@@ -350,6 +357,9 @@ def test_bounded_second_minimum_and_certificate(ycb):
     near = tree.query(qs + rng.normal(scale=0.001, size=qs.shape))[1].astype(np.int32)
     plain = NB.search(tiles, jnp.asarray(qs), jnp.asarray(near), interpret=True)
     idx, cnt, others = NB.search(tiles, jnp.asarray(qs), jnp.asarray(near), interpret=True, second=True)
+    for got, want in zip(NB.search(tiles, jnp.asarray(qs), jnp.asarray(near), interpret=True, second=True, plan="bits"),
+                         (idx, cnt, others)):  # the bit-set plan: the same bits
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
     np.testing.assert_array_equal(np.asarray(idx), np.asarray(plain[0]))
     np.testing.assert_array_equal(np.asarray(cnt), np.asarray(plain[1]))
     np.testing.assert_array_equal(np.asarray(idx), i[:, 0])
@@ -404,11 +414,14 @@ def test_pallas_kernels_lower_to_triton_without_a_gpu():
     def bounded_second(r, q, p):  # the variant that keeps a second minimum (certified re-use)
         return NB.search(NB.prepare(r, m), q, p, second=True)
 
+    def bounded_bits(r, q, p):  # the tiles as bit sets (plan="bits"), both outputs
+        return NB.search(NB.prepare(r, m), q, p, second=True, plan="bits") + NB.search(NB.prepare(r, m), q, p, plan="bits")
+
     def plain(r, q, p):
         c, cols = NP.prepare_ref(r, m)
         return NP.argmin_prepared(q, c, cols)
 
-    for f in (bounded, bounded_second, plain):
+    for f in (bounded, bounded_second, bounded_bits, plain):
         text = jax.jit(jax.vmap(f)).trace(ref, q, prev).lower(lowering_platforms=("cuda",)).as_text()
         assert "__gpu$xla.gpu.triton" in set(re.findall(r"custom_call @([\w$.]+)", text)), f.__name__
 

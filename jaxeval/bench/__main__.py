@@ -48,6 +48,21 @@ def _switched(module, **flags):
             setattr(module, k, v)
 
 
+_JAX_S: dict = {}
+
+
+def _jax_seconds() -> dict:
+    """Seconds JAX has spent so far per monitoring event (tracing, lowering, backend compile, ...): a copy
+    of running totals kept by a listener registered on the first call."""
+    if not _JAX_S:
+        from jax import monitoring
+
+        _JAX_S["_"] = 0.0
+        monitoring.register_event_duration_secs_listener(
+            lambda event, duration, **kw: _JAX_S.__setitem__(event, _JAX_S.get(event, 0.0) + duration))
+    return {k: v for k, v in _JAX_S.items() if k != "_"}
+
+
 def _peak_bytes() -> int | None:
     st = jax.devices()[0].memory_stats()
     return int(st["peak_bytes_in_use"]) if st and "peak_bytes_in_use" in st else None
@@ -147,6 +162,7 @@ def bench_align(args) -> dict:
     if args.steps:
         return bench_align_steps(args)
     from ..geometry import align as A
+    from ..geometry import nn_bounded as NB
     from ..metrics import accuracy
     from . import protocol as P
 
@@ -216,6 +232,12 @@ def bench_align(args) -> dict:
                                                  "searched_share": st_c["searched"] / st_c["queries"],
                                                  "candidates_per_query": st_c["candidates"] / st_c["queries"]}
                 print(f"{name}/{probe} exhaustive, certified re-use: {rec_o['exhaustive_certified']}", flush=True)
+                # and D: the bounded kernel with its tiles as bit sets (nn_bounded.PLAN = "bits")
+                with _switched(NB, PLAN="bits"):
+                    al_b, t_b, _, _ = run_one(exh)
+                rows.setdefault("jaxeval exhaustive, bounded, bit-set plan", []).append(t_b)
+                rec_o["exhaustive_bits"] = {"rmse": float(al_b.rmse), "start": int(al_b.start), "wall_s": t_b}
+                print(f"{name}/{probe} exhaustive, bit-set plan: {rec_o['exhaustive_bits']}", flush=True)
             rec_o["exhaustive"] = {"rmse": float(al.rmse), "start": int(al.start), "wall_s": t_exh, "cpu_s": c_exh,
                                    "load1": ld}
             rmse_all = stats.pop("rmse_all", None)
@@ -363,9 +385,11 @@ def bench_d1(args) -> dict:
     cfg = accuracy.D1Config(n_points=args.points, align=_align_config(args))
     batch = args.batch or auto_batch_size(cfg, len(items))
     rows, mem = {}, {}
+    jax_s = _jax_seconds()
     t0 = time.perf_counter()
     out = P.d1_pipeline(items, cfg, batch, positions, gt_seeds)
     t_first = time.perf_counter() - t0
+    jax_s = {k.rsplit("/", 1)[-1]: round(v - jax_s.get(k, 0.0), 3) for k, v in _jax_seconds().items()}
     warm = []
     for _ in range(args.repeat):
         t0 = time.perf_counter()
@@ -378,6 +402,7 @@ def bench_d1(args) -> dict:
     result = {"workload": "d1", "objects": n, "stages": [dataclasses.astuple(s_) for s_ in cfg.align.stages],
               "nn_blocks": os.environ.get("JAXEVAL_PALLAS_BLOCKS", "default"), "points": args.points, "starts": args.starts, "batch": batch,
               "unit": "seconds per object", "first_run_s_incl_compile": t_first, "probe_build_s": t_prep,
+              "first_run_jax_seconds": jax_s,  # tracing, lowering, compiling (jax.monitoring) within it
               "cd_median": float(np.median(out["cd"])),
               "winners": [{"object": f"{it.object_id}/{it.probe}/{it.seed}", "start": int(out["align_start"][k]),
                            "rmse": float(out["align_rmse"][k])} for k, it in enumerate(items)]}

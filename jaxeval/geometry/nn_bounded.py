@@ -13,7 +13,10 @@ so its nearest neighbour lies within ``ub = |q - r_prev|``. This kernel uses tha
   tiles] test) and compacts the tiles within ``B`` into a list per program (``tile_lists``). The
   kernel walks only its list, in increasing tile order (a dynamic trip count; no per-tile branch
   or scalar test inside it). Every point of an unlisted tile is farther than every query's bound,
-  hence farther than its nearest neighbour.
+  hence farther than its nearest neighbour. ``plan="bits"`` hands the same tiles over as a bit set
+  instead (one bit per tile, packed into int32 words by one XLA reduction: no cumsum or scatter);
+  the kernel walks each word's set bits, lowest first, so it evaluates the same tiles in the same
+  order and returns the same bits.
 - **Same answer as the brute force, by construction.** The bound is inflated by a float32 rounding
   term (``8 * 2^-23 * (|q| + max|r|)^2``, twice: the evaluated ``d' = |r|^2 - 2 q.r`` of any skipped
   point then exceeds that of the true nearest neighbour) and the box test is shrunk by a relative
@@ -65,6 +68,11 @@ def _env_blocks():
 
 
 BLOCK_Q, BLOCK_R, WARPS, STAGES = _env_blocks()
+# How each program learns its tiles: "lists" (compacted index lists, cumsum + scatter in XLA) or "bits"
+# (one bit per tile, packed in int32 words: no cumsum or scatter); JAXEVAL_CULL_PLAN overrides.
+PLAN = os.environ.get("JAXEVAL_CULL_PLAN", "lists")
+if PLAN not in ("lists", "bits"):
+    raise ValueError(f"JAXEVAL_CULL_PLAN must be 'lists' or 'bits', not {PLAN!r}")
 
 
 def _spread10(v):
@@ -136,34 +144,74 @@ def prepare(ref, ref_mask, block_r: int = BLOCK_R) -> Tiles:
     return Tiles(centre, rc, cols, lo, hi, orig.astype(jnp.int32), rmax)
 
 
-def _kernel(qx_ref, qy_ref, qz_ref, n_ref, lst_ref, rx_ref, ry_ref, rz_ref, r2_ref, o_ref, *s_ref, block_r: int):
-    """One program: its ``block_q`` queries against the ``n`` tiles listed for it (increasing order). With
-    a second output (``s_ref``) also each query's second-smallest evaluated d' (the smallest over every
-    listed point but the chosen one), from a running second minimum per [query, column] cell."""
+def _evaluate(j, carry, r_refs, block_r: int, second: bool, q):
+    """Fold tile ``j``'s ``block_r`` points into the running [block_q, block_r] minima ``carry`` =
+    (best d', its tile, second minimum | None) of the program's queries ``q`` = (qx, qy, qz) [block_q, 1]."""
+    best, bj, sec = carry
+    rx_ref, ry_ref, rz_ref, r2_ref = r_refs
+    qx, qy, qz = q
+    sl = pl.ds(pl.multiple_of(j * block_r, block_r), block_r)
+    d = r2_ref[sl][None, :] + qx * rx_ref[sl][None, :] + qy * ry_ref[sl][None, :] + qz * rz_ref[sl][None, :]
+    if second:
+        sec = jnp.minimum(sec, jnp.maximum(best, d))
+    return jnp.minimum(d, best), jnp.where(d < best, j, bj), sec
+
+
+def _finish(best, bj, sec, o_ref, s_ref, block_r: int):
+    """Write each query's argmin (sorted slot; lowest slot among exact ties) and, with ``s_ref``, its
+    second-smallest evaluated d' (the chosen point's cell keeps its second minimum, every other cell its
+    minimum)."""
     block_q = o_ref.shape[0]
-    second = bool(s_ref)
-    qx, qy, qz = qx_ref[...][:, None], qy_ref[...][:, None], qz_ref[...][:, None]
-
-    def tile(k, carry):
-        best, bj, sec = carry
-        j = lst_ref[k]
-        sl = pl.ds(pl.multiple_of(j * block_r, block_r), block_r)
-        d = r2_ref[sl][None, :] + qx * rx_ref[sl][None, :] + qy * ry_ref[sl][None, :] + qz * rz_ref[sl][None, :]
-        if second:
-            sec = jnp.minimum(sec, jnp.maximum(best, d))
-        return jnp.minimum(d, best), jnp.where(d < best, j, bj), sec
-
-    best0 = jnp.full((block_q, block_r), jnp.inf, jnp.float32)
-    bj0 = jnp.zeros((block_q, block_r), jnp.int32)
-    best, bj, sec = jax.lax.fori_loop(0, n_ref[0], tile, (best0, bj0, best0 if second else None))
     col = jax.lax.broadcasted_iota(jnp.int32, (block_q, block_r), 1)
     m = jnp.min(best, axis=1)
     o = jnp.min(jnp.where(best == m[:, None], bj * block_r + col, jnp.int32(2 ** 30)), axis=1)
     o_ref[...] = o
-    if second:  # the chosen point's cell keeps its second minimum, every other cell its minimum
+    if s_ref:
         at = col == (o % block_r)[:, None]
         s_ref[0][...] = jnp.minimum(jnp.min(jnp.where(at, jnp.inf, best), axis=1),
                                     jnp.min(jnp.where(at, sec, jnp.inf), axis=1))
+
+
+def _start(qx_ref, qy_ref, qz_ref, o_ref, block_r: int, second: bool):
+    """(queries as [block_q, 1] columns, the empty running minima)."""
+    block_q = o_ref.shape[0]
+    q = (qx_ref[...][:, None], qy_ref[...][:, None], qz_ref[...][:, None])
+    best0 = jnp.full((block_q, block_r), jnp.inf, jnp.float32)
+    return q, (best0, jnp.zeros((block_q, block_r), jnp.int32), best0 if second else None)
+
+
+def _kernel(qx_ref, qy_ref, qz_ref, n_ref, lst_ref, rx_ref, ry_ref, rz_ref, r2_ref, o_ref, *s_ref, block_r: int):
+    """One program (``plan="lists"``): its ``block_q`` queries against the ``n`` tiles listed for it
+    (increasing order). With a second output (``s_ref``) also each query's second-smallest evaluated d'
+    (the smallest over every listed point but the chosen one), from a running second minimum per
+    [query, column] cell."""
+    second = bool(s_ref)
+    q, carry = _start(qx_ref, qy_ref, qz_ref, o_ref, block_r, second)
+    r_refs = (rx_ref, ry_ref, rz_ref, r2_ref)
+    carry = jax.lax.fori_loop(
+        0, n_ref[0], lambda k, c: _evaluate(lst_ref[k], c, r_refs, block_r, second, q), carry)
+    _finish(*carry, o_ref, s_ref, block_r)
+
+
+def _kernel_bits(qx_ref, qy_ref, qz_ref, w_ref, rx_ref, ry_ref, rz_ref, r2_ref, o_ref, *s_ref, block_r: int):
+    """One program (``plan="bits"``): the same as ``_kernel``, its tiles given as a bit set (``words``:
+    bit b of word w is tile 32 w + b), walked word by word, lowest set bit first (so in increasing tile
+    order, as the lists)."""
+    second = bool(s_ref)
+    q, carry = _start(qx_ref, qy_ref, qz_ref, o_ref, block_r, second)
+    r_refs = (rx_ref, ry_ref, rz_ref, r2_ref)
+
+    def word(w, c):
+        def body(state):
+            bits, c = state
+            low = bits & (-bits)  # the lowest set bit (int32 wraps: bit 31 stays itself)
+            j = w * 32 + (31 - jax.lax.clz(low))
+            return bits & (bits - 1), _evaluate(j, c, r_refs, block_r, second, q)
+
+        return jax.lax.while_loop(lambda state: state[0] != 0, body, (w_ref[w], c))[1]
+
+    carry = jax.lax.fori_loop(0, w_ref.shape[0], word, carry)
+    _finish(*carry, o_ref, s_ref, block_r)
 
 
 def tile_lists(tiles: Tiles, qc, qb, block_q: int):
@@ -186,6 +234,15 @@ def tile_lists(tiles: Tiles, qc, qb, block_q: int):
     lists = jnp.zeros((p, t), jnp.int32).at[jnp.arange(p)[:, None], slot].set(
         jnp.broadcast_to(jnp.arange(t, dtype=jnp.int32), (p, t)), mode="drop")
     return jnp.sum(near, 1, dtype=jnp.int32), lists, bound, near
+
+
+def words(near):
+    """near [P, T] bool -> [P, ceil(T / 32)] int32: bit b of word w set iff tile 32 w + b is listed."""
+    p, t = near.shape
+    nr = jnp.pad(near, ((0, 0), (0, (-t) % 32))).reshape(p, -1, 32)
+    packed = jnp.sum(jnp.where(nr, jnp.uint32(1) << jnp.arange(32, dtype=jnp.uint32), jnp.uint32(0)), -1,
+                     dtype=jnp.uint32)  # distinct bits: the sum is their OR
+    return jax.lax.bitcast_convert_type(packed, jnp.int32)
 
 
 def seed(tiles: Tiles, query):
@@ -283,34 +340,51 @@ def certified(tiles: Tiles, query, prev, at, others):
     return (prev >= 0) & (lo > 0.0) & (lo * lo * (1.0 - 1e-5) > a2 * (1.0 + 1e-5) + 2.0 * _rounding(tiles, qc) + 1e-30)
 
 
-@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "num_stages", "interpret", "second"))
 def search(tiles: Tiles, query, prev=None, query_mask=None, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
-           num_stages: int = STAGES, interpret: bool = False, second: bool = False):
+           num_stages: int = STAGES, interpret: bool = False, second: bool = False, plan: str | None = None):
     """query [Q, 3] metres (spatially ordered for speed, see ``spatial_order``); prev [Q] int32 a valid
     reference index per query or < 0 (None: all < 0, the plain brute force); query_mask [Q] bool
     (None: all) -> (idx [Q] int32 into the input reference, tiles [Q] int32 evaluated by its program);
     with ``second`` also ``others`` [Q]: a lower bound on the squared distance (m^2) from each query to
-    every valid reference point but ``idx`` (for ``certified``; the kernel then keeps a second minimum)."""
+    every valid reference point but ``idx`` (for ``certified``; the kernel then keeps a second minimum).
+    ``plan``: how the programs get their tiles, "lists" or "bits" (None: ``PLAN``); the same tiles in
+    the same order either way, so the same answer (resolved here, outside the jitted search, so a
+    change of ``PLAN`` takes effect in later traces)."""
+    return _search(tiles, query, prev, query_mask, block_q=block_q, num_warps=num_warps, num_stages=num_stages,
+                   interpret=interpret, second=second, plan=PLAN if plan is None else plan)
+
+
+@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "num_stages", "interpret", "second", "plan"))
+def _search(tiles: Tiles, query, prev, query_mask, *, block_q: int, num_warps: int, num_stages: int,
+            interpret: bool, second: bool, plan: str):
     n = query.shape[0]
     n_tiles = tiles.lo.shape[0]
-    qc, count, lists, bound, _ = _plan(tiles, query, prev, query_mask, block_q)
+    qc, count, lists, bound, near = _plan(tiles, query, prev, query_mask, block_q)
     npad = qc.shape[0]
     per_query = jnp.repeat(count, block_q)
     qspec = pl.BlockSpec((block_q,), lambda i: (i,))
-    lspec = pl.BlockSpec((n_tiles,), lambda i: (i,))
     rspec = pl.BlockSpec((tiles.cols[0].shape[0],), lambda i: (0,))
+    if plan == "bits":
+        kernel, w = _kernel_bits, words(near)
+        lists_in = [w.reshape(-1)]
+        lspecs = [pl.BlockSpec((w.shape[1],), lambda i: (i,))]
+    elif plan == "lists":
+        kernel, lists_in = _kernel, [per_query, lists.reshape(-1)]
+        lspecs = [qspec, pl.BlockSpec((n_tiles,), lambda i: (i,))]
+    else:
+        raise ValueError(f"plan must be 'lists' or 'bits', not {plan!r}")
     extra = {} if interpret else {"compiler_params": _compiler_params(num_warps, num_stages)}
     shape = jax.ShapeDtypeStruct((npad,), jnp.int32)
     out = pl.pallas_call(
-        functools.partial(_kernel, block_r=tiles.block_r),
+        functools.partial(kernel, block_r=tiles.block_r),
         grid=(npad // block_q,),
-        in_specs=[qspec] * 4 + [lspec] + [rspec] * 4,
+        in_specs=[qspec] * 3 + lspecs + [rspec] * 4,
         out_specs=[qspec, qspec] if second else qspec,
         out_shape=[shape, jax.ShapeDtypeStruct((npad,), jnp.float32)] if second else shape,
         interpret=interpret,
-        name="nn_argmin_bounded2" if second else "nn_argmin_bounded",
+        name=f"nn_argmin_{plan}{2 if second else ''}",
         **extra,
-    )(qc[:, 0], qc[:, 1], qc[:, 2], per_query, lists.reshape(-1), *tiles.cols)
+    )(qc[:, 0], qc[:, 1], qc[:, 2], *lists_in, *tiles.cols)
     sidx = out[0] if second else out
     idx = tiles.orig[sidx[:n]]
     if not second:

@@ -6,7 +6,8 @@ Query sets per object (10,000 target samples; 64 x 10,000 queries, one launch bl
 ``near``: target samples of another seed plus 1 mm noise, each bounded by the neighbour of a 0.2 mm
 perturbed copy (late ICP iterations); ``start``: the scaled reconstruction under 64 of the 512 start
 rotations (a first search, bounded by ``nn_bounded.seed``). Prints and writes equality with the
-unbounded kernel, candidates per query and median milliseconds per launch."""
+unbounded kernel, candidates per query and median milliseconds per launch; at the default blocks also
+the second-minimum kernel, the bit-set plan (``plan="bits"``) and the plan alone for each."""
 from __future__ import annotations
 
 import json
@@ -69,6 +70,18 @@ def main(out_path):
                         f2 = jax.jit(lambda q, p, tiles=tiles: NB.search(tiles, q, p, interpret=cpu, second=True))
                         row["equal_share_second"] = float(jnp.mean(f2(q, p)[0] == ref))
                         row["ms_second"] = timed(lambda: f2(q, p))
+                        # the tiles as bit sets (plan="bits"): the same tiles, no cumsum or scatter
+                        fb = jax.jit(lambda q, p, tiles=tiles: NB.search(tiles, q, p, interpret=cpu, plan="bits"))
+                        fb2 = jax.jit(lambda q, p, tiles=tiles: NB.search(tiles, q, p, interpret=cpu, second=True,
+                                                                          plan="bits"))
+                        row["same_bits"] = bool(jnp.all(fb(q, p)[0] == idx))
+                        row["ms_bits"] = timed(lambda: fb(q, p))
+                        row["ms_bits_second"] = timed(lambda: fb2(q, p))
+                        # where the time goes: the plan alone, as each variant needs it (lists kept live)
+                        pl_l = jax.jit(lambda q, p, tiles=tiles: NB._plan(tiles, q, p, None, bq)[1:3])
+                        pl_b = jax.jit(lambda q, p, tiles=tiles: NB.words(NB._plan(tiles, q, p, None, bq)[4]))
+                        row["ms_plan_lists"] = timed(lambda: pl_l(q, p))
+                        row["ms_plan_bits"] = timed(lambda: pl_b(q, p))
                 except Exception as e:  # a block shape Triton refuses: recorded, the sweep goes on
                     row = {"object": name, "set": label, "block_q": bq, "block_r": br, "warps": w, "error": repr(e)[:300]}
                 print(row, flush=True)
