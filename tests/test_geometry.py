@@ -309,7 +309,8 @@ def test_bounded_argmin_is_the_brute_force_answer(ycb):
     for name, prev in (("exact", i_ref.astype(np.int32)), ("near", near), ("none", None),
                        ("seed", np.asarray(NB.seed(tiles, jnp.asarray(qs)))),
                        ("far", rng.integers(0, 1900, 1000).astype(np.int32))):
-        idx, cnt = NB.search(tiles, jnp.asarray(qs), None if prev is None else jnp.asarray(prev), interpret=True)
+        idx, cnt = NB.search(tiles, jnp.asarray(qs), None if prev is None else jnp.asarray(prev), interpret=True,
+                             plan="lists")
         for got, want in zip(NB.search(tiles, jnp.asarray(qs), None if prev is None else jnp.asarray(prev),
                                        interpret=True, plan="bits"), (idx, cnt)):  # tiles as bit sets: same tiles
             np.testing.assert_array_equal(np.asarray(got), np.asarray(want), err_msg=name)
@@ -356,7 +357,7 @@ def test_bounded_second_minimum_and_certificate(ycb):
     d, i = tree.query(qs.astype(np.float64), k=2)
     near = tree.query(qs + rng.normal(scale=0.001, size=qs.shape))[1].astype(np.int32)
     plain = NB.search(tiles, jnp.asarray(qs), jnp.asarray(near), interpret=True)
-    idx, cnt, others = NB.search(tiles, jnp.asarray(qs), jnp.asarray(near), interpret=True, second=True)
+    idx, cnt, others = NB.search(tiles, jnp.asarray(qs), jnp.asarray(near), interpret=True, second=True, plan="lists")
     for got, want in zip(NB.search(tiles, jnp.asarray(qs), jnp.asarray(near), interpret=True, second=True, plan="bits"),
                          (idx, cnt, others)):  # the bit-set plan: the same bits
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
@@ -414,14 +415,14 @@ def test_pallas_kernels_lower_to_triton_without_a_gpu():
     def bounded_second(r, q, p):  # the variant that keeps a second minimum (certified re-use)
         return NB.search(NB.prepare(r, m), q, p, second=True)
 
-    def bounded_bits(r, q, p):  # the tiles as bit sets (plan="bits"), both outputs
-        return NB.search(NB.prepare(r, m), q, p, second=True, plan="bits") + NB.search(NB.prepare(r, m), q, p, plan="bits")
+    def bounded_lists(r, q, p):  # the tiles as compacted lists (plan="lists"), both outputs
+        return NB.search(NB.prepare(r, m), q, p, second=True, plan="lists") + NB.search(NB.prepare(r, m), q, p, plan="lists")
 
     def plain(r, q, p):
         c, cols = NP.prepare_ref(r, m)
         return NP.argmin_prepared(q, c, cols)
 
-    for f in (bounded, bounded_second, bounded_bits, plain):
+    for f in (bounded, bounded_second, bounded_lists, plain):
         text = jax.jit(jax.vmap(f)).trace(ref, q, prev).lower(lowering_platforms=("cuda",)).as_text()
         assert "__gpu$xla.gpu.triton" in set(re.findall(r"custom_call @([\w$.]+)", text)), f.__name__
 

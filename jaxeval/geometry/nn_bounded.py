@@ -68,9 +68,10 @@ def _env_blocks():
 
 
 BLOCK_Q, BLOCK_R, WARPS, STAGES = _env_blocks()
-# How each program learns its tiles: "lists" (compacted index lists, cumsum + scatter in XLA) or "bits"
-# (one bit per tile, packed in int32 words: no cumsum or scatter); JAXEVAL_CULL_PLAN overrides.
-PLAN = os.environ.get("JAXEVAL_CULL_PLAN", "lists")
+# How each program learns its tiles: "bits" (one bit per tile, packed in int32 words: no cumsum or
+# scatter; ~10% faster exhaustive alignment on an H100, PERFORMANCE.md "Session 14") or "lists"
+# (compacted index lists, cumsum + scatter in XLA); JAXEVAL_CULL_PLAN overrides.
+PLAN = os.environ.get("JAXEVAL_CULL_PLAN", "bits")
 if PLAN not in ("lists", "bits"):
     raise ValueError(f"JAXEVAL_CULL_PLAN must be 'lists' or 'bits', not {PLAN!r}")
 
