@@ -311,9 +311,10 @@ def test_bounded_argmin_is_the_brute_force_answer(ycb):
                        ("far", rng.integers(0, 1900, 1000).astype(np.int32))):
         idx, cnt = NB.search(tiles, jnp.asarray(qs), None if prev is None else jnp.asarray(prev), interpret=True,
                              plan="lists")
-        for got, want in zip(NB.search(tiles, jnp.asarray(qs), None if prev is None else jnp.asarray(prev),
-                                       interpret=True, plan="bits"), (idx, cnt)):  # tiles as bit sets: same tiles
-            np.testing.assert_array_equal(np.asarray(got), np.asarray(want), err_msg=name)
+        for plan in ("bits", "fused"):  # tiles as bit sets, the box test in the kernel: the same tiles
+            for got, want in zip(NB.search(tiles, jnp.asarray(qs), None if prev is None else jnp.asarray(prev),
+                                           interpret=True, plan=plan), (idx, cnt)):
+                np.testing.assert_array_equal(np.asarray(got), np.asarray(want), err_msg=f"{name} {plan}")
         idx = np.asarray(idx)
         np.testing.assert_array_equal(idx, full, err_msg=name)
         np.testing.assert_allclose(np.linalg.norm(qs - g[idx], axis=1), d_ref, rtol=0, atol=2e-7, err_msg=name)
@@ -358,9 +359,10 @@ def test_bounded_second_minimum_and_certificate(ycb):
     near = tree.query(qs + rng.normal(scale=0.001, size=qs.shape))[1].astype(np.int32)
     plain = NB.search(tiles, jnp.asarray(qs), jnp.asarray(near), interpret=True)
     idx, cnt, others = NB.search(tiles, jnp.asarray(qs), jnp.asarray(near), interpret=True, second=True, plan="lists")
-    for got, want in zip(NB.search(tiles, jnp.asarray(qs), jnp.asarray(near), interpret=True, second=True, plan="bits"),
-                         (idx, cnt, others)):  # the bit-set plan: the same bits
-        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    for plan in ("bits", "fused"):  # the other plans: the same bits
+        for got, want in zip(NB.search(tiles, jnp.asarray(qs), jnp.asarray(near), interpret=True, second=True,
+                                       plan=plan), (idx, cnt, others)):
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want), err_msg=plan)
     np.testing.assert_array_equal(np.asarray(idx), np.asarray(plain[0]))
     np.testing.assert_array_equal(np.asarray(cnt), np.asarray(plain[1]))
     np.testing.assert_array_equal(np.asarray(idx), i[:, 0])
@@ -418,11 +420,14 @@ def test_pallas_kernels_lower_to_triton_without_a_gpu():
     def bounded_lists(r, q, p):  # the tiles as compacted lists (plan="lists"), both outputs
         return NB.search(NB.prepare(r, m), q, p, second=True, plan="lists") + NB.search(NB.prepare(r, m), q, p, plan="lists")
 
+    def bounded_fused(r, q, p):  # the box test inside the kernel (plan="fused"), both outputs
+        return NB.search(NB.prepare(r, m), q, p, second=True, plan="fused") + NB.search(NB.prepare(r, m), q, p, plan="fused")
+
     def plain(r, q, p):
         c, cols = NP.prepare_ref(r, m)
         return NP.argmin_prepared(q, c, cols)
 
-    for f in (bounded, bounded_second, bounded_lists, plain):
+    for f in (bounded, bounded_second, bounded_lists, bounded_fused, plain):
         text = jax.jit(jax.vmap(f)).trace(ref, q, prev).lower(lowering_platforms=("cuda",)).as_text()
         assert "__gpu$xla.gpu.triton" in set(re.findall(r"custom_call @([\w$.]+)", text)), f.__name__
 

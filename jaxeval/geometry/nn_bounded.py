@@ -16,7 +16,9 @@ so its nearest neighbour lies within ``ub = |q - r_prev|``. This kernel uses tha
   hence farther than its nearest neighbour. ``plan="bits"`` hands the same tiles over as a bit set
   instead (one bit per tile, packed into int32 words by one XLA reduction: no cumsum or scatter);
   the kernel walks each word's set bits, lowest first, so it evaluates the same tiles in the same
-  order and returns the same bits.
+  order and returns the same bits. ``plan="fused"`` does the box test itself, per program (its
+  queries' box and bound against every tile box, the same float32 expression as XLA's), so no
+  [programs, tiles] array exists at all.
 - **Same answer as the brute force, by construction.** The bound is inflated by a float32 rounding
   term (``8 * 2^-23 * (|q| + max|r|)^2``, twice: the evaluated ``d' = |r|^2 - 2 q.r`` of any skipped
   point then exceeds that of the true nearest neighbour) and the box test is shrunk by a relative
@@ -72,8 +74,8 @@ BLOCK_Q, BLOCK_R, WARPS, STAGES = _env_blocks()
 # scatter; ~10% faster exhaustive alignment on an H100, PERFORMANCE.md "Session 14") or "lists"
 # (compacted index lists, cumsum + scatter in XLA); JAXEVAL_CULL_PLAN overrides.
 PLAN = os.environ.get("JAXEVAL_CULL_PLAN", "bits")
-if PLAN not in ("lists", "bits"):
-    raise ValueError(f"JAXEVAL_CULL_PLAN must be 'lists' or 'bits', not {PLAN!r}")
+if PLAN not in ("bits", "lists", "fused"):
+    raise ValueError(f"JAXEVAL_CULL_PLAN must be 'bits', 'lists' or 'fused', not {PLAN!r}")
 
 
 def _spread10(v):
@@ -215,6 +217,49 @@ def _kernel_bits(qx_ref, qy_ref, qz_ref, w_ref, rx_ref, ry_ref, rz_ref, r2_ref, 
     _finish(*carry, o_ref, s_ref, block_r)
 
 
+def _near(lo, hi, tlo, thi, bound):
+    """The box test (XLA and the fused kernel alike, so the same bits): (x, y, z) of the query box lo, hi
+    and of the tile boxes tlo, thi; bound: squared metres -> the tiles whose box lies within ``bound``."""
+    g = [jnp.maximum(jnp.maximum(tlo[k] - hi[k], lo[k] - thi[k]), 0.0) for k in range(3)]
+    return (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]) * SHRINK <= bound
+
+
+def _kernel_fused(qx_ref, qy_ref, qz_ref, qb_ref, lx_ref, ly_ref, lz_ref, hx_ref, hy_ref, hz_ref,
+                  rx_ref, ry_ref, rz_ref, r2_ref, o_ref, c_ref, *s_ref, block_r: int, n_tiles: int):
+    """One program (``plan="fused"``): the box test of ``tile_lists`` done here, for this program's
+    queries only (their box and largest bound from qb [block_q], < 0: not in use, against every tile box,
+    padded to a power of two), packed into bit sets word by word and walked as ``_kernel_bits`` walks
+    them; c_ref [block_q]: the tiles evaluated (the same for the program's queries)."""
+    second = bool(s_ref)
+    q, carry = _start(qx_ref, qy_ref, qz_ref, o_ref, block_r, second)
+    r_refs = (rx_ref, ry_ref, rz_ref, r2_ref)
+    qb = qb_ref[...]
+    use = qb >= 0.0
+    cols = (qx_ref[...], qy_ref[...], qz_ref[...])
+    lo = tuple(jnp.min(jnp.where(use, c, jnp.inf)) for c in cols)
+    hi = tuple(jnp.max(jnp.where(use, c, -jnp.inf)) for c in cols)
+    bound = jnp.max(jnp.where(use, qb, -jnp.inf))
+    tid = jax.lax.broadcasted_iota(jnp.int32, lx_ref.shape, 0)
+    near = _near(lo, hi, (lx_ref[...], ly_ref[...], lz_ref[...]), (hx_ref[...], hy_ref[...], hz_ref[...]), bound)
+    near = near & (tid < n_tiles)
+    bit = jnp.where(near, jnp.left_shift(jnp.int32(1), tid & 31), 0)
+    wid = jnp.right_shift(tid, 5)
+    c_ref[...] = jnp.full(c_ref.shape, jnp.sum(near.astype(jnp.int32)), jnp.int32)
+
+    def word(w, c):
+        def body(state):
+            bits, c = state
+            low = bits & (-bits)
+            j = w * 32 + (31 - jax.lax.clz(low))
+            return bits & (bits - 1), _evaluate(j, c, r_refs, block_r, second, q)
+
+        bits = jnp.sum(jnp.where(wid == w, bit, 0))  # distinct bits: the sum is their OR
+        return jax.lax.while_loop(lambda state: state[0] != 0, body, (bits, c))[1]
+
+    carry = jax.lax.fori_loop(0, lx_ref.shape[0] // 32, word, carry)
+    _finish(*carry, o_ref, s_ref, block_r)
+
+
 def tile_lists(tiles: Tiles, qc, qb, block_q: int):
     """Which tiles each program evaluates (XLA, before the kernel): qc [Q, 3] centred queries and qb [Q]
     bounds, Q a multiple of ``block_q`` -> (count [P] int32, lists [P, T] int32: the first ``count``
@@ -229,8 +274,9 @@ def tile_lists(tiles: Tiles, qc, qb, block_q: int):
     lo = jnp.min(jnp.where(use, q, jnp.inf), 1)
     hi = jnp.max(jnp.where(use, q, -jnp.inf), 1)
     bound = jnp.max(jnp.where(use[..., 0], b, -jnp.inf), 1)  # no query in use: -inf, no tile
-    gap = jnp.maximum(jnp.maximum(tiles.lo[None] - hi[:, None], lo[:, None] - tiles.hi[None]), 0.0)
-    near = jnp.sum(gap * gap, -1) * SHRINK <= bound[:, None]  # [P, T]
+    near = _near(tuple(lo[:, None, k] for k in range(3)), tuple(hi[:, None, k] for k in range(3)),
+                 tuple(tiles.lo[None, :, k] for k in range(3)), tuple(tiles.hi[None, :, k] for k in range(3)),
+                 bound[:, None])  # [P, T]
     slot = jnp.where(near, jnp.cumsum(near, 1, dtype=jnp.int32) - 1, t)  # t: out of range, dropped
     lists = jnp.zeros((p, t), jnp.int32).at[jnp.arange(p)[:, None], slot].set(
         jnp.broadcast_to(jnp.arange(t, dtype=jnp.int32), (p, t)), mode="drop")
@@ -274,9 +320,8 @@ def bounds(tiles: Tiles, qc, prev, query_mask):
     return jnp.where(query_mask, b, -1.0)
 
 
-def _plan(tiles: Tiles, query, prev, query_mask, block_q: int):
-    """(centred queries padded to whole programs [Qp, 3], count [P], lists [P, T], bound [P], near [P, T])
-    for ``search`` (``tile_lists``)."""
+def _queries(tiles: Tiles, query, prev, query_mask, block_q: int):
+    """(centred queries padded to whole programs [Qp, 3], their squared bounds [Qp], -1: not in use)."""
     query = jax.lax.stop_gradient(query).astype(jnp.float32)
     n = query.shape[0]
     prev = jnp.full((n,), -1, jnp.int32) if prev is None else prev.astype(jnp.int32)
@@ -284,8 +329,13 @@ def _plan(tiles: Tiles, query, prev, query_mask, block_q: int):
     qc = query - tiles.centre
     qb = bounds(tiles, qc, prev, query_mask)
     pad = (-n) % block_q
-    qc = jnp.pad(qc, ((0, pad), (0, 0)))
-    qb = jnp.pad(qb, (0, pad), constant_values=-1.0)
+    return jnp.pad(qc, ((0, pad), (0, 0))), jnp.pad(qb, (0, pad), constant_values=-1.0)
+
+
+def _plan(tiles: Tiles, query, prev, query_mask, block_q: int):
+    """(centred queries padded to whole programs [Qp, 3], count [P], lists [P, T], bound [P], near [P, T])
+    for ``search`` (``tile_lists``)."""
+    qc, qb = _queries(tiles, query, prev, query_mask, block_q)
     return (qc,) + tile_lists(tiles, qc, qb, block_q)
 
 
@@ -359,6 +409,9 @@ def search(tiles: Tiles, query, prev=None, query_mask=None, *, block_q: int = BL
 def _search(tiles: Tiles, query, prev, query_mask, *, block_q: int, num_warps: int, num_stages: int,
             interpret: bool, second: bool, plan: str):
     n = query.shape[0]
+    if plan == "fused":
+        qc, qb = _queries(tiles, query, prev, query_mask, block_q)
+        return _search_fused(tiles, qc, qb, n, block_q, num_warps, num_stages, interpret, second)
     n_tiles = tiles.lo.shape[0]
     qc, count, lists, bound, near = _plan(tiles, query, prev, query_mask, block_q)
     npad = qc.shape[0]
@@ -373,7 +426,7 @@ def _search(tiles: Tiles, query, prev, query_mask, *, block_q: int, num_warps: i
         kernel, lists_in = _kernel, [per_query, lists.reshape(-1)]
         lspecs = [qspec, pl.BlockSpec((n_tiles,), lambda i: (i,))]
     else:
-        raise ValueError(f"plan must be 'lists' or 'bits', not {plan!r}")
+        raise ValueError(f"plan must be 'bits', 'lists' or 'fused', not {plan!r}")
     extra = {} if interpret else {"compiler_params": _compiler_params(num_warps, num_stages)}
     shape = jax.ShapeDtypeStruct((npad,), jnp.int32)
     out = pl.pallas_call(
@@ -391,3 +444,36 @@ def _search(tiles: Tiles, query, prev, query_mask, *, block_q: int, num_warps: i
     if not second:
         return idx, per_query[:n]
     return idx, per_query[:n], _others(tiles, qc[:n], out[1][:n], bound, block_q)
+
+
+def _search_fused(tiles: Tiles, qc, qb, n: int, block_q: int, num_warps: int, num_stages: int, interpret: bool,
+                  second: bool):
+    """``search`` with ``plan="fused"``: each program tests the tile boxes itself (no [programs, tiles]
+    array in XLA). qc [Qp, 3] centred padded queries, qb [Qp] their bounds (< 0: not in use); n real
+    queries."""
+    npad = qc.shape[0]
+    t = tiles.lo.shape[0]
+    tp = max(32, 1 << (t - 1).bit_length())  # a power of two (Triton blocks), whole 32-tile words
+    lo = jnp.pad(tiles.lo, ((0, tp - t), (0, 0)), constant_values=jnp.inf)
+    hi = jnp.pad(tiles.hi, ((0, tp - t), (0, 0)), constant_values=-jnp.inf)
+    qspec = pl.BlockSpec((block_q,), lambda i: (i,))
+    tspec = pl.BlockSpec((tp,), lambda i: (0,))
+    rspec = pl.BlockSpec((tiles.cols[0].shape[0],), lambda i: (0,))
+    extra = {} if interpret else {"compiler_params": _compiler_params(num_warps, num_stages)}
+    ishape = jax.ShapeDtypeStruct((npad,), jnp.int32)
+    out = pl.pallas_call(
+        functools.partial(_kernel_fused, block_r=tiles.block_r, n_tiles=t),
+        grid=(npad // block_q,),
+        in_specs=[qspec] * 4 + [tspec] * 6 + [rspec] * 4,
+        out_specs=[qspec] * (3 if second else 2),
+        out_shape=[ishape, ishape] + ([jax.ShapeDtypeStruct((npad,), jnp.float32)] if second else []),
+        interpret=interpret,
+        name=f"nn_argmin_fused{2 if second else ''}",
+        **extra,
+    )(qc[:, 0], qc[:, 1], qc[:, 2], qb, *[lo[:, k] for k in range(3)],
+      *[hi[:, k] for k in range(3)], *tiles.cols)
+    idx = tiles.orig[out[0][:n]]
+    if not second:
+        return idx, out[1][:n]
+    bound = jnp.max(jnp.where(qb >= 0.0, qb, -jnp.inf).reshape(-1, block_q), 1)  # as tile_lists
+    return idx, out[1][:n], _others(tiles, qc[:n], out[2][:n], bound, block_q)

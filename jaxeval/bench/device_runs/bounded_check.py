@@ -7,7 +7,8 @@ Query sets per object (10,000 target samples; 64 x 10,000 queries, one launch bl
 perturbed copy (late ICP iterations); ``start``: the scaled reconstruction under 64 of the 512 start
 rotations (a first search, bounded by ``nn_bounded.seed``). Prints and writes equality with the
 unbounded kernel, candidates per query and median milliseconds per launch; at the default blocks also
-the second-minimum kernel, the bit-set plan (``plan="bits"``) and the plan alone for each."""
+the second-minimum kernel, the bit-set plan (``plan="bits"``), the box test inside the kernel
+(``plan="fused"``) and the plans alone. ``BOUNDED_SWEEP=0``: the default blocks only."""
 from __future__ import annotations
 
 import json
@@ -53,7 +54,9 @@ def main(out_path):
         qc = q0[order] - q0.mean(0)
         start = (jnp.einsum("sij,nj->sni", rots, qc) + g.mean(0)).reshape(-1, 3)
         sweep = ((32, 32, 4), (64, 64, 4), (32, 64, 4), (64, 32, 4), (16, 32, 2), (32, 16, 2), (16, 16, 1), (8, 8, 1))
-        for bq, br, w in sweep[: 2 if cpu or name != "024_bowl" else None]:  # the full sweep on the bowl only
+        full = name == "024_bowl" and not cpu and os.environ.get("BOUNDED_SWEEP", "1") != "0"
+        for bq, br, w in sweep[: None if full else 1 if os.environ.get("BOUNDED_SWEEP") == "0" else 2]:
+            # the full sweep on the bowl only (BOUNDED_SWEEP=0: the default blocks only)
             tiles = NB.prepare(g, m, br)
             for label, q, prev in (("near", near, prev_near), ("start", start, None)):
                 p = NB.seed(tiles, q) if prev is None else prev
@@ -77,6 +80,10 @@ def main(out_path):
                         row["same_bits"] = bool(jnp.all(fb(q, p)[0] == idx))
                         row["ms_bits"] = timed(lambda: fb(q, p))
                         row["ms_bits_second"] = timed(lambda: fb2(q, p))
+                        # the box test inside the kernel (plan="fused"): no [programs, tiles] array at all
+                        ff = jax.jit(lambda q, p, tiles=tiles: NB.search(tiles, q, p, interpret=cpu, plan="fused"))
+                        row["same_fused"] = bool(jnp.all(ff(q, p)[0] == idx) & jnp.all(ff(q, p)[1] == cnt))
+                        row["ms_fused"] = timed(lambda: ff(q, p))
                         # where the time goes: the plan alone, as each variant needs it (lists kept live)
                         pl_l = jax.jit(lambda q, p, tiles=tiles: NB._plan(tiles, q, p, None, bq)[1:3])
                         pl_b = jax.jit(lambda q, p, tiles=tiles: NB.words(NB._plan(tiles, q, p, None, bq)[4]))
