@@ -399,9 +399,10 @@ def test_bounded_second_minimum_and_certificate(ycb):
 
 
 def test_pallas_kernels_lower_to_triton_without_a_gpu():
-    """Both fused kernels (unbounded and bounded) lower to a Triton custom call for CUDA on this CPU
-    machine (cross-platform lowering), vmapped as the batched D1 pipeline runs them: a Triton lowering
-    regression (an unsupported op in a kernel) fails here, not on the first GPU call."""
+    """The fused kernels (unbounded; bounded with each of its three plans, with and without a second
+    minimum) lower to a Triton custom call for CUDA on this CPU machine (cross-platform lowering),
+    vmapped as the batched D1 pipeline runs them: a Triton lowering regression (an unsupported op in a
+    kernel) fails here, not on the first GPU call."""
     import re
 
     from jaxeval.geometry import nn_bounded as NB
@@ -420,14 +421,14 @@ def test_pallas_kernels_lower_to_triton_without_a_gpu():
     def bounded_lists(r, q, p):  # the tiles as compacted lists (plan="lists"), both outputs
         return NB.search(NB.prepare(r, m), q, p, second=True, plan="lists") + NB.search(NB.prepare(r, m), q, p, plan="lists")
 
-    def bounded_fused(r, q, p):  # the box test inside the kernel (plan="fused"), both outputs
-        return NB.search(NB.prepare(r, m), q, p, second=True, plan="fused") + NB.search(NB.prepare(r, m), q, p, plan="fused")
+    def bounded_bits(r, q, p):  # the tiles as bit sets (plan="bits"), both outputs
+        return NB.search(NB.prepare(r, m), q, p, second=True, plan="bits") + NB.search(NB.prepare(r, m), q, p, plan="bits")
 
     def plain(r, q, p):
         c, cols = NP.prepare_ref(r, m)
         return NP.argmin_prepared(q, c, cols)
 
-    for f in (bounded, bounded_second, bounded_lists, bounded_fused, plain):
+    for f in (bounded, bounded_second, bounded_lists, bounded_bits, plain):
         text = jax.jit(jax.vmap(f)).trace(ref, q, prev).lower(lowering_platforms=("cuda",)).as_text()
         assert "__gpu$xla.gpu.triton" in set(re.findall(r"custom_call @([\w$.]+)", text)), f.__name__
 

@@ -3,8 +3,10 @@
 # pruned; converged starts leave the launch, so the cost follows the live starts (README "Alignment").
 # CPU: k-d tree host engine (points whose neighbour cannot have changed are not searched again);
 # GPUs: the jittable compacted loop with the fused Pallas argmin bounded by each point's previous
-# neighbour (geometry/nn_bounded.py: reference tiles that cannot hold the neighbour are skipped);
-# JAXEVAL_PALLAS_CERTIFY=1 also skips the points whose neighbour provably did not change (off until measured).
+# neighbour (geometry/nn_bounded.py: reference tiles that cannot hold the neighbour are skipped, each
+# block testing the tile boxes itself; JAXEVAL_CULL_PLAN=bits|lists: XLA tests them, slower);
+# JAXEVAL_PALLAS_CERTIFY=1 also skips the points whose neighbour provably did not change (off: slower
+# on an H100, README "Alignment").
 n_starts: 512
 rel_tol: 1.0e-5
 dedupe_deg: 0.0

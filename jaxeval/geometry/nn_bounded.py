@@ -70,10 +70,11 @@ def _env_blocks():
 
 
 BLOCK_Q, BLOCK_R, WARPS, STAGES = _env_blocks()
-# How each program learns its tiles: "bits" (one bit per tile, packed in int32 words: no cumsum or
-# scatter; ~10% faster exhaustive alignment on an H100, PERFORMANCE.md "Session 14") or "lists"
-# (compacted index lists, cumsum + scatter in XLA); JAXEVAL_CULL_PLAN overrides.
-PLAN = os.environ.get("JAXEVAL_CULL_PLAN", "bits")
+# How each program learns its tiles: "fused" (it tests the tile boxes itself), "bits" (XLA tests them,
+# one bit per tile in int32 words) or "lists" (XLA tests them and compacts index lists: cumsum +
+# scatter). The same tiles, hence the same answer; the exhaustive D1 pipeline over the 177 objects on
+# one H100 took 0.44 / 0.51 / 0.57 s per object (PERFORMANCE.md "Session 14"). JAXEVAL_CULL_PLAN overrides.
+PLAN = os.environ.get("JAXEVAL_CULL_PLAN", "fused")
 if PLAN not in ("bits", "lists", "fused"):
     raise ValueError(f"JAXEVAL_CULL_PLAN must be 'bits', 'lists' or 'fused', not {PLAN!r}")
 
