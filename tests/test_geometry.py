@@ -337,6 +337,28 @@ def test_bounded_argmin_is_the_brute_force_answer(ycb):
     np.testing.assert_array_equal(np.asarray(none), 0)
 
 
+def test_bounded_seed_is_the_nearest_representative_in_bounded_memory(ycb):
+    """``nn_bounded.seed`` (a first search's bound) returns each query's nearest tile representative (a
+    float64 NumPy brute force over the tiles' first points, masked tiles never chosen), and runs its
+    [Q, T] brute force in chunks: compiled for 200,000 queries against 313 tiles (a 250 MB matrix whole;
+    the exhaustive engine's launch block is 640,000) its temporaries stay under 40 MB."""
+    from jaxeval.geometry import nn_bounded as NB
+
+    g, _ = samples(ycb("025_mug"), 10_000, 0)
+    mask = np.arange(10_000) >= 32  # the first points: masked, so some tiles' first slot moves
+    tiles = NB.prepare(jnp.asarray(g), jnp.asarray(mask))
+    q = (g[::7] + np.random.default_rng(1).normal(scale=0.01, size=g[::7].shape)).astype(np.float32)
+    got = np.asarray(NB.seed(tiles, jnp.asarray(q)))
+    first = np.arange(tiles.lo.shape[0]) * tiles.block_r
+    reps = np.asarray(tiles.orig)[first][np.isfinite(np.asarray(tiles.cols[3])[first])]
+    assert mask[got].all() and np.isin(got, reps).all()
+    d = np.linalg.norm(q[:, None].astype(np.float64) - g[reps][None].astype(np.float64), axis=2)
+    np.testing.assert_allclose(np.linalg.norm(q - g[got], axis=1), d.min(1), rtol=0, atol=1e-6)
+    big = jax.ShapeDtypeStruct((200_000, 3), jnp.float32)
+    temp = jax.jit(lambda x: NB.seed(tiles, x)).lower(big).compile().memory_analysis().temp_size_in_bytes
+    assert temp < 40e6, temp
+
+
 def test_bounded_second_minimum_and_certificate(ycb):
     """The bounded kernel's second minimum (``search(second=True)``, Pallas interpreter) is a lower bound
     on every other reference point's squared distance, tight to float32 rounding where the program's

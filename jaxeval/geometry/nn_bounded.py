@@ -293,17 +293,27 @@ def words(near):
     return jax.lax.bitcast_convert_type(packed, jnp.int32)
 
 
+SEED_CHUNK = 8192  # queries per step of seed's brute force ([chunk, T] distances at a time)
+
+
 def seed(tiles: Tiles, query):
     """A previous neighbour for queries that have none: query [Q, 3] -> prev [Q] int32, the input index of
-    the nearest *tile representative* (each tile's first point; one [Q, T] brute force, T = M / block_r),
-    so a first search is bounded too (by about a tile's size). Any valid point gives a valid bound, so the
-    product's precision (TF32 on GPUs) only changes how tight it is."""
+    the nearest *tile representative* (each tile's first point; a [Q, T] brute force, T = M / block_r,
+    run ``SEED_CHUNK`` queries at a time: one launch block of the exhaustive engine is 64 x 10k queries,
+    whose whole [Q, T] matrix would take 0.8 GB per object), so a first search is bounded too (by about
+    a tile's size). Any valid point gives a valid bound, so the product's precision (TF32 on GPUs) only
+    changes how tight it is."""
     qc = jax.lax.stop_gradient(query).astype(jnp.float32) - tiles.centre
     first = jnp.arange(tiles.lo.shape[0]) * tiles.block_r
     rep = tiles.ref_c[tiles.orig[first]]
     ok = jnp.isfinite(tiles.cols[3][first])  # a tile's first slot is valid iff the tile has a valid point
-    d = jnp.where(ok[None, :], jnp.sum(rep * rep, -1)[None, :] - 2.0 * qc @ rep.T, jnp.inf)
-    return jnp.where(jnp.any(ok), tiles.orig[first][jnp.argmin(d, 1)], -1).astype(jnp.int32)
+    r2 = jnp.where(ok, jnp.sum(rep * rep, -1), jnp.inf)
+
+    def nearest(q):  # [3] -> index of the nearest representative
+        return jnp.argmin(r2 - 2.0 * (rep @ q))
+
+    at = jax.lax.map(nearest, qc, batch_size=max(1, min(SEED_CHUNK, qc.shape[0])))
+    return jnp.where(jnp.any(ok), tiles.orig[first][at], -1).astype(jnp.int32)
 
 
 def _rounding(tiles: Tiles, qc):
