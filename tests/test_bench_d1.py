@@ -1,9 +1,23 @@
 """``bench d1``'s winners file: a slice of the protocol set (``--items``) gets the whole set's samples,
 so its winners equal the whole run's bit for bit (a known answer for ``--winners-from``), and a
-different set is reported as different."""
+different set is reported as different; planted rotations are caught by issue 13's 1-degree criterion,
+and the float64 reference's rows (``ref_winners.py``) compare against the winners file."""
 import json
+import math
+import sys
+from pathlib import Path
 
+import numpy as np
+
+from jaxeval.bench import protocol as P
 from jaxeval.bench.__main__ import main
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "jaxeval" / "bench" / "device_runs"))
+
+
+def _rz(deg):
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 SMALL = ["--points", "300", "--starts", "4", "--stages", "0:0:10:1", "--repeat", "0", "--ref-objects", "0"]
 
@@ -16,7 +30,7 @@ def test_item_slice_keeps_the_samples_and_winners(tmp_path, shared_data):
     w, p = json.loads(whole.read_text()), json.loads(part.read_text())
     assert [x["object"] for x in p["winners"]] == [w["winners"][k]["object"] for k in (1, 3)]
     assert p["winners_vs"] == {"file": str(whole), "objects": 2, "same_start": 2, "max_abs_rel_gap": 0.0,
-                               "over_0p1pct": 0}
+                               "over_0p1pct": 0, "rotations": 2, "max_rotation_deg": 0.0, "misses": []}
     moved = dict(w)  # known differences: one RMSE 1% higher, another winner's start changed
     moved["winners"] = [dict(x) for x in w["winners"]]
     moved["winners"][1]["rmse"] *= 1.01
@@ -27,3 +41,41 @@ def test_item_slice_keeps_the_samples_and_winners(tmp_path, shared_data):
           "--out", str(part)])
     vs = json.loads(part.read_text())["winners_vs"]
     assert vs["same_start"] == 1 and vs["over_0p1pct"] == 1 and abs(vs["max_abs_rel_gap"] - 0.01 / 1.01) < 1e-9
+
+
+def test_winner_rotation_criterion_known_answers():
+    """``compare_winners``: an angle between winning rotations counts as a miss only beyond 1 degree with
+    RMSEs more than 0.01% apart (planted: 30 deg and 0.1% -> miss; 30 deg and 0.005% -> two minima that
+    may trade places; 0.5 deg and 1% -> the same pose)."""
+    assert abs(P.rotation_deg(np.eye(3), _rz(90.0)) - 90.0) < 1e-9 and P.rotation_deg(_rz(7.0), _rz(7.0)) < 1e-5
+    ref = {f"o{k}": {"start": k, "rmse": 1e-3, "rotation": np.eye(3).ravel().tolist()} for k in range(3)}
+    mine = [{"object": "o0", "start": 5, "rmse": 1.001e-3, "rotation": _rz(30.0).ravel().tolist()},
+            {"object": "o1", "start": 6, "rmse": 1.00005e-3, "rotation": _rz(30.0).ravel().tolist()},
+            {"object": "o2", "start": 2, "rmse": 1.01e-3, "rotation": _rz(0.5).ravel().tolist()}]
+    out = P.compare_winners(mine, ref)
+    assert out["objects"] == 3 and out["same_start"] == 1 and out["over_0p1pct"] == 1
+    assert [m["object"] for m in out["misses"]] == ["o0"] and abs(out["max_rotation_deg"] - 30.0) < 1e-6
+
+
+def test_float64_reference_rows_compare_with_the_winners(tmp_path, shared_data):
+    """``ref_winners.py`` (the float64 scipy exhaustive reference, here at 300 points x 4 starts) on items 1
+    and 3 of the protocol set against ``bench d1 --items 1:4:2`` with the same procedure: the CPU engine
+    gives the reference's start and rotation (``compare_winners.py``)."""
+    import compare_winners
+    import ref_winners
+
+    models = str(shared_data / "ycb_models")
+    d1, ref = tmp_path / "d1.json", tmp_path / "ref.jsonl"
+    main(["d1", "--objects", "4", "--items", "1:4:2", "--points", "300", "--starts", "4", "--stages", "0:0:100:1",
+          "--repeat", "0", "--ref-objects", "0", "--models", models, "--out", str(d1)])
+    import os
+    os.environ["JAXEVAL_YCB_MODELS"] = models
+    try:
+        ref_winners.main("1:4:2", str(ref), 300, 4)
+    finally:
+        del os.environ["JAXEVAL_YCB_MODELS"]
+    rows = [json.loads(x) for x in ref.read_text().splitlines()]
+    assert [r["position"] for r in rows] == [1, 3] and all(len(r["rotation"]) == 9 for r in rows)
+    out = compare_winners.main(str(d1), str(ref))
+    assert out["objects"] == 2 and out["same_start"] == 2 and out["over_0p1pct"] == 0, out
+    assert out["max_abs_rel_gap"] < 1e-5 and out["max_rotation_deg"] < 0.01 and out["misses"] == [], out

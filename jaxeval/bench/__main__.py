@@ -367,6 +367,7 @@ def bench_d1(args) -> dict:
     from ..batching import auto_batch_size
     from ..geometry import align as A
     from ..geometry import nn as NN
+    from ..geometry import nn_bounded as NB
     from ..metrics import accuracy
     from . import protocol as P
     from .schedule import exhaustive_trace
@@ -400,20 +401,17 @@ def bench_d1(args) -> dict:
     rows["jaxeval (sample + scale + align + Chamfer)"] = [w / n for w in warm] or [t_first / n]
     mem["jaxeval (sample + scale + align + Chamfer)"] = _peak_bytes()
     result = {"workload": "d1", "objects": n, "stages": [dataclasses.astuple(s_) for s_ in cfg.align.stages],
-              "nn_blocks": os.environ.get("JAXEVAL_PALLAS_BLOCKS", "default"), "points": args.points, "starts": args.starts, "batch": batch,
+              "nn_blocks": os.environ.get("JAXEVAL_PALLAS_BLOCKS", "default"),
+              "cull_blocks": [NB.BLOCK_Q, NB.BLOCK_R, NB.WARPS, NB.STAGES], "cull_plan": NB.PLAN, "points": args.points, "starts": args.starts, "batch": batch,
               "unit": "seconds per object", "first_run_s_incl_compile": t_first, "probe_build_s": t_prep,
               "first_run_jax_seconds": jax_s,  # tracing, lowering, compiling (jax.monitoring) within it
               "cd_median": float(np.median(out["cd"])),
               "winners": [{"object": f"{it.object_id}/{it.probe}/{it.seed}", "start": int(out["align_start"][k]),
-                           "rmse": float(out["align_rmse"][k])} for k, it in enumerate(items)]}
+                           "rmse": float(out["align_rmse"][k]),
+                           "rotation": [round(float(x), 8) for x in out["align_R"][k]]} for k, it in enumerate(items)]}
     if args.winners_from:  # the same protocol set run elsewhere (another engine, card or commit)
         theirs = {w["object"]: w for w in json.load(open(args.winners_from))["winners"]}
-        mine = [w for w in result["winners"] if w["object"] in theirs]
-        rel = np.array([(w["rmse"] - theirs[w["object"]]["rmse"]) / theirs[w["object"]]["rmse"] for w in mine])
-        result["winners_vs"] = {"file": args.winners_from, "objects": len(mine),
-                                "same_start": int(sum(w["start"] == theirs[w["object"]]["start"] for w in mine)),
-                                "max_abs_rel_gap": float(np.max(np.abs(rel))) if len(rel) else None,
-                                "over_0p1pct": int(np.sum(np.abs(rel) > 1e-3))}
+        result["winners_vs"] = {"file": args.winners_from, **P.compare_winners(result["winners"], theirs)}
     sub = items[: args.ref_objects]
     if args.naive and sub:  # the same pipeline with XLA's tiled brute force
         ncfg = dataclasses.replace(cfg, align=dataclasses.replace(cfg.align, nn_method="brute"))

@@ -98,6 +98,34 @@ def d1_pipeline(items: list[Item], cfg: accuracy.D1Config, batch: int, positions
     return score_set(rsm, [a[gi] for a in gsm], cfg, batch)
 
 
+def rotation_deg(a, b) -> float:
+    """Angle in degrees of the rotation between two 3 x 3 rotations (row-major, 9 values or [3, 3]), from
+    ``|a - b|_F = 2 sqrt(2) sin(angle / 2)`` (well conditioned near 0, unlike the trace's arccos)."""
+    a, b = np.asarray(a, np.float64).reshape(3, 3), np.asarray(b, np.float64).reshape(3, 3)
+    return math.degrees(2.0 * math.asin(min(1.0, float(np.linalg.norm(a - b)) / (2.0 * math.sqrt(2.0)))))
+
+
+def compare_winners(mine: list[dict], theirs: dict) -> dict:
+    """Issue 13's winner criteria for the objects of ``mine`` (``bench d1`` winners: object, start, rmse and
+    optionally rotation) found in ``theirs`` ({object: the same fields}, e.g. the float64 reference):
+    same starts, the largest relative RMSE gap, how many exceed 0.1%, and where both sides give
+    rotations the largest angle between winning rotations and ``misses``: objects whose winners differ
+    by more than 1 degree while their RMSEs differ by more than 0.01% (two minima closer than that
+    may trade places)."""
+    both = [w for w in mine if w["object"] in theirs]
+    rel = np.array([(w["rmse"] - theirs[w["object"]]["rmse"]) / theirs[w["object"]]["rmse"] for w in both])
+    out = {"objects": len(both), "same_start": int(sum(w["start"] == theirs[w["object"]]["start"] for w in both)),
+           "max_abs_rel_gap": float(np.max(np.abs(rel))) if len(both) else None,
+           "over_0p1pct": int(np.sum(np.abs(rel) > 1e-3))}
+    turned = [(w["object"], rotation_deg(w["rotation"], theirs[w["object"]]["rotation"]), g)
+              for w, g in zip(both, rel) if "rotation" in w and "rotation" in theirs[w["object"]]]
+    if turned:
+        out["rotations"] = len(turned)
+        out["max_rotation_deg"] = max(d for _, d, _ in turned)
+        out["misses"] = [{"object": o, "deg": d, "rel_gap": float(g)} for o, d, g in turned if d > 1.0 and abs(g) > 1e-4]
+    return out
+
+
 # ----------------------------------------------------------------------------- float64 reference
 
 def _kabsch64(src, tgt):
@@ -183,7 +211,8 @@ def scipy_pipeline(rec_pts, gt_pts, scale: float, cfg: A.AlignConfig, taus=(0.00
     moved = (src @ r[b].T + t[b]) + c_gt
     d_pg, _ = cKDTree(gt).query(moved, workers=-1)
     d_gp, _ = cKDTree(moved).query(gt, workers=-1)
-    out = {"rmse": float(rmse[b]), "start": int(ids[b]), "cd": 0.5 * (d_pg.mean() + d_gp.mean()),
+    out = {"rmse": float(rmse[b]), "start": int(ids[b]), "rotation": r[b].ravel().tolist(),
+           "cd": 0.5 * (d_pg.mean() + d_gp.mean()),
            "cd_max": max(d_pg.max(), d_gp.max()), "rmse_all": first}
     for tau in taus:
         p, q = (d_pg < tau).mean(), (d_gp < tau).mean()

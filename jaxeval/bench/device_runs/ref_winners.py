@@ -1,7 +1,8 @@
 """The float64 scipy exhaustive reference (``bench.protocol.scipy_pipeline``: every start to the
 convergence test, cKDTree on all cores) on a slice of the 177-object protocol set, one JSON line per
 object as it finishes (so a timeout keeps what ran). Samples as ``bench d1 --items`` draws them
-(seeds by position in the whole set); compare with a ``bench d1`` JSON's ``winners`` afterwards.
+(seeds by position in the whole set); compare with a ``bench d1`` JSON's ``winners`` afterwards
+(``compare_winners.py``).
 
     python3 jaxeval/bench/device_runs/ref_winners.py 0:177:16 OUT.jsonl [POINTS STARTS]   # 10,000 x 512
 """
@@ -35,7 +36,8 @@ def main(items_slice: str, out_path: str, points: int = 10_000, starts: int = 51
             t0 = time.perf_counter()
             ref = P.scipy_pipeline(r[0][0], g[0][0], scale, cfg.align)
             row = {"object": f"{it.object_id}/{it.probe}/{it.seed}", "position": k, "start": ref["start"],
-                   "rmse": ref["rmse"], "seconds": time.perf_counter() - t0, "backend": jax.default_backend()}
+                   "rmse": ref["rmse"], "rotation": ref["rotation"], "seconds": time.perf_counter() - t0,
+                   "backend": jax.default_backend()}
             f.write(json.dumps(row) + "\n")
             f.flush()
             print(row, flush=True)

@@ -1,0 +1,36 @@
+"""Issue 13's winner criteria: a ``bench d1`` JSON's winners against float64 reference rows
+(``ref_winners.py`` JSON lines; several files may be given). Prints one line per object found in both
+and the summary of ``bench.protocol.compare_winners`` (rotation angles where both sides kept them).
+
+    python3 jaxeval/bench/device_runs/compare_winners.py D1.json REF.jsonl [REF.jsonl ...]
+"""
+from __future__ import annotations
+
+import json
+import sys
+
+from jaxeval.bench import protocol as P
+
+
+def main(d1_path: str, *ref_paths: str) -> dict:
+    mine = json.load(open(d1_path))["winners"]
+    theirs = {}
+    for path in ref_paths:
+        for line in open(path):
+            if line.strip():
+                row = json.loads(line)
+                theirs[row["object"]] = row
+    for w in mine:
+        r = theirs.get(w["object"])
+        if r is None:
+            continue
+        deg = P.rotation_deg(w["rotation"], r["rotation"]) if "rotation" in w and "rotation" in r else float("nan")
+        print(f"{w['object']:45s} ref start {r['start']:4d} rmse {r['rmse']:.7e}  ours {w['start']:4d} "
+              f"gap {(w['rmse'] - r['rmse']) / r['rmse']:+.2e}  rotation {deg:.3f} deg")
+    summary = P.compare_winners(mine, theirs)
+    print(summary)
+    return summary
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:])
