@@ -8,17 +8,17 @@ so its nearest neighbour lies within ``ub = |q - r_prev|``. This kernel uses tha
   them into tiles of ``block_r`` consecutive points, each with its tight bounding box. Queries are
   expected in a spatially coherent order too (``spatial_order`` of the source cloud: a rigid move
   keeps it coherent), so the ``block_q`` queries of one program span a small box.
-- **Culling.** Before the kernel, XLA computes for every program (``block_q`` consecutive queries)
-  its queries' box and their largest bound ``B``, tests every tile's box against it (a [programs,
-  tiles] test) and compacts the tiles within ``B`` into a list per program (``tile_lists``). The
-  kernel walks only its list, in increasing tile order (a dynamic trip count; no per-tile branch
-  or scalar test inside it). Every point of an unlisted tile is farther than every query's bound,
-  hence farther than its nearest neighbour. ``plan="bits"`` hands the same tiles over as a bit set
-  instead (one bit per tile, packed into int32 words by one XLA reduction: no cumsum or scatter);
-  the kernel walks each word's set bits, lowest first, so it evaluates the same tiles in the same
-  order and returns the same bits. ``plan="fused"`` does the box test itself, per program (its
-  queries' box and bound against every tile box, the same float32 expression as XLA's), so no
-  [programs, tiles] array exists at all.
+- **Culling.** Each program (``block_q`` consecutive queries) takes its queries' box and their
+  largest bound ``B`` and tests every tile's box against it; every point of a tile beyond ``B`` is
+  farther than every query's bound, hence farther than its nearest neighbour. Three plans give the
+  same tiles (``PLAN``): ``"fused"`` (the default) does the test inside the kernel, packs the tiles
+  kept into bit sets (one bit per tile in int32 words) and walks each word's set bits, lowest first;
+  ``"bits"`` has XLA do the test for all programs before the kernel (a [programs, tiles] array) and
+  hand the kernel the same bit sets; ``"lists"`` has XLA compact them into index lists (cumsum and
+  scatter; ``tile_lists``, also the XLA-only count of ``tiles_evaluated``). Either way the kernel
+  evaluates the same tiles in increasing order (the test is one float32 expression, ``_near``), so
+  the answer is the same to the bit; on an H100 the fused plan was fastest (PERFORMANCE.md
+  "Session 14").
 - **Same answer as the brute force, by construction.** The bound is inflated by a float32 rounding
   term (``8 * 2^-23 * (|q| + max|r|)^2``, twice: the evaluated ``d' = |r|^2 - 2 q.r`` of any skipped
   point then exceeds that of the true nearest neighbour) and the box test is shrunk by a relative
@@ -197,24 +197,27 @@ def _kernel(qx_ref, qy_ref, qz_ref, n_ref, lst_ref, rx_ref, ry_ref, rz_ref, r2_r
     _finish(*carry, o_ref, s_ref, block_r)
 
 
+def _walk(w, bits, carry, r_refs, block_r: int, second: bool, q):
+    """Evaluate the tiles of word ``w`` of a bit set (``bits`` int32: bit b is tile 32 w + b), lowest set
+    bit first (so in increasing tile order, as the lists)."""
+    def body(state):
+        bits, c = state
+        low = bits & (-bits)  # the lowest set bit (int32 wraps: bit 31 stays itself)
+        j = w * 32 + (31 - jax.lax.clz(low))
+        return bits & (bits - 1), _evaluate(j, c, r_refs, block_r, second, q)
+
+    return jax.lax.while_loop(lambda state: state[0] != 0, body, (bits, carry))[1]
+
+
 def _kernel_bits(qx_ref, qy_ref, qz_ref, w_ref, rx_ref, ry_ref, rz_ref, r2_ref, o_ref, *s_ref, block_r: int):
     """One program (``plan="bits"``): the same as ``_kernel``, its tiles given as a bit set (``words``:
-    bit b of word w is tile 32 w + b), walked word by word, lowest set bit first (so in increasing tile
-    order, as the lists)."""
+    bit b of word w is tile 32 w + b), walked word by word (``_walk``)."""
     second = bool(s_ref)
     q, carry = _start(qx_ref, qy_ref, qz_ref, o_ref, block_r, second)
     r_refs = (rx_ref, ry_ref, rz_ref, r2_ref)
 
-    def word(w, c):
-        def body(state):
-            bits, c = state
-            low = bits & (-bits)  # the lowest set bit (int32 wraps: bit 31 stays itself)
-            j = w * 32 + (31 - jax.lax.clz(low))
-            return bits & (bits - 1), _evaluate(j, c, r_refs, block_r, second, q)
-
-        return jax.lax.while_loop(lambda state: state[0] != 0, body, (w_ref[w], c))[1]
-
-    carry = jax.lax.fori_loop(0, w_ref.shape[0], word, carry)
+    carry = jax.lax.fori_loop(
+        0, w_ref.shape[0], lambda w, c: _walk(w, w_ref[w], c, r_refs, block_r, second, q), carry)
     _finish(*carry, o_ref, s_ref, block_r)
 
 
@@ -247,15 +250,8 @@ def _kernel_fused(qx_ref, qy_ref, qz_ref, qb_ref, lx_ref, ly_ref, lz_ref, hx_ref
     wid = jnp.right_shift(tid, 5)
     c_ref[...] = jnp.full(c_ref.shape, jnp.sum(near.astype(jnp.int32)), jnp.int32)
 
-    def word(w, c):
-        def body(state):
-            bits, c = state
-            low = bits & (-bits)
-            j = w * 32 + (31 - jax.lax.clz(low))
-            return bits & (bits - 1), _evaluate(j, c, r_refs, block_r, second, q)
-
-        bits = jnp.sum(jnp.where(wid == w, bit, 0))  # distinct bits: the sum is their OR
-        return jax.lax.while_loop(lambda state: state[0] != 0, body, (bits, c))[1]
+    def word(w, c):  # word w of the bit set (distinct bits: their sum is their OR)
+        return _walk(w, jnp.sum(jnp.where(wid == w, bit, 0)), c, r_refs, block_r, second, q)
 
     carry = jax.lax.fori_loop(0, lx_ref.shape[0] // 32, word, carry)
     _finish(*carry, o_ref, s_ref, block_r)
@@ -409,9 +405,9 @@ def search(tiles: Tiles, query, prev=None, query_mask=None, *, block_q: int = BL
     (None: all) -> (idx [Q] int32 into the input reference, tiles [Q] int32 evaluated by its program);
     with ``second`` also ``others`` [Q]: a lower bound on the squared distance (m^2) from each query to
     every valid reference point but ``idx`` (for ``certified``; the kernel then keeps a second minimum).
-    ``plan``: how the programs get their tiles, "lists" or "bits" (None: ``PLAN``); the same tiles in
-    the same order either way, so the same answer (resolved here, outside the jitted search, so a
-    change of ``PLAN`` takes effect in later traces)."""
+    ``plan``: how the programs get their tiles, "fused", "bits" or "lists" (None: ``PLAN``, by default
+    "fused"); the same tiles in the same order either way, so the same answer (resolved here, outside
+    the jitted search, so a change of ``PLAN`` takes effect in later traces)."""
     return _search(tiles, query, prev, query_mask, block_q=block_q, num_warps=num_warps, num_stages=num_stages,
                    interpret=interpret, second=second, plan=PLAN if plan is None else plan)
 
