@@ -345,7 +345,7 @@ def test_bounded_seed_is_the_nearest_representative_in_bounded_memory(ycb):
     from jaxeval.geometry import nn_bounded as NB
 
     g, _ = samples(ycb("025_mug"), 10_000, 0)
-    mask = np.arange(10_000) >= 32  # the first points: masked, so some tiles' first slot moves
+    mask = np.arange(10_000) >= 32  # 32 masked points go last in Morton order: the last tile holds no valid one
     tiles = NB.prepare(jnp.asarray(g), jnp.asarray(mask))
     q = (g[::7] + np.random.default_rng(1).normal(scale=0.01, size=g[::7].shape)).astype(np.float32)
     got = np.asarray(NB.seed(tiles, jnp.asarray(q)))

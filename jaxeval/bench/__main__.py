@@ -402,7 +402,8 @@ def bench_d1(args) -> dict:
     mem["jaxeval (sample + scale + align + Chamfer)"] = _peak_bytes()
     result = {"workload": "d1", "objects": n, "stages": [dataclasses.astuple(s_) for s_ in cfg.align.stages],
               "nn_blocks": os.environ.get("JAXEVAL_PALLAS_BLOCKS", "default"),
-              "cull_blocks": [NB.BLOCK_Q, NB.BLOCK_R, NB.WARPS, NB.STAGES], "cull_plan": NB.PLAN, "points": args.points, "starts": args.starts, "batch": batch,
+              "cull_blocks": [NB.BLOCK_Q, NB.BLOCK_R, NB.WARPS, NB.STAGES], "cull_plan": NB.PLAN,
+              "points": args.points, "starts": args.starts, "batch": batch,
               "unit": "seconds per object", "first_run_s_incl_compile": t_first, "probe_build_s": t_prep,
               "first_run_jax_seconds": jax_s,  # tracing, lowering, compiling (jax.monitoring) within it
               "cd_median": float(np.median(out["cd"])),
