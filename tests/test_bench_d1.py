@@ -1,7 +1,7 @@
 """``bench d1``'s winners file: a slice of the protocol set (``--items``) gets the whole set's samples,
 so its winners equal the whole run's bit for bit (a known answer for ``--winners-from``), and a
-different set is reported as different; planted rotations are caught by issue 13's 1-degree criterion,
-and the float64 reference's rows (``ref_winners.py``) compare against the winners file."""
+different set is reported as different, and the float64 reference's rows (``ref_winners.py``) compare
+against the winners file; planted rotations are caught by issue 13's 1-degree criterion."""
 import json
 import math
 import sys
@@ -22,7 +22,7 @@ def _rz(deg):
 SMALL = ["--points", "300", "--starts", "4", "--stages", "0:0:10:1", "--repeat", "0", "--ref-objects", "0"]
 
 
-def test_item_slice_keeps_the_samples_and_winners(tmp_path, shared_data):
+def test_item_slice_keeps_the_samples_and_winners(tmp_path, shared_data, monkeypatch):
     models = ["--models", str(shared_data / "ycb_models")]
     whole, part = tmp_path / "whole.json", tmp_path / "part.json"
     main(["d1", "--objects", "4", *SMALL, *models, "--out", str(whole)])
@@ -41,6 +41,19 @@ def test_item_slice_keeps_the_samples_and_winners(tmp_path, shared_data):
           "--out", str(part)])
     vs = json.loads(part.read_text())["winners_vs"]
     assert vs["same_start"] == 1 and vs["over_0p1pct"] == 1 and abs(vs["max_abs_rel_gap"] - 0.01 / 1.01) < 1e-9
+    # the float64 scipy reference's rows (ref_winners.py, the same procedure: 300 points, 4 starts, 10
+    # iterations) on the same items: the CPU engine gives its starts and rotations (compare_winners.py)
+    import compare_winners
+    import ref_winners
+
+    ref = tmp_path / "ref.jsonl"
+    monkeypatch.setenv("JAXEVAL_YCB_MODELS", models[1])
+    ref_winners.main("1:4:2", str(ref), 300, 4, 10)
+    rows = [json.loads(x) for x in ref.read_text().splitlines()]
+    assert [r["position"] for r in rows] == [1, 3] and all(len(r["rotation"]) == 9 for r in rows)
+    out = compare_winners.main(str(part), str(ref))
+    assert out["objects"] == 2 and out["same_start"] == 2 and out["over_0p1pct"] == 0, out
+    assert out["max_abs_rel_gap"] < 1e-5 and out["max_rotation_deg"] < 0.01 and out["misses"] == [], out
 
 
 def test_winner_rotation_criterion_known_answers():
@@ -55,27 +68,3 @@ def test_winner_rotation_criterion_known_answers():
     out = P.compare_winners(mine, ref)
     assert out["objects"] == 3 and out["same_start"] == 1 and out["over_0p1pct"] == 1
     assert [m["object"] for m in out["misses"]] == ["o0"] and abs(out["max_rotation_deg"] - 30.0) < 1e-6
-
-
-def test_float64_reference_rows_compare_with_the_winners(tmp_path, shared_data):
-    """``ref_winners.py`` (the float64 scipy exhaustive reference, here at 300 points x 4 starts) on items 1
-    and 3 of the protocol set against ``bench d1 --items 1:4:2`` with the same procedure: the CPU engine
-    gives the reference's start and rotation (``compare_winners.py``)."""
-    import compare_winners
-    import ref_winners
-
-    models = str(shared_data / "ycb_models")
-    d1, ref = tmp_path / "d1.json", tmp_path / "ref.jsonl"
-    main(["d1", "--objects", "4", "--items", "1:4:2", "--points", "300", "--starts", "4", "--stages", "0:0:100:1",
-          "--repeat", "0", "--ref-objects", "0", "--models", models, "--out", str(d1)])
-    import os
-    os.environ["JAXEVAL_YCB_MODELS"] = models
-    try:
-        ref_winners.main("1:4:2", str(ref), 300, 4)
-    finally:
-        del os.environ["JAXEVAL_YCB_MODELS"]
-    rows = [json.loads(x) for x in ref.read_text().splitlines()]
-    assert [r["position"] for r in rows] == [1, 3] and all(len(r["rotation"]) == 9 for r in rows)
-    out = compare_winners.main(str(d1), str(ref))
-    assert out["objects"] == 2 and out["same_start"] == 2 and out["over_0p1pct"] == 0, out
-    assert out["max_abs_rel_gap"] < 1e-5 and out["max_rotation_deg"] < 0.01 and out["misses"] == [], out

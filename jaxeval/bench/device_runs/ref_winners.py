@@ -4,7 +4,7 @@ object as it finishes (so a timeout keeps what ran). Samples as ``bench d1 --ite
 (seeds by position in the whole set); compare with a ``bench d1`` JSON's ``winners`` afterwards
 (``compare_winners.py``).
 
-    python3 jaxeval/bench/device_runs/ref_winners.py 0:177:16 OUT.jsonl [POINTS STARTS]   # 10,000 x 512
+    python3 jaxeval/bench/device_runs/ref_winners.py 0:177:16 OUT.jsonl [POINTS STARTS [MAX_ITERS]]  # 10,000 x 512, 100
 """
 from __future__ import annotations
 
@@ -21,12 +21,12 @@ from jaxeval.geometry import align as A
 from jaxeval.metrics import accuracy
 
 
-def main(items_slice: str, out_path: str, points: int = 10_000, starts: int = 512):
+def main(items_slice: str, out_path: str, points: int = 10_000, starts: int = 512, max_iters: int = 100):
     models = P.load_models(os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))
     items = P.protocol_set(models, 177)
     gt_rank = {g: i for i, g in enumerate(sorted({it.object_id for it in items}))}
     positions = list(range(len(items)))[slice(*[int(x) if x else None for x in items_slice.split(":")])]
-    cfg = accuracy.D1Config(n_points=points, align=A.AlignConfig(n_starts=starts, stages=(A.Stage(0, 0, 100, 1),)))
+    cfg = accuracy.D1Config(n_points=points, align=A.AlignConfig(n_starts=starts, stages=(A.Stage(0, 0, max_iters, 1),)))
     with open(out_path, "a") as f:
         for k in positions:
             it = items[k]
@@ -44,4 +44,4 @@ def main(items_slice: str, out_path: str, points: int = 10_000, starts: int = 51
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2], *[int(x) for x in sys.argv[3:5]])
+    main(sys.argv[1], sys.argv[2], *[int(x) for x in sys.argv[3:6]])
