@@ -7,9 +7,7 @@
 cd "$(dirname "$0")/../../.."
 . jaxeval/bench/device_runs/env.sh  # the carried wheels on the path, $O, log
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-JAX_PLATFORMS=cpu timeout ${T_REF:-560} nice -n 19 python3 jaxeval/bench/device_runs/ref_winners.py "${1:-0:177:12}" \
-  $O/ref_winners.jsonl > $O/ref_winners.log 2>&1 &
-REF=$!
+ref_start "${1:-0:177:12}" ${T_REF:-560}
 log kernel check and sweep
 timeout ${T_K:-100} python3 jaxeval/bench/device_runs/bounded_check.py $O/bounded_check.json
 log align bowl mug
@@ -22,6 +20,5 @@ log d1 exhaustive bounded + certified 177
 JAXEVAL_PALLAS_CERTIFY=1 timeout ${T_D1C:-120} python3 -m jaxeval.bench d1 --objects 177 --repeat 0 --ref-objects 0 \
   --stages 0:0:100:1 --winners-from $O/d1_bounded177.json --out $O/d1_certified177.json
 log d1 done
-kill $REF 2>/dev/null; wait
-tail -2 $O/ref_winners.log
+ref_stop
 log done

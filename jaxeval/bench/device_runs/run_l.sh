@@ -9,9 +9,7 @@
 cd "$(dirname "$0")/../../.."
 . jaxeval/bench/device_runs/env.sh  # the carried wheels on the path, $O, log
 GPU=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1); echo "$GPU"
-JAX_PLATFORMS=cpu timeout ${T_REF:-540} nice -n 19 python3 jaxeval/bench/device_runs/ref_winners.py "${1:-36:177:24}" \
-  $O/ref_winners.jsonl > $O/ref_winners.log 2>&1 &
-REF=$!
+ref_start "${1:-36:177:24}" ${T_REF:-540}
 MORNING=jaxeval/bench/device_runs/results/2026-12-22-h100-s14/d1_bounded177.json
 log kernel check, plans
 timeout ${T_K:-110} python3 jaxeval/bench/device_runs/bounded_check.py $O/bounded_check.json
@@ -28,6 +26,5 @@ log d1 exhaustive bounded bits 177
 JAXEVAL_CULL_PLAN=bits timeout ${T_D1B:-130} python3 -m jaxeval.bench d1 --objects 177 --repeat 0 --ref-objects 0 \
   --stages 0:0:100:1 --winners-from $MORNING --out $O/d1_bits177.json
 log d1 done
-kill $REF 2>/dev/null; wait
-tail -3 $O/ref_winners.log
+ref_stop
 log done

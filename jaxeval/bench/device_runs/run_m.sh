@@ -8,9 +8,7 @@
 cd "$(dirname "$0")/../../.."
 . jaxeval/bench/device_runs/env.sh  # the carried wheels on the path, $O, log
 nvidia-smi --query-gpu=name --format=csv,noheader | head -1
-JAX_PLATFORMS=cpu timeout ${T_REF:-480} nice -n 19 python3 jaxeval/bench/device_runs/ref_winners.py "${1:-108:177:24}" \
-  $O/ref_winners.jsonl > $O/ref_winners.log 2>&1 &
-REF=$!
+ref_start "${1:-108:177:24}" ${T_REF:-480}
 log kernel check, plans
 BOUNDED_SWEEP=0 timeout ${T_K:-90} python3 jaxeval/bench/device_runs/bounded_check.py $O/bounded_check.json
 for plan in bits lists fused; do
@@ -20,6 +18,5 @@ for plan in bits lists fused; do
     --stages 0:0:100:1 "${W[@]}" --out $O/d1_${plan}177.json | grep -v "^\[{'object'"
 done
 log d1 done
-kill $REF 2>/dev/null; wait
-tail -3 $O/ref_winners.log
+ref_stop
 log done
