@@ -1,6 +1,7 @@
 """Shared fixtures: the real meshes in ../shared/data (tests skip when it is absent)."""
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -37,7 +38,9 @@ def _fast_cpu_compiles() -> None:
 _one_core_per_worker()
 _fast_cpu_compiles()
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared" / "data"
+# ``JAXEVAL_SHARED_DATA`` points the tests at another copy of ../shared/data (the device machine has no
+# ../shared: jaxeval/bench/device_runs/run_o.sh writes the packed YCB meshes there as PLY).
+SHARED = Path(os.environ.get("JAXEVAL_SHARED_DATA", ROOT.parent / "shared" / "data"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # tests/reference.py
 
 

@@ -32,6 +32,8 @@ from ..types import to_device
 from .timing import timeit as _timeit
 
 WORKLOADS = ("chamfer", "align", "d1")
+# bench align's arms for the bounded search's plans (nn_bounded.PLAN): the default plan is the main arm
+PLAN_LABELS = {"fused": "fused plan", "bits": "bit-set plan", "lists": "index-list plan"}
 
 
 @contextlib.contextmanager
@@ -232,12 +234,14 @@ def bench_align(args) -> dict:
                                                  "searched_share": st_c["searched"] / st_c["queries"],
                                                  "candidates_per_query": st_c["candidates"] / st_c["queries"]}
                 print(f"{name}/{probe} exhaustive, certified re-use: {rec_o['exhaustive_certified']}", flush=True)
-                # and D: the bounded kernel with its tiles as bit sets (nn_bounded.PLAN = "bits")
-                with _switched(NB, PLAN="bits"):
-                    al_b, t_b, _, _ = run_one(exh)
-                rows.setdefault("jaxeval exhaustive, bounded, bit-set plan", []).append(t_b)
-                rec_o["exhaustive_bits"] = {"rmse": float(al_b.rmse), "start": int(al_b.start), "wall_s": t_b}
-                print(f"{name}/{probe} exhaustive, bit-set plan: {rec_o['exhaustive_bits']}", flush=True)
+                # and D: the bounded kernel under each other plan of how its blocks learn their tiles
+                # (nn_bounded.PLAN; the default arm above runs NB.PLAN): the same tiles, so the same bits
+                for plan in [p for p in PLAN_LABELS if p != NB.PLAN]:
+                    with _switched(NB, PLAN=plan):
+                        al_b, t_b, _, _ = run_one(exh)
+                    rows.setdefault(f"jaxeval exhaustive, bounded, {PLAN_LABELS[plan]}", []).append(t_b)
+                    rec_o[f"exhaustive_{plan}"] = {"rmse": float(al_b.rmse), "start": int(al_b.start), "wall_s": t_b}
+                    print(f"{name}/{probe} exhaustive, {PLAN_LABELS[plan]}: {rec_o[f'exhaustive_{plan}']}", flush=True)
             rec_o["exhaustive"] = {"rmse": float(al.rmse), "start": int(al.start), "wall_s": t_exh, "cpu_s": c_exh,
                                    "load1": ld}
             rmse_all = stats.pop("rmse_all", None)
