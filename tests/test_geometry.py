@@ -422,7 +422,7 @@ def test_bounded_second_minimum_and_certificate(ycb):
 
 def test_pallas_kernels_lower_to_triton_without_a_gpu():
     """The fused kernels (unbounded; bounded with each of its three plans, with and without a second
-    minimum) lower to a Triton custom call for CUDA on this CPU machine (cross-platform lowering),
+    minimum; the grid block search) lower to a Triton custom call for CUDA on this CPU machine (cross-platform lowering),
     vmapped as the batched D1 pipeline runs them: a Triton lowering regression (an unsupported op in a
     kernel) fails here, not on the first GPU call."""
     import re
@@ -450,7 +450,12 @@ def test_pallas_kernels_lower_to_triton_without_a_gpu():
         c, cols = NP.prepare_ref(r, m)
         return NP.argmin_prepared(q, c, cols)
 
-    for f in (bounded, bounded_second, bounded_lists, bounded_bits, plain):
+    def grid(r, q, p):  # the fused grid block search (its candidate gathers)
+        from jaxeval.geometry import grid_nn, grid_pallas
+
+        return grid_pallas.block_search(grid_nn.build(r, m), q)
+
+    for f in (bounded, bounded_second, bounded_lists, bounded_bits, plain, grid):
         text = jax.jit(jax.vmap(f)).trace(ref, q, prev).lower(lowering_platforms=("cuda",)).as_text()
         assert "__gpu$xla.gpu.triton" in set(re.findall(r"custom_call @([\w$.]+)", text)), f.__name__
 

@@ -90,3 +90,27 @@ def test_grid_backend_in_chamfer(ycb):
     ref = chamfer_ref(np.asarray(p2.points[0]), np.asarray(pts.points[0]))
     for k in ("acc", "comp", "cd", "cd_sq", "cd_max"):
         np.testing.assert_allclose(float(a[k][0]), ref[k], rtol=1e-5, err_msg=k)
+
+
+def test_fused_grid_block_search_equals_the_xla_block_search(ycb):
+    """The Pallas block search (``grid_pallas``, through the interpreter) gives the XLA block search's
+    index and certificate bit for bit on a real mug cloud (masked points, an overflowed cell, queries
+    near, 5 mm off and outside the grid), and every certified answer is the float64 k-d tree's."""
+    from jaxeval.geometry import grid_pallas as GP
+
+    pts, _ = jaxeval.sample_surface(jaxeval.mesh_batch([ycb("025_mug")]), jax.random.key(0), n=2000)
+    g = np.array(pts.points[0])
+    g[:30] = g[40]  # 31 copies of one point: its cell overflows
+    mask = np.arange(len(g)) < 1950
+    rng = np.random.default_rng(2)
+    q = np.concatenate([g[rng.integers(0, len(g), 600)] + rng.normal(scale=s, size=(600, 3)) for s in (5e-4, 5e-3)]
+                       + [rng.normal(scale=0.2, size=(100, 3)) + [0.4, 0, 0], g[40:41] + 1e-4]).astype(np.float32)
+    spec = G.GridSpec(cell_cap=8)
+    grid = jax.jit(lambda r, m: G.build(r, m, spec))(jnp.asarray(g), jnp.asarray(mask))
+    i_x, _, ok_x = jax.jit(G._block_search)(grid, jnp.asarray(q))
+    i_p, ok_p = GP.block_search(grid, jnp.asarray(q), block_q=64, interpret=True)
+    i_x, ok_x, i_p, ok_p = map(np.asarray, (i_x, ok_x, i_p, ok_p))
+    np.testing.assert_array_equal(ok_p, ok_x)
+    np.testing.assert_array_equal(i_p[ok_p], i_x[ok_x])
+    assert 0.2 < ok_p.mean() < 0.9 and not ok_p[-101:].any()  # some certified; none outside or at the overflow
+    _check_exact(g, mask, q[ok_p], i_p[ok_p])
