@@ -54,6 +54,38 @@ def test_item_slice_keeps_the_samples_and_winners(tmp_path, shared_data, monkeyp
     out = compare_winners.main(str(part), str(ref))
     assert out["objects"] == 2 and out["same_start"] == 2 and out["over_0p1pct"] == 0, out
     assert out["max_abs_rel_gap"] < 1e-5 and out["max_rotation_deg"] < 0.01 and out["misses"] == [], out
+    # start_pairs.py reruns both starts where they differ (planted: winner 3's start + 1) in the reference's
+    # arithmetic: the reference's start ends exactly where the reference's row says
+    import start_pairs
+
+    row3 = next(r for r in rows if r["position"] == 3)
+    turned = dict(w, winners=[dict(x) for x in w["winners"]])
+    turned["winners"][3]["start"] = (row3["start"] + 1) % 4
+    (tmp_path / "turned.json").write_text(json.dumps(turned))
+    pairs = start_pairs.main(str(tmp_path / "turned.json"), str(tmp_path / "pairs.jsonl"), str(ref), points=300,
+                             starts=4, max_iters=10)
+    assert [(p["position"], p["ref_start"], p["our_start"]) for p in pairs] == [(3, row3["start"], (row3["start"] + 1) % 4)]
+    assert abs(pairs[0]["rmse_ref_start"] - row3["rmse"]) <= 1e-12 * row3["rmse"]
+    assert pairs[0]["deg"] >= 0 and math.isfinite(pairs[0]["rel_gap"])
+    # sample_drift.py's draws (one at a time and in batches of 32 agree on a CPU) fed back to ref_winners.py
+    # (JAXEVAL_REF_SAMPLES) reproduce its rows from its own draws
+    import sample_drift
+
+    drift = tmp_path / "drift.npz"
+    assert sample_drift.main(str(drift), "1,3", points=300, objects=4) == {1: [True, True], 3: [True, True]}
+    again = tmp_path / "again.jsonl"
+    monkeypatch.setenv("JAXEVAL_REF_SAMPLES", str(drift))
+    ref_winners.main("1:4:2", str(again), 300, 4, 10)
+    rows2 = [json.loads(x) for x in again.read_text().splitlines()]
+    assert [(r["start"], r["rmse"], r["rotation"]) for r in rows2] == [(r["start"], r["rmse"], r["rotation"]) for r in rows]
+    assert {r["samples"] for r in rows2} == {"cpu"}
+    d = dict(np.load(drift))  # and other draws are really used: the ground truth 2% larger
+    d.update({f"gt_b1_{k}": d[f"gt_b1_{k}"] * np.float32(1.02) for k in (1, 3)}, backend=np.array("planted"))
+    np.savez(tmp_path / "moved.npz", **d)
+    monkeypatch.setenv("JAXEVAL_REF_SAMPLES", str(tmp_path / "moved.npz"))
+    ref_winners.main("1:4:2", str(tmp_path / "moved.jsonl"), 300, 4, 10)
+    rows3 = [json.loads(x) for x in (tmp_path / "moved.jsonl").read_text().splitlines()]
+    assert {r["samples"] for r in rows3} == {"planted"} and all(abs(a["rmse"] - b["rmse"]) > 1e-3 * b["rmse"] for a, b in zip(rows3, rows))
 
 
 def test_winner_rotation_criterion_known_answers():

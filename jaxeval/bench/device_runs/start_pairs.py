@@ -23,7 +23,8 @@ from jaxeval.geometry.rotations import quat_to_matrix, super_fibonacci
 from jaxeval.metrics import accuracy
 
 
-def main(d1_path: str, out_path: str, *ref_paths: str, points: int = 10_000, starts: int = 512) -> list[dict]:
+def main(d1_path: str, out_path: str, *ref_paths: str, points: int = 10_000, starts: int = 512,
+         max_iters: int = 100, objects: int = 177) -> list[dict]:
     ours = {w["object"]: w for w in json.load(open(d1_path))["winners"]}
     refs = {}
     for path in ref_paths:
@@ -32,9 +33,9 @@ def main(d1_path: str, out_path: str, *ref_paths: str, points: int = 10_000, sta
                 row = json.loads(line)
                 refs[row["position"]] = row
     models = P.load_models(os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))
-    items = P.protocol_set(models, 177)
+    items = P.protocol_set(models, objects)
     gt_rank = {g: i for i, g in enumerate(sorted({it.object_id for it in items}))}
-    cfg = accuracy.D1Config(n_points=points, align=A.AlignConfig(n_starts=starts, stages=(A.Stage(0, 0, 100, 1),)))
+    cfg = accuracy.D1Config(n_points=points, align=A.AlignConfig(n_starts=starts, stages=(A.Stage(0, 0, max_iters, 1),)))
     r_starts = np.asarray(quat_to_matrix(np.asarray(super_fibonacci(starts)))).astype(np.float64)
     rows = []
     with open(out_path, "a") as f:
@@ -49,7 +50,7 @@ def main(d1_path: str, out_path: str, *ref_paths: str, points: int = 10_000, sta
             rec, gt = np.asarray(r[0][0], np.float64), np.asarray(g[0][0], np.float64)
             src, tgt = scale * (rec - rec.mean(0)), gt - gt.mean(0)
             ids = np.array([ref["start"], me["start"]])
-            rr, _, rm = P.icp64(src, tgt, r_starts[ids].copy(), np.zeros((2, 3)), 100, cfg.align.rel_tol)
+            rr, _, rm = P.icp64(src, tgt, r_starts[ids].copy(), np.zeros((2, 3)), max_iters, cfg.align.rel_tol)
             row = {"object": ref["object"], "position": k, "ref_start": int(ids[0]), "our_start": int(ids[1]),
                    "ref_row_rmse": ref["rmse"], "rmse_ref_start": float(rm[0]), "rmse_our_start": float(rm[1]),
                    "our_rmse": me["rmse"], "rel_gap": float((rm[1] - rm[0]) / rm[0]),
