@@ -4,7 +4,8 @@ reruns ``bench.protocol.icp64`` (float64, cKDTree) on exactly those two starts, 
 ``ref_winners.py`` draws, and reports their final RMSEs, the relative gap between them and the angle
 between their final rotations: one pose reached from two starts (a fraction of a degree), or two minima
 (issue 13 exempts those within 0.01%). Starts are independent, so each start's float64 trajectory is
-the one the full 512-start reference ran. Runs in seconds per object on a CPU.
+the one the full 512-start reference ran. Runs in seconds per object on a CPU. ``JAXEVAL_REF_SAMPLES``
+as for ``ref_winners.py`` (another backend's draws).
 
     python3 jaxeval/bench/device_runs/start_pairs.py D1.json OUT.jsonl REF.jsonl [REF.jsonl ...]
 """
@@ -32,6 +33,7 @@ def main(d1_path: str, out_path: str, *ref_paths: str, points: int = 10_000, sta
             if line.strip():
                 row = json.loads(line)
                 refs[row["position"]] = row
+    drawn = np.load(os.environ["JAXEVAL_REF_SAMPLES"]) if os.environ.get("JAXEVAL_REF_SAMPLES") else None
     models = P.load_models(os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))
     items = P.protocol_set(models, objects)
     gt_rank = {g: i for i, g in enumerate(sorted({it.object_id for it in items}))}
@@ -48,13 +50,16 @@ def main(d1_path: str, out_path: str, *ref_paths: str, points: int = 10_000, sta
             r = P.sample_set([it.rec], [1000 + k], cfg, 1)
             scale = float(A.scale_from_sigmas(jax.numpy.asarray(g[3][0]), jax.numpy.asarray(r[3][0])))
             rec, gt = np.asarray(r[0][0], np.float64), np.asarray(g[0][0], np.float64)
+            if drawn is not None:  # another backend's draws (ref_winners.py's JAXEVAL_REF_SAMPLES)
+                rec, gt = drawn[f"rec_b1_{k}"].astype(np.float64), drawn[f"gt_b1_{k}"].astype(np.float64)
             src, tgt = scale * (rec - rec.mean(0)), gt - gt.mean(0)
             ids = np.array([ref["start"], me["start"]])
             rr, _, rm = P.icp64(src, tgt, r_starts[ids].copy(), np.zeros((2, 3)), max_iters, cfg.align.rel_tol)
             row = {"object": ref["object"], "position": k, "ref_start": int(ids[0]), "our_start": int(ids[1]),
                    "ref_row_rmse": ref["rmse"], "rmse_ref_start": float(rm[0]), "rmse_our_start": float(rm[1]),
                    "our_rmse": me["rmse"], "rel_gap": float((rm[1] - rm[0]) / rm[0]),
-                   "deg": P.rotation_deg(rr[0], rr[1]), "backend": jax.default_backend()}
+                   "deg": P.rotation_deg(rr[0], rr[1]), "backend": jax.default_backend(),
+                   "samples": str(drawn["backend"]) if drawn is not None else jax.default_backend()}
             f.write(json.dumps(row) + "\n")
             f.flush()
             print(row, flush=True)
