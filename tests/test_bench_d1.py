@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from jaxeval.bench import protocol as P
 from jaxeval.bench.__main__ import main
@@ -86,6 +87,38 @@ def test_item_slice_keeps_the_samples_and_winners(tmp_path, shared_data, monkeyp
     ref_winners.main("1:4:2", str(tmp_path / "moved.jsonl"), 300, 4, 10)
     rows3 = [json.loads(x) for x in (tmp_path / "moved.jsonl").read_text().splitlines()]
     assert {r["samples"] for r in rows3} == {"planted"} and all(abs(a["rmse"] - b["rmse"]) > 1e-3 * b["rmse"] for a, b in zip(rows3, rows))
+    # from the float32 inputs our engines receive (JAXEVAL_REF_INPUTS=float32): the same winners
+    monkeypatch.delenv("JAXEVAL_REF_SAMPLES")
+    monkeypatch.setenv("JAXEVAL_REF_INPUTS", "float32")
+    ref32 = tmp_path / "ref32.jsonl"
+    ref_winners.main("1:4:2", str(ref32), 300, 4, 10)
+    assert {json.loads(x)["inputs"] for x in ref32.read_text().splitlines()} == {"float32"}
+    out32 = compare_winners.main(str(part), str(ref32))
+    assert out32["same_start"] == 2 and out32["max_abs_rel_gap"] < 1e-5 and out32["misses"] == [], out32
+
+
+def test_reference_from_float32_inputs_is_icp64_on_the_engines_inputs():
+    """``scipy_pipeline(inputs="float32")`` is the float64 ICP on exactly the float32 centred, scaled clouds
+    and start rotations that ``align_single`` hands our engines (a known answer, bit for bit), and differs
+    from the float64-input reference only by that rounding."""
+    import jax.numpy as jnp
+
+    from jaxeval.geometry import align as A
+
+    rng = np.random.default_rng(0)
+    gt = rng.normal(size=(200, 3)).astype(np.float32) * np.float32([0.05, 0.03, 0.02])
+    rec = (gt[rng.permutation(200)] * 1.1 + 0.01).astype(np.float32)
+    cfg = A.AlignConfig(n_starts=4, stages=(A.Stage(0, 0, 10, 1),))
+    got = P.scipy_pipeline(rec, gt, 1 / 1.1, cfg, inputs="float32")
+    ones = jnp.ones(200, bool)
+    _, _, src, tgt = A._centred(jnp.asarray(rec), ones, jnp.asarray(gt), ones, jnp.float32(1 / 1.1))
+    r0 = np.asarray(A._start_rotations(jnp.asarray(A.super_fibonacci(4), jnp.float32)), np.float64)
+    _, _, rmse = P.icp64(np.asarray(src, np.float64), np.asarray(tgt, np.float64), r0, np.zeros((4, 3)), 10, cfg.rel_tol)
+    np.testing.assert_array_equal(got["rmse_all"], rmse)
+    f64 = P.scipy_pipeline(rec, gt, 1 / 1.1, cfg)
+    assert not np.array_equal(f64["rmse_all"], rmse) and np.allclose(f64["rmse_all"], rmse, rtol=1e-5)
+    with pytest.raises(ValueError, match="inputs"):
+        P.scipy_pipeline(rec, gt, 1.0, cfg, inputs="float16")
 
 
 def test_winner_rotation_criterion_known_answers():

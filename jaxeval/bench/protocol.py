@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import align as A
@@ -182,19 +183,31 @@ def fps64(points, n: int):
     return points[idx]
 
 
-def scipy_pipeline(rec_pts, gt_pts, scale: float, cfg: A.AlignConfig, taus=(0.005, 0.01), start_ids=None) -> dict:
+def scipy_pipeline(rec_pts, gt_pts, scale: float, cfg: A.AlignConfig, taus=(0.005, 0.01), start_ids=None,
+                   inputs: str = "float64") -> dict:
     """The alignment schedule of ``cfg`` and the Chamfer family in float64 with scipy (all cores),
     from the same samples and scale. ``start_ids`` (optional): run only these of the
-    ``cfg.n_starts`` starts. Returns {"rmse", "start", "cd", ..., "rmse_all" (the first stage's
-    per-start RMSE, in ``start_ids`` order)}."""
+    ``cfg.n_starts`` starts. ``inputs="float32"``: start from what our engines receive instead, the
+    centred and scaled clouds and the start rotations rounded to float32 (``align._centred`` and
+    ``_start_rotations`` in JAX), so that only the arithmetic differs (on a near-symmetric object that
+    rounding alone can move a start to another minimum, PERFORMANCE.md "Session 15"). Returns {"rmse",
+    "start", "cd", ..., "rmse_all" (the first stage's per-start RMSE, in ``start_ids`` order)}."""
     from scipy.spatial import cKDTree
 
     from ..geometry.rotations import quat_to_matrix, super_fibonacci
 
+    if inputs not in ("float64", "float32"):
+        raise ValueError(f"inputs must be 'float64' or 'float32', not {inputs!r}")
     rec, gt = np.asarray(rec_pts, np.float64), np.asarray(gt_pts, np.float64)
     c_rec, c_gt = rec.mean(0), gt.mean(0)
     src, tgt = scale * (rec - c_rec), gt - c_gt
     r_starts = np.asarray(quat_to_matrix(np.asarray(super_fibonacci(cfg.n_starts)))).astype(np.float64)
+    if inputs == "float32":
+        ones = jnp.ones(len(rec), bool)
+        c32, g32, s32, t32 = A._centred(jnp.asarray(rec_pts, jnp.float32), ones, jnp.asarray(gt_pts, jnp.float32),
+                                        jnp.ones(len(gt), bool), jnp.float32(scale))
+        c_rec, c_gt, src, tgt = (np.asarray(x, np.float64) for x in (c32, g32, s32, t32))
+        r_starts = np.asarray(A._start_rotations(jnp.asarray(super_fibonacci(cfg.n_starts), jnp.float32)), np.float64)
     ids = np.arange(cfg.n_starts) if start_ids is None else np.asarray(start_ids)
     r, t = r_starts[ids].copy(), np.zeros((len(ids), 3))
     first = None

@@ -5,6 +5,8 @@ object as it finishes (so a timeout keeps what ran). Samples as ``bench d1 --ite
 (``compare_winners.py``). ``JAXEVAL_REF_SAMPLES=DRIFT.npz`` (``sample_drift.py``'s output, e.g. a GPU's
 draws) runs the reference on those points instead: the GPU's draws of the same seeds differ from a
 CPU's (PERFORMANCE.md "Session 15"), so a GPU run's winners are checked on its own samples.
+``JAXEVAL_REF_INPUTS=float32``: the reference starts from the float32 clouds and start rotations our
+engines receive (``protocol.scipy_pipeline(inputs="float32")``), so only the arithmetic differs.
 
     python3 jaxeval/bench/device_runs/ref_winners.py 0:177:16 OUT.jsonl [POINTS STARTS [MAX_ITERS]]  # 10,000 x 512, 100
 """
@@ -29,6 +31,7 @@ def main(items_slice: str, out_path: str, points: int = 10_000, starts: int = 51
     gt_rank = {g: i for i, g in enumerate(sorted({it.object_id for it in items}))}
     positions = list(range(len(items)))[slice(*[int(x) if x else None for x in items_slice.split(":")])]
     drawn = np.load(os.environ["JAXEVAL_REF_SAMPLES"]) if os.environ.get("JAXEVAL_REF_SAMPLES") else None
+    inputs = os.environ.get("JAXEVAL_REF_INPUTS", "float64")
     cfg = accuracy.D1Config(n_points=points, align=A.AlignConfig(n_starts=starts, stages=(A.Stage(0, 0, max_iters, 1),)))
     with open(out_path, "a") as f:
         for k in positions:
@@ -40,11 +43,12 @@ def main(items_slice: str, out_path: str, points: int = 10_000, starts: int = 51
             if drawn is not None:  # another backend's draws of the same seeds (the scale stays this one's)
                 rec_pts, gt_pts = drawn[f"rec_b1_{k}"], drawn[f"gt_b1_{k}"]
             t0 = time.perf_counter()
-            ref = P.scipy_pipeline(rec_pts, gt_pts, scale, cfg.align)
+            ref = P.scipy_pipeline(rec_pts, gt_pts, scale, cfg.align, inputs=inputs)
             row = {"object": f"{it.object_id}/{it.probe}/{it.seed}", "position": k, "start": ref["start"],
                    "rmse": ref["rmse"], "rotation": ref["rotation"], "seconds": time.perf_counter() - t0,
                    "backend": jax.default_backend(),
-                   "samples": str(drawn["backend"]) if drawn is not None else jax.default_backend()}
+                   "samples": str(drawn["backend"]) if drawn is not None else jax.default_backend(),
+                   "inputs": inputs}
             f.write(json.dumps(row) + "\n")
             f.flush()
             print(row, flush=True)
