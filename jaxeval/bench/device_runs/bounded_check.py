@@ -33,26 +33,36 @@ def timed(fn, repeat=5):
     return 1e3 * statistics.median(timeit(fn, repeat))
 
 
+def clouds(mesh, n: int, s_: int, cpu: bool, noise=(("near", 1e-3, 2),)):
+    """One object's launch block: target samples g [n, 3] (key 0) and their mask, the unbounded kernel
+    ``plain`` over them, and query sets of s_ x n in the Morton order of other samples (key 1): per
+    (label, sd, key) of ``noise`` those samples plus sd metres of noise, and ``start`` (them under s_ of
+    the 512 start rotations) -> (g, m, plain, sets)."""
+    mb = jaxeval.mesh_batch([mesh])
+    g = jaxeval.sample_surface(mb, jax.random.key(0), n=n)[0].points[0]
+    q0 = jaxeval.sample_surface(mb, jax.random.key(1), n=n)[0].points[0]
+    m = jnp.ones(n, bool)
+    centre, cols = NP.prepare_ref(g, m)
+    plain = jax.jit(lambda q: NP.argmin_prepared(q, centre, cols, interpret=cpu))
+    order = NB.spatial_order(q0, m)
+    sets = {label: (q0[order][None] + sd * jax.random.normal(jax.random.key(key), (s_, n, 3))).reshape(-1, 3)
+            for label, sd, key in noise}
+    rots = A.quat_to_matrix(jnp.asarray(A.super_fibonacci(512), jnp.float32))[:: 512 // s_]
+    qc = q0[order] - q0.mean(0)
+    sets["start"] = (jnp.einsum("sij,nj->sni", rots, qc) + g.mean(0)).reshape(-1, 3)
+    return g, m, plain, sets
+
+
 def main(out_path):
     cpu = jax.default_backend() == "cpu"  # a dry run here: the Pallas interpreter, a small case
     n, s_ = (2_000, 2) if cpu else (10_000, 64)
     models = P.load_models(os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))
     rows = []
     for name in ("024_bowl", "025_mug", "035_power_drill")[: 1 if cpu else None]:
-        mb = jaxeval.mesh_batch([models[name]])
-        g = jaxeval.sample_surface(mb, jax.random.key(0), n=n)[0].points[0]
-        q0 = jaxeval.sample_surface(mb, jax.random.key(1), n=n)[0].points[0]
-        m = jnp.ones(n, bool)
-        centre, cols = NP.prepare_ref(g, m)
-        order = NB.spatial_order(q0, m)
-        key = jax.random.key(2)
-        near = (q0[order][None] + 1e-3 * jax.random.normal(key, (s_, n, 3))).reshape(-1, 3)
+        g, m, plain, sets = clouds(models[name], n, s_, cpu)
+        near, start = sets["near"], sets["start"]
         pert = near + 2e-4 * jax.random.normal(jax.random.key(3), near.shape)
-        plain = jax.jit(lambda q: NP.argmin_prepared(q, centre, cols, interpret=cpu))
         prev_near = plain(pert)
-        rots = A.quat_to_matrix(jnp.asarray(A.super_fibonacci(512), jnp.float32))[:: 512 // s_]
-        qc = q0[order] - q0.mean(0)
-        start = (jnp.einsum("sij,nj->sni", rots, qc) + g.mean(0)).reshape(-1, 3)
         sweep = ((32, 32, 4), (64, 64, 4), (32, 64, 4), (64, 32, 4), (16, 32, 2), (32, 16, 2), (16, 16, 1), (8, 8, 1))
         full = name == "024_bowl" and not cpu and os.environ.get("BOUNDED_SWEEP", "1") != "0"
         for bq, br, w in sweep[: None if full else 1 if os.environ.get("BOUNDED_SWEEP") == "0" else 2]:

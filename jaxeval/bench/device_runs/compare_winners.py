@@ -10,16 +10,12 @@ import json
 import sys
 
 from jaxeval.bench import protocol as P
+from ref_winners import read_rows  # a sibling script
 
 
 def main(d1_path: str, *ref_paths: str) -> dict:
     mine = json.load(open(d1_path))["winners"]
-    theirs = {}
-    for path in ref_paths:
-        for line in open(path):
-            if line.strip():
-                row = json.loads(line)
-                theirs[row["object"]] = row
+    theirs = {row["object"]: row for row in read_rows(ref_paths)}
     for w in mine:
         r = theirs.get(w["object"])
         if r is None:

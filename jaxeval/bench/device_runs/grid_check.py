@@ -16,26 +16,16 @@ from __future__ import annotations
 
 import json
 import os
-import statistics
 import sys
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-import jaxeval
+from bounded_check import clouds, timed  # a sibling script: the same clouds and timing
 from jaxeval.bench import protocol as P
-from jaxeval.bench.timing import timeit
-from jaxeval.geometry import align as A
 from jaxeval.geometry import grid_nn
 from jaxeval.geometry import grid_pallas as GP
 from jaxeval.geometry import nn_bounded as NB
-from jaxeval.geometry import nn_pallas as NP
-
-
-def timed(fn, repeat=5):
-    """Median milliseconds per call."""
-    return 1e3 * statistics.median(timeit(fn, repeat))
 
 
 def main(out_path):
@@ -44,18 +34,7 @@ def main(out_path):
     models = P.load_models(os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))
     rows = []
     for name in ("024_bowl", "025_mug", "035_power_drill")[: 1 if cpu else None]:
-        mb = jaxeval.mesh_batch([models[name]])
-        g = jaxeval.sample_surface(mb, jax.random.key(0), n=n)[0].points[0]
-        q0 = jaxeval.sample_surface(mb, jax.random.key(1), n=n)[0].points[0]
-        m = jnp.ones(n, bool)
-        centre, cols = NP.prepare_ref(g, m)
-        plain = jax.jit(lambda q: NP.argmin_prepared(q, centre, cols, interpret=cpu))
-        order = NB.spatial_order(q0, m)
-        rots = A.quat_to_matrix(jnp.asarray(A.super_fibonacci(512), jnp.float32))[:: 512 // s_]
-        qc = q0[order] - q0.mean(0)
-        sets = {"start": (jnp.einsum("sij,nj->sni", rots, qc) + g.mean(0)).reshape(-1, 3)}
-        for label, sd, key in (("near", 1e-3, 2), ("mid", 5e-3, 4)):
-            sets[label] = (q0[order][None] + sd * jax.random.normal(jax.random.key(key), (s_, n, 3))).reshape(-1, 3)
+        g, m, plain, sets = clouds(models[name], n, s_, cpu, noise=(("near", 1e-3, 2), ("mid", 5e-3, 4)))
         tiles = NB.prepare(g, m)
         bounded = jax.jit(lambda q, p: NB.search(tiles, q, p, interpret=cpu)[0])
         for label in ("near", "mid", "start"):

@@ -25,23 +25,42 @@ from jaxeval.geometry import align as A
 from jaxeval.metrics import accuracy
 
 
-def main(items_slice: str, out_path: str, points: int = 10_000, starts: int = 512, max_iters: int = 100):
+def read_rows(paths) -> list[dict]:
+    """The JSON lines of one or more files (this script's rows), in order."""
+    return [json.loads(line) for path in paths for line in open(path) if line.strip()]
+
+
+def setting(points: int, starts: int, max_iters: int, objects: int = 177):
+    """(items, gt_rank, cfg, drawn): the protocol set, each ground truth's sampling seed (its rank), the
+    exhaustive D1 config, and ``JAXEVAL_REF_SAMPLES``'s draws (None when unset)."""
     models = P.load_models(os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))
-    items = P.protocol_set(models, 177)
+    items = P.protocol_set(models, objects)
     gt_rank = {g: i for i, g in enumerate(sorted({it.object_id for it in items}))}
-    positions = list(range(len(items)))[slice(*[int(x) if x else None for x in items_slice.split(":")])]
-    drawn = np.load(os.environ["JAXEVAL_REF_SAMPLES"]) if os.environ.get("JAXEVAL_REF_SAMPLES") else None
-    inputs = os.environ.get("JAXEVAL_REF_INPUTS", "float64")
     cfg = accuracy.D1Config(n_points=points, align=A.AlignConfig(n_starts=starts, stages=(A.Stage(0, 0, max_iters, 1),)))
+    drawn = np.load(os.environ["JAXEVAL_REF_SAMPLES"]) if os.environ.get("JAXEVAL_REF_SAMPLES") else None
+    return items, gt_rank, cfg, drawn
+
+
+def draw(items, gt_rank, cfg, k: int, drawn):
+    """Item k's (rec points, gt points, scale) as ``bench d1 --items`` draws them here, or from ``drawn``
+    (another backend's draws of the same seeds; the scale stays this one's)."""
+    it = items[k]
+    g = P.sample_set([it.gt], [gt_rank[it.object_id]], cfg, 1)
+    r = P.sample_set([it.rec], [1000 + k], cfg, 1)
+    scale = float(A.scale_from_sigmas(jax.numpy.asarray(g[3][0]), jax.numpy.asarray(r[3][0])))
+    if drawn is not None:
+        return drawn[f"rec_b1_{k}"], drawn[f"gt_b1_{k}"], scale
+    return r[0][0], g[0][0], scale
+
+
+def main(items_slice: str, out_path: str, points: int = 10_000, starts: int = 512, max_iters: int = 100):
+    items, gt_rank, cfg, drawn = setting(points, starts, max_iters)
+    positions = list(range(len(items)))[slice(*[int(x) if x else None for x in items_slice.split(":")])]
+    inputs = os.environ.get("JAXEVAL_REF_INPUTS", "float64")
     with open(out_path, "a") as f:
         for k in positions:
             it = items[k]
-            g = P.sample_set([it.gt], [gt_rank[it.object_id]], cfg, 1)
-            r = P.sample_set([it.rec], [1000 + k], cfg, 1)
-            scale = float(A.scale_from_sigmas(jax.numpy.asarray(g[3][0]), jax.numpy.asarray(r[3][0])))
-            rec_pts, gt_pts = r[0][0], g[0][0]
-            if drawn is not None:  # another backend's draws of the same seeds (the scale stays this one's)
-                rec_pts, gt_pts = drawn[f"rec_b1_{k}"], drawn[f"gt_b1_{k}"]
+            rec_pts, gt_pts, scale = draw(items, gt_rank, cfg, k, drawn)
             t0 = time.perf_counter()
             ref = P.scipy_pipeline(rec_pts, gt_pts, scale, cfg.align, inputs=inputs)
             row = {"object": f"{it.object_id}/{it.probe}/{it.seed}", "position": k, "start": ref["start"],

@@ -12,32 +12,21 @@ as for ``ref_winners.py`` (another backend's draws).
 from __future__ import annotations
 
 import json
-import os
 import sys
 
 import jax
 import numpy as np
 
+import ref_winners as RW  # a sibling script: its draws and rows
 from jaxeval.bench import protocol as P
-from jaxeval.geometry import align as A
 from jaxeval.geometry.rotations import quat_to_matrix, super_fibonacci
-from jaxeval.metrics import accuracy
 
 
 def main(d1_path: str, out_path: str, *ref_paths: str, points: int = 10_000, starts: int = 512,
          max_iters: int = 100, objects: int = 177) -> list[dict]:
     ours = {w["object"]: w for w in json.load(open(d1_path))["winners"]}
-    refs = {}
-    for path in ref_paths:
-        for line in open(path):
-            if line.strip():
-                row = json.loads(line)
-                refs[row["position"]] = row
-    drawn = np.load(os.environ["JAXEVAL_REF_SAMPLES"]) if os.environ.get("JAXEVAL_REF_SAMPLES") else None
-    models = P.load_models(os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))
-    items = P.protocol_set(models, objects)
-    gt_rank = {g: i for i, g in enumerate(sorted({it.object_id for it in items}))}
-    cfg = accuracy.D1Config(n_points=points, align=A.AlignConfig(n_starts=starts, stages=(A.Stage(0, 0, max_iters, 1),)))
+    refs = {row["position"]: row for row in RW.read_rows(ref_paths)}
+    items, gt_rank, cfg, drawn = RW.setting(points, starts, max_iters, objects)
     r_starts = np.asarray(quat_to_matrix(np.asarray(super_fibonacci(starts)))).astype(np.float64)
     rows = []
     with open(out_path, "a") as f:
@@ -45,13 +34,8 @@ def main(d1_path: str, out_path: str, *ref_paths: str, points: int = 10_000, sta
             me = ours.get(ref["object"])
             if me is None or me["start"] == ref["start"]:
                 continue
-            it = items[k]
-            g = P.sample_set([it.gt], [gt_rank[it.object_id]], cfg, 1)  # as ref_winners.py draws them
-            r = P.sample_set([it.rec], [1000 + k], cfg, 1)
-            scale = float(A.scale_from_sigmas(jax.numpy.asarray(g[3][0]), jax.numpy.asarray(r[3][0])))
-            rec, gt = np.asarray(r[0][0], np.float64), np.asarray(g[0][0], np.float64)
-            if drawn is not None:  # another backend's draws (ref_winners.py's JAXEVAL_REF_SAMPLES)
-                rec, gt = drawn[f"rec_b1_{k}"].astype(np.float64), drawn[f"gt_b1_{k}"].astype(np.float64)
+            rec, gt, scale = RW.draw(items, gt_rank, cfg, k, drawn)  # as ref_winners.py draws them
+            rec, gt = np.asarray(rec, np.float64), np.asarray(gt, np.float64)
             src, tgt = scale * (rec - rec.mean(0)), gt - gt.mean(0)
             ids = np.array([ref["start"], me["start"]])
             rr, _, rm = P.icp64(src, tgt, r_starts[ids].copy(), np.zeros((2, 3)), max_iters, cfg.align.rel_tol)
