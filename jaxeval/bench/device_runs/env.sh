@@ -14,3 +14,21 @@ ref_start() {
   REF=$!
 }
 ref_stop() { kill $REF 2>/dev/null; wait; tail -3 $O/ref_winners.log; }
+# The slow tier (pytest -m slow tests/test_align_exact.py) on the host's CPUs, in its own process session
+# so that it lives on into the next call on a warm machine, niced beside the GPU work: `slow_start [K]`
+# (K: a pytest -k expression) writes the meshes as PLY for the fixtures and starts it in $S; `slow_wait END`
+# waits for it until $SECONDS reaches END and brings its log (and, once done, rc, times, JUnit XML) to $O.
+S=/tmp/slow
+slow_start() {
+  mkdir -p $S
+  python3 jaxeval/bench/device_runs/export_ycb.py $S/data/ycb_models
+  JAXEVAL_SHARED_DATA=$S/data JAX_PLATFORMS=cpu OMP_NUM_THREADS=$(nproc) setsid nohup nice -n 10 bash -c \
+    "date +%s > $S/t0; python3 -m pytest -m slow tests/test_align_exact.py -v -p no:cacheprovider --durations=0 \
+     -k '${1:-paper_size}' --junitxml=$S/slow.xml > $S/slow.log 2>&1; echo \$? > $S/rc; date +%s > $S/t1" \
+    > /dev/null 2>&1 < /dev/null &
+}
+slow_wait() {
+  while [ ! -f $S/rc ] && [ $SECONDS -lt $1 ]; do sleep 5; done
+  cp $S/slow.log $S/t0 $O/; [ -f $S/rc ] && cp $S/rc $S/t1 $S/slow.xml $O/
+  grep -E "PASSED|FAILED|ERROR|passed|failed" $S/slow.log | tail -12
+}

@@ -8,14 +8,10 @@
 cd "$(dirname "$0")/../../.."
 . jaxeval/bench/device_runs/env.sh
 nvidia-smi --query-gpu=name --format=csv,noheader | head -1
-S=/tmp/slow; K=/tmp/keep; mkdir -p $S $K
+K=/tmp/keep; mkdir -p $K
 if [ ! -f $S/t0 ]; then
   log fresh machine: slow tier "${SLOW_K:-all}"
-  python3 jaxeval/bench/device_runs/export_ycb.py $S/data/ycb_models
-  JAXEVAL_SHARED_DATA=$S/data JAX_PLATFORMS=cpu OMP_NUM_THREADS=$(nproc) setsid nohup nice -n 10 bash -c \
-    "date +%s > $S/t0; python3 -m pytest -m slow tests/test_align_exact.py -v -p no:cacheprovider --durations=0 \
-     -k '${SLOW_K:-paper_size}' --junitxml=$S/slow.xml > $S/slow.log 2>&1; echo \$? > $S/rc; date +%s > $S/t1" \
-    > /dev/null 2>&1 < /dev/null &
+  slow_start "${SLOW_K:-paper_size}"
 fi
 W=(); [ -f $K/d1_fused177.json ] && W=(--winners-from $K/d1_fused177.json)
 for b in 64 96; do
@@ -24,7 +20,5 @@ for b in 64 96; do
     --batch $b "${W[@]}" --out $O/d1_fused177_b$b.json | grep "jaxeval (sample\|first_run\|winners_vs\|bytes"
 done
 log waiting for the slow tier
-while [ ! -f $S/rc ] && [ $SECONDS -lt ${T_END:-570} ]; do sleep 5; done
-cp $S/slow.log $S/t0 $O/; [ -f $S/rc ] && cp $S/rc $S/t1 $S/slow.xml $O/
-grep -E "PASSED|FAILED|ERROR|passed|failed" $S/slow.log | tail -12
+slow_wait ${T_END:-570}
 log done
