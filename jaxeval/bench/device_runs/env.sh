@@ -14,21 +14,32 @@ ref_start() {
   REF=$!
 }
 ref_stop() { kill $REF 2>/dev/null; wait; tail -3 $O/ref_winners.log; }
-# The slow tier (pytest -m slow tests/test_align_exact.py) on the host's CPUs, in its own process session
-# so that it lives on into the next call on a warm machine, niced beside the GPU work: `slow_start [K]`
-# (K: a pytest -k expression) writes the meshes as PLY for the fixtures and starts it in $S; `slow_wait END`
-# waits for it until $SECONDS reaches END and brings its log (and, once done, rc, times, JUnit XML) to $O.
-S=/tmp/slow
+# A job that outlives its call (setsid, niced; it lives on into the next call while the machine stays warm):
+# `keep_start NAME NICE CMD` runs CMD in /tmp/keep_NAME (its log there, rc and t1 when done, t0 at start);
+# `keep_wait NAME END FILE...` waits for it until $SECONDS reaches END and brings its log, the named files
+# and, once done, rc and its end time to $O as NAME_* (at most 8 files come back from a call).
+keep_start() {
+  local d=/tmp/keep_$1; mkdir -p $d
+  setsid nohup nice -n $2 bash -c "cd $PWD; date +%s > $d/t0; $3 > $d/log 2>&1; echo \$? > $d/rc; date +%s > $d/t1" \
+    > /dev/null 2>&1 < /dev/null &
+}
+keep_wait() {
+  local d=/tmp/keep_$1 n=$1 end=$2; shift 2
+  while [ ! -f $d/rc ] && [ $SECONDS -lt $end ]; do sleep 5; done
+  for f in log rc t1 "$@"; do [ -f $d/$f ] && cp $d/$f $O/${n}_$(basename $f); done
+  tail -4 $d/log
+}
+# The slow tier (pytest -m slow tests/test_align_exact.py) on the host's CPUs beside the GPU work:
+# `slow_start [K]` (K: a pytest -k expression) writes the meshes as PLY for the fixtures (JAXEVAL_SHARED_DATA)
+# and starts it as the kept job "slow"; `slow_wait END` waits for it (its JUnit XML comes back too).
+S=/tmp/keep_slow
 slow_start() {
   mkdir -p $S
   python3 jaxeval/bench/device_runs/export_ycb.py $S/data/ycb_models
-  JAXEVAL_SHARED_DATA=$S/data JAX_PLATFORMS=cpu OMP_NUM_THREADS=$(nproc) setsid nohup nice -n 10 bash -c \
-    "date +%s > $S/t0; python3 -m pytest -m slow tests/test_align_exact.py -v -p no:cacheprovider --durations=0 \
-     -k '${1:-paper_size}' --junitxml=$S/slow.xml > $S/slow.log 2>&1; echo \$? > $S/rc; date +%s > $S/t1" \
-    > /dev/null 2>&1 < /dev/null &
+  keep_start slow 10 "JAXEVAL_SHARED_DATA=$S/data JAX_PLATFORMS=cpu OMP_NUM_THREADS=$(nproc) python3 -m pytest -m slow \
+    tests/test_align_exact.py -v -p no:cacheprovider --durations=0 -k '${1:-paper_size}' --junitxml=$S/slow.xml"
 }
 slow_wait() {
-  while [ ! -f $S/rc ] && [ $SECONDS -lt $1 ]; do sleep 5; done
-  cp $S/slow.log $S/t0 $O/; [ -f $S/rc ] && cp $S/rc $S/t1 $S/slow.xml $O/
-  grep -E "PASSED|FAILED|ERROR|passed|failed" $S/slow.log | tail -12
+  keep_wait slow $1 slow.xml
+  grep -E "PASSED|FAILED|ERROR|passed|failed" $S/log | tail -12
 }
