@@ -133,3 +133,70 @@ def test_winner_rotation_criterion_known_answers():
     out = P.compare_winners(mine, ref)
     assert out["objects"] == 3 and out["same_start"] == 1 and out["over_0p1pct"] == 1
     assert [m["object"] for m in out["misses"]] == ["o0"] and abs(out["max_rotation_deg"] - 30.0) < 1e-6
+
+
+def test_host_draws_are_the_device_procedure_in_portable_numpy(shared_data):
+    """``protocol.host_draws`` (the winner checks' backend-independent samples) on a real YCB mesh: every
+    point on the surface with its face's normal, faces drawn by area (a chi-square test on 8 bands of
+    faces), the device sampler's vertex sigmas, the seed deciding the draw; a pinned digest guards the
+    stream that reference rows computed on other machines rely on; a mesh without area is flagged."""
+    import trimesh
+    from scipy import stats
+
+    import jax.numpy as jnp
+
+    from jaxeval.geometry import align as A
+
+    mesh = P.load_models(shared_data / "ycb_models")["003_cracker_box"]
+    pts, nrm, ok, sig = P.host_draws(mesh, 4000, 1000)
+    assert pts.dtype == nrm.dtype == sig.dtype == np.float32 and pts.shape == nrm.shape == (4000, 3) and ok
+    _, dist, tri = trimesh.proximity.closest_point(mesh, pts[:600].astype(np.float64))
+    assert dist.max() < 1e-6
+    assert np.abs(np.einsum("ni,ni->n", nrm[:600], mesh.face_normals[tri])).min() > 0.999
+    # faces by area: the samples' closest faces in 8 bands of face indices against the bands' area shares
+    _, _, tri_all = trimesh.proximity.closest_point(mesh, pts.astype(np.float64))
+    bands = np.array_split(np.arange(len(mesh.faces)), 8)
+    share = np.array([mesh.area_faces[b].sum() for b in bands]) / mesh.area
+    seen = np.array([np.isin(tri_all, b).sum() for b in bands])
+    assert stats.chisquare(seen, share * len(pts)).pvalue > 1e-3
+    ref = np.asarray(A.pca_sigmas(jnp.asarray(mesh.vertices, jnp.float32), jnp.ones(len(mesh.vertices), bool)))
+    np.testing.assert_allclose(sig, ref, rtol=1e-5)
+    again = P.host_draws(mesh, 4000, 1000)
+    assert P.draws_digest(again[0], again[3]) == P.draws_digest(pts, sig)
+    other = P.host_draws(mesh, 4000, 1001)
+    assert P.draws_digest(other[0], other[3]) != P.draws_digest(pts, sig)
+    # numpy's PCG64 stream and this procedure, pinned: a change here orphans every stored reference row
+    assert P.draws_digest(*P.host_draws(mesh, 1000, 7)[::3]) == "77dd2668f75bd94c"
+    flat = trimesh.Trimesh(np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]]), np.array([[0, 1, 2]]), process=False)
+    p0, _, ok0, _ = P.host_draws(flat, 10, 0)
+    assert not ok0 and np.array_equal(p0, np.zeros((10, 3), np.float32))
+    with pytest.raises(ValueError, match="area"):
+        from jaxeval.metrics import accuracy
+        P.sample_set_host([mesh], [0], accuracy.D1Config(sampling="fps"))
+
+
+def test_host_samples_make_winners_checkable_anywhere(tmp_path, shared_data, monkeypatch):
+    """``bench d1 --samples host`` and ``ref_winners.py`` with ``JAXEVAL_REF_SAMPLES=host`` align the same
+    inputs (every digest equal, ``compare_winners``' ``same_inputs``) and agree on every winner; the
+    device-sampled run's digests differ (other draws), and a comma list of positions works on both."""
+    import compare_winners
+    import ref_winners
+
+    models = ["--models", str(shared_data / "ycb_models")]
+    host, dev = tmp_path / "host.json", tmp_path / "dev.json"
+    main(["d1", "--objects", "30", "--items", "2,24", "--samples", "host", *SMALL, *models, "--out", str(host)])
+    main(["d1", "--objects", "30", "--items", "2,24", *SMALL, *models, "--out", str(dev)])
+    h, d = json.loads(host.read_text()), json.loads(dev.read_text())
+    assert h["samples"] == "host" and [w["object"] for w in h["winners"]] == ["004_sugar_box/oracle/0", "005_tomato_soup_can/noisy/0"]
+    assert all(a["digest"] != b["digest"] for a, b in zip(h["winners"], d["winners"]))
+    monkeypatch.setenv("JAXEVAL_YCB_MODELS", models[1])
+    monkeypatch.setenv("JAXEVAL_REF_SAMPLES", "host")
+    ref = tmp_path / "ref.jsonl"
+    ref_winners.main("2,24", str(ref), 300, 4, 10)
+    rows = [json.loads(x) for x in ref.read_text().splitlines()]
+    assert [r["position"] for r in rows] == [2, 24] and {r["samples"] for r in rows} == {"host"}
+    out = compare_winners.main(str(host), str(ref))
+    assert out["same_inputs"] == "2/2" and out["same_start"] == 2 and out["max_abs_rel_gap"] < 1e-5, out
+    assert compare_winners.main(str(dev), str(ref))["same_inputs"] == "0/2"
+    with pytest.raises(ValueError, match="outside"):
+        P.parse_positions("3,400", 177)

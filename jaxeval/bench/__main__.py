@@ -384,21 +384,22 @@ def bench_d1(args) -> dict:
         if args.ref_objects or args.check_exhaustive or args.exhaustive_from or args.naive:
             raise SystemExit("--items compares winners only (no --ref-objects, --check-exhaustive, --exhaustive-from, --naive)")
         gt_seeds = {g: i for i, g in enumerate(sorted({it.object_id for it in items}))}
-        positions = list(range(len(items)))[slice(*[int(x) if x else None for x in args.items.split(":")])]
+        positions = P.parse_positions(args.items, len(items))
         items = [items[k] for k in positions]
     t_prep = time.perf_counter() - t0
     cfg = accuracy.D1Config(n_points=args.points, align=_align_config(args))
     batch = args.batch or auto_batch_size(cfg, len(items))
     rows, mem = {}, {}
     jax_s = _jax_seconds()
+    digests: list = []
     t0 = time.perf_counter()
-    out = P.d1_pipeline(items, cfg, batch, positions, gt_seeds)
+    out = P.d1_pipeline(items, cfg, batch, positions, gt_seeds, args.samples, digests)
     t_first = time.perf_counter() - t0
     jax_s = {k.rsplit("/", 1)[-1]: round(v - jax_s.get(k, 0.0), 3) for k, v in _jax_seconds().items()}
     warm = []
     for _ in range(args.repeat):
         t0 = time.perf_counter()
-        out = P.d1_pipeline(items, cfg, batch, positions, gt_seeds)
+        out = P.d1_pipeline(items, cfg, batch, positions, gt_seeds, args.samples)
         warm.append(time.perf_counter() - t0)
     n = len(items)
     # --repeat 0: only the first call, compile included (a device call too short for two passes)
@@ -410,10 +411,11 @@ def bench_d1(args) -> dict:
               "points": args.points, "starts": args.starts, "batch": batch,
               "unit": "seconds per object", "first_run_s_incl_compile": t_first, "probe_build_s": t_prep,
               "first_run_jax_seconds": jax_s,  # tracing, lowering, compiling (jax.monitoring) within it
-              "cd_median": float(np.median(out["cd"])),
+              "cd_median": float(np.median(out["cd"])), "samples": args.samples,
               "winners": [{"object": f"{it.object_id}/{it.probe}/{it.seed}", "start": int(out["align_start"][k]),
                            "rmse": float(out["align_rmse"][k]),
-                           "rotation": [round(float(x), 8) for x in out["align_R"][k]]} for k, it in enumerate(items)]}
+                           "rotation": [round(float(x), 8) for x in out["align_R"][k]], "digest": digests[k]}
+                          for k, it in enumerate(items)]}
     if args.winners_from:  # the same protocol set run elsewhere (another engine, card or commit)
         theirs = {w["object"]: w for w in json.load(open(args.winners_from))["winners"]}
         result["winners_vs"] = {"file": args.winners_from, **P.compare_winners(result["winners"], theirs)}
@@ -425,15 +427,11 @@ def bench_d1(args) -> dict:
         P.d1_pipeline(sub, ncfg, len(sub))
         rows["JAX tiled brute force (same pipeline)"] = [(time.perf_counter() - t0) / len(sub)]
     # float64 scipy reference pipeline on all cores: same samples, same schedule
-    gt_ids = sorted({it.object_id for it in items})
-    gsm = P.sample_set([next(it.gt for it in items if it.object_id == g) for g in gt_ids], list(range(len(gt_ids))), cfg, batch)
-    where = {g: i for i, g in enumerate(gt_ids)}
-    gi = np.array([where[it.object_id] for it in items])
-    rsm = P.sample_set([it.rec for it in items], [1000 + k for k in range(n)], cfg, batch)
-    scale = np.asarray(jax.vmap(A.scale_from_sigmas)(to_device(gsm[3][gi]), to_device(rsm[3])))
+    rsm, gsm = P.draw_set(items, cfg, batch, positions, gt_seeds, args.samples)
+    scale = np.asarray(jax.vmap(A.scale_from_sigmas)(to_device(gsm[3]), to_device(rsm[3])))
     if sub:
         t0 = time.perf_counter()
-        sp = [P.scipy_pipeline(rsm[0][k], gsm[0][gi[k]], float(scale[k]), cfg.align) for k in range(len(sub))]
+        sp = [P.scipy_pipeline(rsm[0][k], gsm[0][k], float(scale[k]), cfg.align) for k in range(len(sub))]
         rows["scipy cKDTree float64 pipeline (all cores)"] = [(time.perf_counter() - t0) / len(sub)]
         result["scipy_vs_jaxeval_cd_rel"] = [float(abs(s["cd"] - out["cd"][k]) / s["cd"]) for k, s in enumerate(sp)]
         result["scipy_same_start"] = [int(s["start"]) == int(out["align_start"][k]) for k, s in enumerate(sp)]
@@ -469,7 +467,7 @@ def bench_d1(args) -> dict:
         for b0 in range(0, n, eb):
             sl = np.arange(b0, min(b0 + eb, n))
             pad = np.concatenate([sl, np.full(eb - len(sl), sl[0])])
-            m, i, a = jax.device_get(exh(to_device(rsm[0][pad]), to_device(gsm[0][gi[pad]]), to_device(scale[pad])))
+            m, i, a = jax.device_get(exh(to_device(rsm[0][pad]), to_device(gsm[0][pad]), to_device(scale[pad])))
             ref_min += list(m[: len(sl)]); ref_arg += list(i[: len(sl)]); ref_all += list(a[: len(sl)])
         result["exhaustive_s_per_object"] = (time.perf_counter() - t0) / n
         ref_min = np.asarray(ref_min)
@@ -552,7 +550,10 @@ def main(argv=None) -> None:
                     "(default: AlignConfig's)")
     ap.add_argument("--exhaustive-from", default="", help="d1: reference per-start RMSEs from a schedule study "
                     "(same objects, samples and scales) instead of --check-exhaustive")
-    ap.add_argument("--items", default="", help="d1: only this slice start:stop:step of the protocol set")
+    ap.add_argument("--items", default="", help="d1: only these of the protocol set (a slice start:stop:step or a list 3,15,27)")
+    ap.add_argument("--samples", choices=("device", "host"), default="device",
+                    help="d1: draw the samples on the device (the runner's sampler) or on the host "
+                         "(protocol.host_draws: the same numbers on every machine, for winner checks)")
     ap.add_argument("--winners-from", default="", help="d1: compare every winner with a bench_d1 JSON of the same set")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--models", default=os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))

@@ -3,7 +3,8 @@
 ``protocol_set`` builds the YCB-sized set: object k of n (default 177) is YCB mesh ``k % 21`` under
 probe ``PROBE_ORDER[(k // 21) % 6]`` with probe seed ``k // 126`` (so the first 126 are every mesh
 under every probe once). ``sample_set`` samples them like the runner (one compile per padding
-bucket); ``score_set`` runs the jitted scale + align + Chamfer kernel in fixed-size batches;
+bucket; ``host_draws``: the same procedure in numpy, the same numbers on every machine);
+``score_set`` runs the jitted scale + align + Chamfer kernel in fixed-size batches;
 ``scipy_pipeline`` is the float64 scipy cKDTree reference of the same procedure (all CPU cores).
 """
 from __future__ import annotations
@@ -66,10 +67,105 @@ def protocol_set(models: dict, n: int = 177) -> list[Item]:
     return items
 
 
+def parse_positions(spec: str, n: int) -> list[int]:
+    """Positions in a protocol set of n: a slice ``a:b:c`` or a comma list ``3,15,27``."""
+    if ":" in spec:
+        return list(range(n))[slice(*[int(x) if x else None for x in spec.split(":")])]
+    out = [int(x) for x in spec.split(",") if x.strip()]
+    if any(not 0 <= k < n for k in out):
+        raise ValueError(f"positions {spec!r} outside 0..{n - 1}")
+    return out
+
+
 def sample_set(meshes: list, seeds: list[int], cfg: accuracy.D1Config, batch: int = 16) -> list[np.ndarray]:
     """(points [n, N, 3], normals, valid [n], sigmas [n, 3]) numpy, sampled as the runner does."""
     out = accuracy.sample_meshes(meshes, seeds, cfg, batch)
     return [np.stack([o[f] for o in out]) for f in range(4)]
+
+
+def host_draws(mesh, n: int, seed: int, scale_from: str = "vertices") -> tuple:
+    """Backend-independent samples of one mesh for winner checks across machines: the device sampler's
+    procedure (``geometry.sampling.sample_surface_single``: faces by area, uniform barycentric
+    coordinates with the u + v > 1 fold) in numpy float64 from ``numpy.random.default_rng(seed)``, rounded
+    to float32 at the end; only correctly rounded elementwise operations, a sequential cumsum and exact
+    sums (``math.fsum``), so the same numbers on any machine (``draws_digest`` shows it; the 3 x 3
+    eigenvalues come from LAPACK, whose last float64 bits do not survive the float32 rounding). A device's draws of the same seed differ
+    from a CPU's in the last bits (PERFORMANCE.md "Session 15"), so a GPU's winners could be checked
+    only against a reference run on its own draws; with these, a reference run anywhere checks every
+    engine. Returns (points [n, 3] f32 metres, normals [n, 3] f32, valid bool, sigmas [3] f32: the
+    principal standard deviations of the vertices, or of the samples with ``scale_from="samples"``)."""
+    v = np.asarray(mesh.vertices, np.float64)
+    f = np.asarray(mesh.faces, np.int64)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    cr = np.cross(b - a, c - a)
+    norm = np.sqrt(cr[:, 0] * cr[:, 0] + cr[:, 1] * cr[:, 1] + cr[:, 2] * cr[:, 2])
+    areas = np.where(np.isfinite(norm), 0.5 * norm, 0.0)
+    cdf = np.cumsum(areas)
+    total = float(cdf[-1]) if len(cdf) else 0.0
+    rng = np.random.default_rng(seed)
+    fidx = np.clip(np.searchsorted(cdf, rng.random(n) * total, side="right"), 0, max(len(f) - 1, 0))
+    r = rng.random((n, 2))
+    r = np.where((r.sum(1) > 1.0)[:, None], 1.0 - r, r)
+    if len(f) == 0 or not total > 0:  # no area: the first vertex, flagged invalid (as the device sampler)
+        pts = np.repeat(v[:1] if len(v) else np.zeros((1, 3)), n, 0)
+        nrm = np.zeros((n, 3))
+    else:
+        pts = a[fidx] + r[:, :1] * (b[fidx] - a[fidx]) + r[:, 1:] * (c[fidx] - a[fidx])
+        nrm = cr[fidx] / np.where(norm[fidx] > 0, norm[fidx], 1.0)[:, None]
+    x = v if scale_from == "vertices" else pts
+    m = max(len(x), 1)
+    cen = x - np.array([math.fsum(x[:, i]) / m for i in range(3)])
+    # correctly rounded sums (math.fsum): no dependence on a BLAS or on SIMD summation order
+    cov = np.array([[math.fsum(cen[:, i] * cen[:, j]) / m for j in range(3)] for i in range(3)])
+    sig = np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[::-1], 0.0))
+    return pts.astype(np.float32), nrm.astype(np.float32), bool(total > 0), sig.astype(np.float32)
+
+
+def sample_set_host(meshes: list, seeds: list[int], cfg: accuracy.D1Config) -> list[np.ndarray]:
+    """``sample_set``'s arrays from ``host_draws`` (area sampling only)."""
+    if cfg.sampling != "area":
+        raise ValueError(f"host draws support sampling='area' only, not {cfg.sampling!r}")
+    out = [host_draws(m, cfg.n_points, s, cfg.align.scale_from) for m, s in zip(meshes, seeds)]
+    return [np.stack([np.asarray(o[f]) for o in out]) for f in range(4)]
+
+
+def draws_digest(*arrays) -> str:
+    """First 16 hex digits of the sha256 of the arrays' float32 bytes (in order): equal digests, equal inputs."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for x in arrays:
+        h.update(np.ascontiguousarray(x, np.float32).tobytes())
+    return h.hexdigest()[:16]
+
+
+def draw_set(items: list[Item], cfg: accuracy.D1Config, batch: int, positions=None, gt_seeds=None,
+             samples: str = "device") -> tuple[list, list]:
+    """(rec, gt): ``sample_set``'s four arrays for every item, the ground truth's repeated per item. Seeds:
+    1000 + the item's position in the protocol set (``positions``, default 0..n-1) and, for the ground
+    truth, ``gt_seeds[object_id]`` (default: its rank among the items' object ids), so a slice of the set
+    gets the samples the whole set gets. ``samples``: "device" (the runner's sampler, ground truth once
+    per object id) or "host" (``host_draws``)."""
+    if samples not in ("device", "host"):
+        raise ValueError(f"samples must be 'device' or 'host', not {samples!r}")
+    gt_ids = sorted({it.object_id for it in items})
+    seeds = list(range(len(gt_ids))) if gt_seeds is None else [gt_seeds[g] for g in gt_ids]
+    gts = [next(it.gt for it in items if it.object_id == g) for g in gt_ids]
+    positions = range(len(items)) if positions is None else positions
+    recs, rseeds = [it.rec for it in items], [1000 + k for k in positions]
+    if samples == "host":
+        gsm, rsm = sample_set_host(gts, seeds, cfg), sample_set_host(recs, rseeds, cfg)
+    else:
+        gsm, rsm = sample_set(gts, seeds, cfg, batch), sample_set(recs, rseeds, cfg, batch)
+    where = {g: i for i, g in enumerate(gt_ids)}
+    gi = np.array([where[it.object_id] for it in items])
+    return rsm, [a[gi] for a in gsm]
+
+
+def item_digests(rec: list, gt: list) -> list[str]:
+    """Per item: ``draws_digest`` of its (rec points, rec sigmas, gt points, gt sigmas), what its winner
+    depends on."""
+    return [draws_digest(rec[0][k], rec[3][k], gt[0][k], gt[3][k]) for k in range(rec[0].shape[0])]
 
 
 def score_set(rec: list[np.ndarray], gt: list[np.ndarray], cfg: accuracy.D1Config, batch: int) -> dict:
@@ -84,19 +180,14 @@ def score_set(rec: list[np.ndarray], gt: list[np.ndarray], cfg: accuracy.D1Confi
     return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
 
 
-def d1_pipeline(items: list[Item], cfg: accuracy.D1Config, batch: int, positions=None, gt_seeds=None) -> dict:
-    """Sampling (ground truth once per object id) + scoring of every item, on the device. Sample seeds:
-    1000 + the item's position in the protocol set (``positions``, default 0..n-1) and, for the ground
-    truth, ``gt_seeds[object_id]`` (default: its rank among the items' object ids), so a slice of the set
-    gets the samples the whole set gets."""
-    gt_ids = sorted({it.object_id for it in items})
-    seeds = list(range(len(gt_ids))) if gt_seeds is None else [gt_seeds[g] for g in gt_ids]
-    gsm = sample_set([next(it.gt for it in items if it.object_id == g) for g in gt_ids], seeds, cfg, batch)
-    where = {g: i for i, g in enumerate(gt_ids)}
-    gi = np.array([where[it.object_id] for it in items])
-    positions = range(len(items)) if positions is None else positions
-    rsm = sample_set([it.rec for it in items], [1000 + k for k in positions], cfg, batch)
-    return score_set(rsm, [a[gi] for a in gsm], cfg, batch)
+def d1_pipeline(items: list[Item], cfg: accuracy.D1Config, batch: int, positions=None, gt_seeds=None,
+                samples: str = "device", digests: list | None = None) -> dict:
+    """Sampling (``draw_set``) + scoring of every item, on the device. ``digests`` (a list, optional)
+    receives ``item_digests`` of the draws."""
+    rsm, gsm = draw_set(items, cfg, batch, positions, gt_seeds, samples)
+    if digests is not None:
+        digests[:] = item_digests(rsm, gsm)
+    return score_set(rsm, gsm, cfg, batch)
 
 
 def rotation_deg(a, b) -> float:

@@ -24,6 +24,9 @@ def main(d1_path: str, *ref_paths: str) -> dict:
         print(f"{w['object']:45s} ref start {r['start']:4d} rmse {r['rmse']:.7e}  ours {w['start']:4d} "
               f"gap {(w['rmse'] - r['rmse']) / r['rmse']:+.2e}  rotation {deg:.3f} deg")
     summary = P.compare_winners(mine, theirs)
+    both = [(w, theirs[w["object"]]) for w in mine if w["object"] in theirs and "digest" in w and "digest" in theirs[w["object"]]]
+    if both:  # the same inputs on both sides (protocol.item_digests)
+        summary["same_inputs"] = f"{sum(a['digest'] == b['digest'] for a, b in both)}/{len(both)}"
     print(summary)
     return summary
 

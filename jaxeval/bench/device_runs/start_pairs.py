@@ -34,7 +34,7 @@ def main(d1_path: str, out_path: str, *ref_paths: str, points: int = 10_000, sta
             me = ours.get(ref["object"])
             if me is None or me["start"] == ref["start"]:
                 continue
-            rec, gt, scale = RW.draw(items, gt_rank, cfg, k, drawn)  # as ref_winners.py draws them
+            rec, gt, scale, _ = RW.draw(items, gt_rank, cfg, k, drawn)  # as ref_winners.py draws them
             rec, gt = np.asarray(rec, np.float64), np.asarray(gt, np.float64)
             src, tgt = scale * (rec - rec.mean(0)), gt - gt.mean(0)
             ids = np.array([ref["start"], me["start"]])
