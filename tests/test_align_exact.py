@@ -52,6 +52,31 @@ def test_exhaustive_winner_matches_float64_reference(ycb, name):
         assert stats["skipped"] > 0 and stats["searched"] > 0
 
 
+def test_cpu_engine_follows_the_float64_reference_start_by_start(ycb):
+    """``align_single`` on a CPU hands its float64 engine float64 clouds and starts (``_centred64``), as the
+    reference prepares them, and picks the winner by the float64 RMSE: every start of 025_mug ends at the
+    reference's RMSE within float32 rounding of the output, after as many iterations, and the winning
+    start is the reference's. From the float32 clouds (the engine called on ``_centred``'s output) the
+    trajectories part further (a known difference, larger than the output rounding)."""
+    g, r, s = _case(ycb, "025_mug", "noisy", 1200)
+    cfg = A.AlignConfig.exhaustive(24, MAX_ITERS, REL_TOL)
+    ones = jnp.ones(1200, bool)
+    stats = {}
+    ours = A.align_single(jnp.asarray(r), ones, jnp.asarray(g), ones, config=cfg, scale=s, stats=stats)
+    _, _, _, ref_start, all_rmse, ref_iters = align_exhaustive_batched_ref(r, g, s, 24, MAX_ITERS, REL_TOL)
+    rel = np.abs(stats["rmse_all"] - all_rmse) / all_rmse
+    assert rel.max() < 2e-7, rel.max()
+    assert int(ours.start) == ref_start
+    _, _, src32, tgt32 = A._centred(jnp.asarray(r), ones, jnp.asarray(g), ones, jnp.float32(s))
+    r0 = A._start_rotations(jnp.asarray(A.super_fibonacci(24), jnp.float32))
+    f32 = A.icp_exhaustive_host(src32, ones, tgt32, ones, r0, jnp.zeros((24, 3)), MAX_ITERS, REL_TOL)
+    assert np.abs(np.asarray(f32[2]) - all_rmse).max() / all_rmse.min() > 2 * rel.max()
+    # as many iterations: the winner's, and all starts' steps (accepted steps, plus one rejected step for a
+    # start that ended on a rise)
+    assert int(ours.iters) == int(ref_iters[ref_start])
+    assert int(np.sum(ref_iters)) <= stats["steps"] <= int(np.sum(ref_iters)) + 24
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", OBJECTS + ["035_power_drill", "051_large_clamp", "019_pitcher_base"])
 def test_exhaustive_winner_matches_float64_reference_paper_size(ycb, name):

@@ -320,19 +320,23 @@ def _host_threads(work: int):
 
 
 def icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, stats=None,
-                        search: str = "auto", chunk: int = 512, k: int = CACHE_K):
+                        search: str = "auto", chunk: int = 512, k: int = CACHE_K, rmse64: list | None = None):
     """See ``_icp_exhaustive_host``; the numba kernels run on one thread below ``PARALLEL_MIN``
-    queries per launch (``_host_threads``)."""
+    queries per launch (``_host_threads``). ``rmse64`` (a list, optional) receives every start's RMSE
+    [S] in float64 (the winner's choice without float32 ties)."""
     with _host_threads(min(chunk, r0.shape[0]) * src.shape[0]):
-        return _icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters, rel_tol, stats, search, chunk, k)
+        out = _icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters, rel_tol, stats, search, chunk, k,
+                                   rmse64)
+    return out
 
 
 def _icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, stats=None,
-                         search: str = "auto", chunk: int = 512, k: int = CACHE_K):
+                         search: str = "auto", chunk: int = 512, k: int = CACHE_K, rmse64: list | None = None):
     """The exhaustive engine on the host (CPU). Every iteration runs the ICP step (Kabsch, the moved
     points, the RMSE, the accept / convergence test of ``_accept``) on the live starts only, ``chunk``
     starts per launch, in float64 numba kernels (``host_nn.HostICP``: the float64 reference's
-    arithmetic on the float32 inputs; returns are float32 like the other engines').
+    arithmetic, on float64 clouds when given them, as ``align_single`` does (``_centred64``), else on
+    the float32 ones widened; returns are float32 like the other engines').
     The nearest neighbours come from ``host_nn.WarmKNN`` (``search="knn"``, numba; the default when
     numba is installed): a k-d tree built once per target, and per (start, point) a list of its
     ``k`` nearest target points at its last search, re-used without a search while the move since
@@ -353,7 +357,10 @@ def _icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, r
     if search == "auto":
         search = "knn" if host_nn.AVAILABLE else "tree"
     if search == "tree":
-        return _icp_exhaustive_host_tree(src, src_mask, tgt, tgt_mask, r0, t0, max_iters, rel_tol, stats, k)
+        out = _icp_exhaustive_host_tree(src, src_mask, tgt, tgt_mask, r0, t0, max_iters, rel_tol, stats, k)
+        if rmse64 is not None:
+            rmse64.append(np.asarray(out[2], np.float64))
+        return out
     if search != "knn":
         raise ValueError(f"unknown host search {search!r} (auto | knn | tree)")
     s_, n = r0.shape[0], src.shape[0]
@@ -401,6 +408,8 @@ def _icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, r
     if stats is not None:
         stats.update(knn.stats, per_iteration=trace, steps=steps, coincident=coincident, search_s=t_search,
                      step_s=time.perf_counter() - t_all - t_search)
+    if rmse64 is not None:
+        rmse64.append(rmse.copy())
     f32 = lambda x: to_device(x.astype(np.float32))
     return f32(r), f32(t), f32(rmse), to_device(iters)
 
@@ -698,6 +707,21 @@ def _centred(rec, rec_mask, gt, gt_mask, s):
     return c_rec, c_gt, s * (rec - c_rec), gt - c_gt
 
 
+def _centred64(rec, rec_mask, gt, gt_mask, s):
+    """``_centred`` in float64 on the host, as the float64 reference prepares its clouds (mean of the
+    valid points, then ``s * (rec - c_rec)``), for the CPU engine, whose step is float64: rounding the
+    centred, scaled clouds to float32 alone can send a start of a near-symmetric object to another
+    minimum (025_mug, start 422: 1.3895504e-3 from float32 clouds, 1.3895943e-3 from float64 ones;
+    PERFORMANCE.md "Session 17"). -> (c_rec [3] float32, c_gt [3] float32, src [N, 3] float64,
+    tgt [M, 3] float64)."""
+    r64, g64 = np.asarray(rec, np.float64), np.asarray(gt, np.float64)
+    rm, gm = np.asarray(rec_mask, bool), np.asarray(gt_mask, bool)
+    c_rec = r64[rm].mean(0) if rm.any() else np.zeros(3)
+    c_gt = g64[gm].mean(0) if gm.any() else np.zeros(3)
+    src, tgt = float(s) * (r64 - c_rec), g64 - c_gt
+    return to_device(c_rec.astype(np.float32)), to_device(c_gt.astype(np.float32)), src, tgt
+
+
 @jax.jit
 def _winner(r, t, rmse, iters, start_ids, s, c_rec, c_gt):
     """The lowest-RMSE start as an Alignment of the uncentred clouds:
@@ -746,6 +770,17 @@ def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=
     if config.engine_resolved() == "exhaustive":  # every start at full resolution, to convergence
         last = config.stages[-1]
         tol = config.rel_tol if last.rel_tol is None else last.rel_tol
+        if config.loop == "host":  # the CPU engine: float64 arithmetic, so float64 clouds and starts, as the
+            # float64 reference's (``_centred64``), and the winner by its float64 RMSE (no float32 ties)
+            c_rec, c_gt, src, tgt = _centred64(rec, rec_mask, gt, gt_mask, s)
+            r, t = quat_to_matrix(super_fibonacci(config.n_starts)), np.zeros((config.n_starts, 3))
+            out64: list = []
+            r, t, rmse, iters = icp_exhaustive_host(src, rec_mask, tgt, gt_mask, r, t, last.max_iters, tol, stats,
+                                                    rmse64=out64)
+            if stats is not None:
+                stats["rmse_all"] = np.asarray(rmse)  # every start's final RMSE (benchmarks)
+            b = int(np.argmin(out64[0]))
+            return _winner(r[b:b + 1], t[b:b + 1], rmse[b:b + 1], iters[b:b + 1], start_ids[b:b + 1], s, c_rec, c_gt)
         r, t, rmse, iters = icp_exhaustive(src, rec_mask, tgt, gt_mask, r, t, last.max_iters, tol, config, stats)
         if stats is not None and not isinstance(rmse, jax.core.Tracer):
             stats["rmse_all"] = np.asarray(rmse)  # every start's final RMSE (benchmarks)

@@ -381,7 +381,7 @@ def _cross_py(sc, w, wsum, tgt, idx, rows, h, ct):
 
 
 def _move_py(src, r, t, out):
-    """out [L, N, 3] f64 = r [L, 3, 3] f64 @ src [N, 3] (f64 of the f32 source) + t [L, 3] f64
+    """out [L, N, 3] f64 = r [L, 3, 3] f64 @ src [N, 3] (f32 or f64, widened) + t [L, 3] f64
     (compiled by numba, parallel over starts)."""
     n = src.shape[0]
     for ll in numba.prange(r.shape[0]):
@@ -429,11 +429,12 @@ class HostICP:
     ``fit(idx, rows) -> (r [L, 3, 3], t [L, 3])`` (``align.kabsch`` of every live start from its
     correspondences: float64 centroids and cross-covariance, batched float64 SVD, reflection fixed),
     ``move(r, t) -> [L, N, 3]`` and ``rmse(moved, idx) -> [L]`` (``align._rmse``), all float64 (the
-    float64 scipy reference's arithmetic on the float32 inputs).
-    src [N, 3] f32 metres with mask [N]; tgt [M, 3] f32 (its float64 copy from ``WarmKNN.tgt``)."""
+    float64 scipy reference's arithmetic).
+    src [N, 3] f32 or f64 metres with mask [N]; tgt [M, 3] (its float64 copy from ``WarmKNN.tgt``)."""
 
     def __init__(self, src, src_mask, tgt64):
-        self.src = np.ascontiguousarray(src, np.float32)
+        src = np.asarray(src)  # float64 clouds kept (``align._centred64``), anything else as float32
+        self.src = np.ascontiguousarray(src, np.float64 if src.dtype == np.float64 else np.float32)
         self.w = np.asarray(src_mask, bool).astype(np.float64)
         self.wsum = max(float(self.w.sum()), 1e-12)
         s64 = self.src.astype(np.float64)
@@ -499,15 +500,14 @@ def _readonly(x, dtype):
 
 class WarmKNN:
     """The exact nearest-neighbour state of S starts x N source points against one target (module
-    docstring). ``ref`` [M, 3] float32 metres, ``ref_mask`` [M]; ``k`` points listed per query.
+    docstring). ``ref`` [M, 3] float32 or float64 metres, ``ref_mask`` [M]; ``k`` points listed per query.
     ``stats``: ``searched`` (tree searches), ``skipped`` (certified re-uses), ``nodes`` (tree nodes
     visited), ``queries``."""
 
     def __init__(self, ref, ref_mask, n_starts: int, n_points: int, k: int = K_LIST, leaf: int = LEAF,
                  order=None):
-        ref = np.asarray(ref, np.float32)
         mask = np.asarray(ref_mask, bool)
-        self.tgt = np.ascontiguousarray(ref, np.float64)
+        self.tgt = np.ascontiguousarray(ref, np.float64)  # float32 targets widened exactly
         valid = np.flatnonzero(mask)
         self.empty = len(valid) == 0
         pts = self.tgt[valid] if len(valid) else np.zeros((1, 3))
