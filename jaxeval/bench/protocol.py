@@ -90,9 +90,9 @@ def host_draws(mesh, n: int, seed: int, scale_from: str = "vertices") -> tuple:
     to float32 at the end; only correctly rounded elementwise operations, a sequential cumsum and exact
     sums (``math.fsum``), so the same numbers on any machine (``draws_digest`` shows it; only the 3 x 3
     eigenvalues come from LAPACK, whose last float64 bits could, rarely, change a float32 sigma). A
-    device's draws of the same seed differ from a CPU's in the last bits (PERFORMANCE.md "Session 15"), so a GPU's winners could be checked
-    only against a reference run on its own draws; with these, a reference run anywhere checks every
-    engine. Returns (points [n, 3] f32 metres, normals [n, 3] f32, valid bool, sigmas [3] f32: the
+    device's draws of the same seed differ from a CPU's in the last bits (PERFORMANCE.md "Session 15"),
+    so a GPU's winners could be checked only against a reference run on its own draws; with these, a
+    reference run anywhere checks every engine. Returns (points [n, 3] f32 metres, normals [n, 3] f32, valid bool, sigmas [3] f32: the
     principal standard deviations of the vertices, or of the samples with ``scale_from="samples"``)."""
     v = np.asarray(mesh.vertices, np.float64)
     f = np.asarray(mesh.faces, np.int64)

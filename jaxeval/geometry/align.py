@@ -737,6 +737,24 @@ _pca_scale = jax.jit(pca_scale)
 _start_rotations = jax.jit(quat_to_matrix)
 
 
+def _align_exhaustive_cpu(rec, rec_mask, gt, gt_mask, s, config: AlignConfig, stats=None) -> Alignment:
+    """``align_single``'s exhaustive procedure on the CPU engine, whose arithmetic is float64: so are its
+    clouds and starts, prepared as the float64 reference prepares them (``_centred64``, the super-Fibonacci
+    starts in float64), and the winner is the lowest float64 RMSE (no float32 ties)."""
+    last = config.stages[-1]
+    tol = config.rel_tol if last.rel_tol is None else last.rel_tol
+    c_rec, c_gt, src, tgt = _centred64(rec, rec_mask, gt, gt_mask, s)
+    r0, t0 = quat_to_matrix(super_fibonacci(config.n_starts)), np.zeros((config.n_starts, 3))
+    out64: list = []
+    r, t, rmse, iters = icp_exhaustive_host(src, rec_mask, tgt, gt_mask, r0, t0, last.max_iters, tol, stats,
+                                            rmse64=out64)
+    if stats is not None:
+        stats["rmse_all"] = np.asarray(rmse)  # every start's final RMSE (benchmarks)
+    b = int(np.argmin(out64[0]))
+    return _winner(r[b:b + 1], t[b:b + 1], rmse[b:b + 1], iters[b:b + 1], to_device(np.array([b], np.int32)), s,
+                   c_rec, c_gt)
+
+
 def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=None,
                  gt_vertices=None, gt_vertex_mask=None, config: AlignConfig = AlignConfig(),
                  scale=None, stats=None) -> Alignment:
@@ -759,6 +777,8 @@ def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=
             s = _pca_scale(gt, gt_mask, rec, rec_mask)
     else:
         s = to_device(1.0, dtype)
+    if config.engine_resolved() == "exhaustive" and config.loop == "host":
+        return _align_exhaustive_cpu(rec, rec_mask, gt, gt_mask, s, config, stats)
     c_rec, c_gt, src, tgt = _centred(rec, rec_mask, gt, gt_mask, s)
 
     r_starts = _start_rotations(to_device(super_fibonacci(config.n_starts), dtype))
@@ -770,17 +790,6 @@ def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=
     if config.engine_resolved() == "exhaustive":  # every start at full resolution, to convergence
         last = config.stages[-1]
         tol = config.rel_tol if last.rel_tol is None else last.rel_tol
-        if config.loop == "host":  # the CPU engine: float64 arithmetic, so float64 clouds and starts, as the
-            # float64 reference's (``_centred64``), and the winner by its float64 RMSE (no float32 ties)
-            c_rec, c_gt, src, tgt = _centred64(rec, rec_mask, gt, gt_mask, s)
-            r, t = quat_to_matrix(super_fibonacci(config.n_starts)), np.zeros((config.n_starts, 3))
-            out64: list = []
-            r, t, rmse, iters = icp_exhaustive_host(src, rec_mask, tgt, gt_mask, r, t, last.max_iters, tol, stats,
-                                                    rmse64=out64)
-            if stats is not None:
-                stats["rmse_all"] = np.asarray(rmse)  # every start's final RMSE (benchmarks)
-            b = int(np.argmin(out64[0]))
-            return _winner(r[b:b + 1], t[b:b + 1], rmse[b:b + 1], iters[b:b + 1], start_ids[b:b + 1], s, c_rec, c_gt)
         r, t, rmse, iters = icp_exhaustive(src, rec_mask, tgt, gt_mask, r, t, last.max_iters, tol, config, stats)
         if stats is not None and not isinstance(rmse, jax.core.Tracer):
             stats["rmse_all"] = np.asarray(rmse)  # every start's final RMSE (benchmarks)

@@ -53,11 +53,7 @@ def draw(items, gt_rank, cfg, k: int, drawn):
     ``--samples host`` when ``drawn == "host"``), or from ``drawn`` (another backend's draws of the same
     seeds; the scale stays this one's). digest: ``protocol.item_digests`` of what the winner depends on."""
     it = items[k]
-    if drawn == "host":
-        r, g = P.draw_set([it], cfg, 1, [k], {it.object_id: gt_rank[it.object_id]}, "host")
-    else:
-        g = P.sample_set([it.gt], [gt_rank[it.object_id]], cfg, 1)
-        r = P.sample_set([it.rec], [1000 + k], cfg, 1)
+    r, g = P.draw_set([it], cfg, 1, [k], {it.object_id: gt_rank[it.object_id]}, "host" if drawn == "host" else "device")
     scale = float(A.scale_from_sigmas(jax.numpy.asarray(g[3][0]), jax.numpy.asarray(r[3][0])))
     if drawn is not None and drawn != "host":
         rec, gt = drawn[f"rec_b1_{k}"], drawn[f"gt_b1_{k}"]

@@ -4,10 +4,6 @@ GPU call). This draws both ways on the default backend for a few positions of th
 saves them, so the CPU's draws can be compared here:
 
     python3 jaxeval/bench/device_runs/sample_drift.py OUT.npz [POSITIONS]   # default 0,48,132,156
-    python3 jaxeval/bench/device_runs/sample_drift.py split OUT.npz 4          # OUT_0.npz ... OUT_3.npz
-    python3 jaxeval/bench/device_runs/sample_drift.py merge ALL.npz OUT_0.npz OUT_1.npz ...
-
-``JAXEVAL_DRIFT_B1_ONLY=1``: only the one-at-a-time draws (what ``ref_winners.py`` reads), half the bytes.
 
 OUT.npz holds, per position k, ``rec_b1_k`` / ``gt_b1_k`` (one at a time) and ``rec_b32_k`` / ``gt_b32_k``
 (the whole set in batches of 32), float32 [points, 3], and ``backend``. Returns {position: [rec, gt] equal
@@ -34,7 +30,6 @@ def main(out_path: str, positions: str = "0,48,132,156", points: int = 10_000, o
     rank = {g: i for i, g in enumerate(gt_ids)}
     out = {"backend": np.array(jax.default_backend())}
     equal = {}
-    b1_only = os.environ.get("JAXEVAL_DRIFT_B1_ONLY") == "1"
     rs = P.sample_set([it.rec for it in items], [1000 + k for k in range(len(items))], cfg, 32)[0]
     gs = P.sample_set([next(it.gt for it in items if it.object_id == g) for g in gt_ids], list(range(len(gt_ids))),
                       cfg, 32)[0]
@@ -42,43 +37,14 @@ def main(out_path: str, positions: str = "0,48,132,156", points: int = 10_000, o
         it = items[k]
         out[f"rec_b1_{k}"] = P.sample_set([it.rec], [1000 + k], cfg, 1)[0][0]
         out[f"gt_b1_{k}"] = P.sample_set([it.gt], [rank[it.object_id]], cfg, 1)[0][0]
-        same = [np.array_equal(out[f"rec_b1_{k}"], rs[k]), np.array_equal(out[f"gt_b1_{k}"], gs[rank[it.object_id]])]
-        if not b1_only:
-            out[f"rec_b32_{k}"] = rs[k]
-            out[f"gt_b32_{k}"] = gs[rank[it.object_id]]
+        out[f"rec_b32_{k}"] = rs[k]
+        out[f"gt_b32_{k}"] = gs[rank[it.object_id]]
+        same = [np.array_equal(out[f"{s}_b1_{k}"], out[f"{s}_b32_{k}"]) for s in ("rec", "gt")]
         print(k, it.object_id, "batch 1 == batch 32 (rec, gt):", same, flush=True)
         equal[k] = same
     np.savez_compressed(out_path, **out)
     return equal
 
 
-def split(path: str, parts: int) -> list[str]:
-    """Split a draws file into ``parts`` files PATH_0.npz ... by position (the device tool brings back at
-    most 16 MiB a file); ``ref_winners.py`` reads any of them, or ``merge``'s union."""
-    d = np.load(path)
-    pos = sorted({int(key.rsplit("_", 1)[1]) for key in d.files if key != "backend"})
-    names = []
-    for q, chunk in enumerate(np.array_split(np.array(pos), parts)):
-        want = set(chunk.tolist())
-        names.append(path.replace(".npz", f"_{q}.npz"))
-        np.savez_compressed(names[-1], **{key: d[key] for key in d.files
-                                          if key == "backend" or int(key.rsplit("_", 1)[1]) in want})
-    return names
-
-
-def merge(out_path: str, *paths: str) -> None:
-    """One draws file from several (``split``'s parts, or several calls' draws)."""
-    out = {}
-    for p in paths:
-        d = np.load(p)
-        out.update({key: d[key] for key in d.files})
-    np.savez_compressed(out_path, **out)
-
-
 if __name__ == "__main__":
-    if sys.argv[1] == "split":  # sample_drift.py split DRAWS.npz PARTS
-        print(split(sys.argv[2], int(sys.argv[3])))
-    elif sys.argv[1] == "merge":  # sample_drift.py merge OUT.npz PART.npz ...
-        merge(sys.argv[2], *sys.argv[3:])
-    else:
-        main(*sys.argv[1:])
+    main(*sys.argv[1:])
