@@ -200,3 +200,53 @@ def test_host_samples_make_winners_checkable_anywhere(tmp_path, shared_data, mon
     assert compare_winners.main(str(dev), str(ref))["same_inputs"] == "0/2"
     with pytest.raises(ValueError, match="outside"):
         P.parse_positions("3,400", 177)
+
+
+def test_brute64_reference_is_icp64_start_by_start(tmp_path, shared_data, monkeypatch):
+    """``bench.brute64`` (the GPU's float64 reference: brute-force correspondences in JAX x64) against
+    ``protocol.icp64`` (scipy cKDTree, float64) on host draws of a real YCB mesh: every start ends in the
+    same pose and RMSE (the same stopping rule, no tree), the pipelines pick the same winner, and
+    ``ref_winners.py`` gives the same rows through either engine. Known answer: a cloud and its copy
+    turned by a planted rotation, started 6 degrees off, align to that rotation with RMSE ~0; JAX's
+    float32 default is untouched afterwards; a pruned schedule is refused."""
+    import jax.numpy as jnp
+
+    import ref_winners
+    from jaxeval.bench import brute64 as B
+    from jaxeval.geometry import align as A
+
+    mesh = P.load_models(shared_data / "ycb_models")["025_mug"]
+    gt = P.host_draws(mesh, 400, 3)[0]
+    rec = (P.host_draws(mesh, 400, 1013)[0] * np.float32(1.02)).astype(np.float32)
+    cfg = A.AlignConfig(n_starts=16, stages=(A.Stage(0, 0, 30, 1),))
+    src, tgt, r0 = P.reference_inputs(rec, gt, 1 / 1.02, 16)[2:]
+    r_ref, t_ref, rmse_ref = P.icp64(src, tgt, r0.copy(), np.zeros((16, 3)), 30, cfg.rel_tol)
+    r_b, t_b, rmse_b, iters = B.icp_brute64(src, tgt, r0, np.zeros((16, 3)), 30, cfg.rel_tol, bucket=8)
+    np.testing.assert_allclose(rmse_b, rmse_ref, rtol=1e-12)
+    np.testing.assert_allclose(r_b, r_ref, atol=1e-10)
+    np.testing.assert_allclose(t_b, t_ref, atol=1e-12)
+    assert iters.min() >= 1 and iters.max() <= 30 and len(set(iters.tolist())) > 1  # starts stop apart
+    got, ref = B.brute64_pipeline(rec, gt, 1 / 1.02, cfg), P.scipy_pipeline(rec, gt, 1 / 1.02, cfg)
+    assert got["start"] == ref["start"] and abs(got["rmse"] - ref["rmse"]) < 1e-12 * ref["rmse"]
+    assert P.rotation_deg(got["rotation"], ref["rotation"]) < 1e-6 and got["iterations"] > 16
+    # known answer: the target is the source turned by 40 degrees about z (points shuffled)
+    planted = src[np.random.default_rng(0).permutation(len(src))] @ _rz(40.0).T
+    r_k, t_k, rmse_k, _ = B.icp_brute64(src, planted, _rz(34.0)[None], np.zeros((1, 3)), 50, 1e-9)
+    assert P.rotation_deg(r_k[0], _rz(40.0)) < 1e-6 and rmse_k[0] < 1e-12 and np.abs(t_k).max() < 1e-12
+    assert jnp.zeros(1).dtype == jnp.float32
+    with pytest.raises(ValueError, match="exhaustive"):
+        B.brute64_pipeline(rec, gt, 1.0, A.AlignConfig(n_starts=4, stages=(A.Stage(100, 100, 5, 2), A.Stage(0, 0, 5, 1))))
+    # ref_winners.py through either engine: the same starts and RMSEs on the same digests
+    monkeypatch.setenv("JAXEVAL_YCB_MODELS", str(shared_data / "ycb_models"))
+    monkeypatch.setenv("JAXEVAL_REF_SAMPLES", "host")
+    rows = {}
+    for engine in ("scipy", "brute64"):
+        monkeypatch.setenv("JAXEVAL_REF_ENGINE", engine)
+        ref_winners.main("2,13", str(tmp_path / f"{engine}.jsonl"), 300, 4, 10)
+        rows[engine] = [json.loads(x) for x in (tmp_path / f"{engine}.jsonl").read_text().splitlines()]
+    for a, b in zip(rows["scipy"], rows["brute64"]):
+        assert (a["engine"], b["engine"]) == ("scipy", "brute64") and a["digest"] == b["digest"]
+        assert a["start"] == b["start"] and abs(a["rmse"] - b["rmse"]) < 1e-12 * a["rmse"], (a, b)
+    monkeypatch.setenv("JAXEVAL_REF_ENGINE", "kdtree")
+    with pytest.raises(ValueError, match="JAXEVAL_REF_ENGINE"):
+        ref_winners.main("2", str(tmp_path / "x.jsonl"), 300, 4, 10)

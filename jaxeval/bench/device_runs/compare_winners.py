@@ -1,8 +1,10 @@
 """Issue 13's winner criteria: a ``bench d1`` JSON's winners against float64 reference rows
-(``ref_winners.py`` JSON lines; several files may be given). Prints one line per object found in both
-and the summary of ``bench.protocol.compare_winners`` (rotation angles where both sides kept them).
+(``ref_winners.py`` JSON lines; several files may be given), or one reference's rows (a ``.jsonl``)
+against another's. Prints one line per object found in both and the summary of
+``bench.protocol.compare_winners`` (rotation angles where both sides kept them).
 
     python3 jaxeval/bench/device_runs/compare_winners.py D1.json REF.jsonl [REF.jsonl ...]
+    python3 jaxeval/bench/device_runs/compare_winners.py BRUTE64.jsonl SCIPY.jsonl   # one reference against another
 """
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ from ref_winners import read_rows  # a sibling script
 
 
 def main(d1_path: str, *ref_paths: str) -> dict:
-    mine = json.load(open(d1_path))["winners"]
+    mine = read_rows([d1_path]) if d1_path.endswith(".jsonl") else json.load(open(d1_path))["winners"]
     theirs = {row["object"]: row for row in read_rows(ref_paths)}
     for w in mine:
         r = theirs.get(w["object"])

@@ -11,6 +11,8 @@ digest of its inputs (``protocol.item_digests``); ``compare_winners.py`` counts 
 match (``same_inputs``).
 ``JAXEVAL_REF_INPUTS=float32``: the reference starts from the float32 clouds and start rotations our
 engines receive (``protocol.scipy_pipeline(inputs="float32")``), so only the arithmetic differs.
+``JAXEVAL_REF_ENGINE=brute64``: the same reference with brute-force float64 correspondences on JAX's
+default device (``bench.brute64``: a GPU checks the 177 objects in minutes); rows say ``"engine"``.
 
     python3 jaxeval/bench/device_runs/ref_winners.py 0:177:16 OUT.jsonl [POINTS STARTS [MAX_ITERS]]  # 10,000 x 512, 100
     python3 jaxeval/bench/device_runs/ref_winners.py 3,15,27 OUT.jsonl   # a list of positions
@@ -65,17 +67,27 @@ def main(items_slice: str, out_path: str, points: int = 10_000, starts: int = 51
     items, gt_rank, cfg, drawn = setting(points, starts, max_iters)
     positions = P.parse_positions(items_slice, len(items))
     inputs = os.environ.get("JAXEVAL_REF_INPUTS", "float64")
+    engine = os.environ.get("JAXEVAL_REF_ENGINE", "scipy")
+    if engine not in ("scipy", "brute64") or (engine == "brute64" and inputs != "float64"):
+        raise ValueError(f"JAXEVAL_REF_ENGINE={engine!r} (scipy, or brute64 with float64 inputs)")
     with open(out_path, "a") as f:
         for k in positions:
             it = items[k]
             rec_pts, gt_pts, scale, digest = draw(items, gt_rank, cfg, k, drawn)
             t0 = time.perf_counter()
-            ref = P.scipy_pipeline(rec_pts, gt_pts, scale, cfg.align, inputs=inputs)
+            if engine == "brute64":
+                from jaxeval.bench.brute64 import brute64_pipeline
+
+                ref = brute64_pipeline(rec_pts, gt_pts, scale, cfg.align)
+            else:
+                ref = P.scipy_pipeline(rec_pts, gt_pts, scale, cfg.align, inputs=inputs)
             row = {"object": f"{it.object_id}/{it.probe}/{it.seed}", "position": k, "start": ref["start"],
                    "rmse": ref["rmse"], "rotation": ref["rotation"], "seconds": time.perf_counter() - t0,
                    "backend": jax.default_backend(),
                    "samples": ("host" if drawn == "host" else str(drawn["backend"])) if drawn is not None
-                   else jax.default_backend(), "inputs": inputs, "digest": digest}
+                   else jax.default_backend(), "inputs": inputs, "digest": digest, "engine": engine}
+            if "iterations" in ref:
+                row["iterations"] = ref["iterations"]
             f.write(json.dumps(row) + "\n")
             f.flush()
             print(row, flush=True)
