@@ -250,3 +250,13 @@ def test_brute64_reference_is_icp64_start_by_start(tmp_path, shared_data, monkey
     monkeypatch.setenv("JAXEVAL_REF_ENGINE", "kdtree")
     with pytest.raises(ValueError, match="JAXEVAL_REF_ENGINE"):
         ref_winners.main("2", str(tmp_path / "x.jsonl"), 300, 4, 10)
+
+
+def test_reference_part_scores_the_pipelines_own_draws(tmp_path, shared_data):
+    """``bench d1 --ref-objects``: the float64 scipy pipeline scores the draws the jaxeval pass aligned
+    (handed over by ``d1_pipeline(draws=...)``, not drawn again): the same starts, Chamfer within 1e-6."""
+    out = tmp_path / "ref.json"
+    main(["d1", "--objects", "2", *SMALL[:-1], "2", "--samples", "host", "--models", str(shared_data / "ycb_models"),
+          "--out", str(out)])
+    r = json.loads(out.read_text())
+    assert r["scipy_same_start"] == [True, True] and max(r["scipy_vs_jaxeval_cd_rel"]) < 1e-6, r

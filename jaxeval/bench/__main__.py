@@ -392,8 +392,9 @@ def bench_d1(args) -> dict:
     rows, mem = {}, {}
     jax_s = _jax_seconds()
     digests: list = []
+    drawn: list = []
     t0 = time.perf_counter()
-    out = P.d1_pipeline(items, cfg, batch, positions, gt_seeds, args.samples, digests)
+    out = P.d1_pipeline(items, cfg, batch, positions, gt_seeds, args.samples, digests, drawn)
     t_first = time.perf_counter() - t0
     jax_s = {k.rsplit("/", 1)[-1]: round(v - jax_s.get(k, 0.0), 3) for k, v in _jax_seconds().items()}
     warm = []
@@ -426,8 +427,8 @@ def bench_d1(args) -> dict:
         t0 = time.perf_counter()
         P.d1_pipeline(sub, ncfg, len(sub))
         rows["JAX tiled brute force (same pipeline)"] = [(time.perf_counter() - t0) / len(sub)]
-    # float64 scipy reference pipeline on all cores: same samples, same schedule
-    rsm, gsm = P.draw_set(items, cfg, batch, positions, gt_seeds, args.samples)
+    # float64 scipy reference pipeline on all cores: the same samples (the first pass's), same schedule
+    rsm, gsm = drawn
     scale = np.asarray(jax.vmap(A.scale_from_sigmas)(to_device(gsm[3]), to_device(rsm[3])))
     if sub:
         t0 = time.perf_counter()

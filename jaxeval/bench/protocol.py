@@ -181,12 +181,14 @@ def score_set(rec: list[np.ndarray], gt: list[np.ndarray], cfg: accuracy.D1Confi
 
 
 def d1_pipeline(items: list[Item], cfg: accuracy.D1Config, batch: int, positions=None, gt_seeds=None,
-                samples: str = "device", digests: list | None = None) -> dict:
+                samples: str = "device", digests: list | None = None, draws: list | None = None) -> dict:
     """Sampling (``draw_set``) + scoring of every item, on the device. ``digests`` (a list, optional)
-    receives ``item_digests`` of the draws."""
+    receives ``item_digests`` of the draws, ``draws`` (a list, optional) the draws themselves (rec, gt)."""
     rsm, gsm = draw_set(items, cfg, batch, positions, gt_seeds, samples)
     if digests is not None:
         digests[:] = item_digests(rsm, gsm)
+    if draws is not None:
+        draws[:] = [rsm, gsm]
     return score_set(rsm, gsm, cfg, batch)
 
 
