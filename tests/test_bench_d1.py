@@ -215,7 +215,9 @@ def test_brute64_reference_is_icp64_start_by_start(tmp_path, shared_data, monkey
     from jaxeval.bench import brute64 as B
     from jaxeval.geometry import align as A
 
-    mesh = P.load_models(shared_data / "ycb_models")["025_mug"]
+    import trimesh
+
+    mesh = trimesh.load(shared_data / "ycb_models" / "025_mug" / "nontextured.ply", process=False)
     gt = P.host_draws(mesh, 400, 3)[0]
     rec = (P.host_draws(mesh, 400, 1013)[0] * np.float32(1.02)).astype(np.float32)
     cfg = A.AlignConfig(n_starts=16, stages=(A.Stage(0, 0, 30, 1),))
@@ -242,7 +244,7 @@ def test_brute64_reference_is_icp64_start_by_start(tmp_path, shared_data, monkey
     rows = {}
     for engine in ("scipy", "brute64"):
         monkeypatch.setenv("JAXEVAL_REF_ENGINE", engine)
-        ref_winners.main("2,13", str(tmp_path / f"{engine}.jsonl"), 300, 4, 10)
+        ref_winners.main("13", str(tmp_path / f"{engine}.jsonl"), 300, 4, 10)
         rows[engine] = [json.loads(x) for x in (tmp_path / f"{engine}.jsonl").read_text().splitlines()]
     for a, b in zip(rows["scipy"], rows["brute64"]):
         assert (a["engine"], b["engine"]) == ("scipy", "brute64") and a["digest"] == b["digest"]

@@ -1,6 +1,6 @@
 """A second float64 exhaustive reference, for an accelerator: ``protocol.icp64``'s ICP with brute-force
 correspondences in JAX's float64 (x64), so a GPU can check all 177 protocol objects in minutes where
-scipy's cKDTree takes 90-3,600 s per object on CPU cores.
+scipy's cKDTree takes 84-3,600 s per object on CPU cores (16 or 2).
 
 It shares nothing with the engines under test but the protocol: no k-d tree, no grid, no bounds, no
 certified re-use, no float32 anywhere after the inputs. Every query is compared with every target

@@ -19,6 +19,7 @@ default device (``bench.brute64``: a GPU checks the 177 objects in minutes); row
 """
 from __future__ import annotations
 
+import functools
 import json
 import os
 import sys
@@ -32,6 +33,12 @@ from jaxeval.geometry import align as A
 from jaxeval.metrics import accuracy
 
 
+@functools.lru_cache(maxsize=2)
+def _models(path: str) -> dict:
+    """``protocol.load_models``, read once per process (several calls of ``main`` in tests)."""
+    return P.load_models(path)
+
+
 def read_rows(paths) -> list[dict]:
     """The JSON lines of one or more files (this script's rows), in order."""
     return [json.loads(line) for path in paths for line in open(path) if line.strip()]
@@ -41,7 +48,7 @@ def setting(points: int, starts: int, max_iters: int, objects: int = 177):
     """(items, gt_rank, cfg, drawn): the protocol set, each ground truth's sampling seed (its rank), the
     exhaustive D1 config, and ``JAXEVAL_REF_SAMPLES``'s draws ("host": ``protocol.host_draws``; a file:
     ``sample_drift.py``'s draws; None when unset: this backend's)."""
-    models = P.load_models(os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))
+    models = _models(os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))
     items = P.protocol_set(models, objects)
     gt_rank = {g: i for i, g in enumerate(sorted({it.object_id for it in items}))}
     cfg = accuracy.D1Config(n_points=points, align=A.AlignConfig(n_starts=starts, stages=(A.Stage(0, 0, max_iters, 1),)))
