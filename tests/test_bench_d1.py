@@ -256,9 +256,17 @@ def test_brute64_reference_is_icp64_start_by_start(tmp_path, shared_data, monkey
 
 def test_reference_part_scores_the_pipelines_own_draws(tmp_path, shared_data):
     """``bench d1 --ref-objects``: the float64 scipy pipeline scores the draws the jaxeval pass aligned
-    (handed over by ``d1_pipeline(draws=...)``, not drawn again): the same starts, Chamfer within 1e-6."""
-    out = tmp_path / "ref.json"
-    main(["d1", "--objects", "2", *SMALL[:-1], "2", "--samples", "host", "--models", str(shared_data / "ycb_models"),
-          "--out", str(out)])
-    r = json.loads(out.read_text())
-    assert r["scipy_same_start"] == [True, True] and max(r["scipy_vs_jaxeval_cd_rel"]) < 1e-6, r
+    (handed over by ``d1_pipeline(draws=...)``, not drawn again): the same starts, Chamfer within 1e-6;
+    ``--ref-engine brute64`` gives the same reference (its starts, and Chamfer gaps equal to scipy's) and
+    names its row; both report issue 13's winner criteria in the same run."""
+    runs = {}
+    for engine in ("scipy", "brute64"):
+        out = tmp_path / f"{engine}.json"
+        main(["d1", "--objects", "2", *SMALL[:-1], "2", "--samples", "host", "--models", str(shared_data / "ycb_models"),
+              "--ref-engine", engine, "--out", str(out)])
+        r = runs[engine] = json.loads(out.read_text())
+        assert r[f"{engine}_same_start"] == [True, True] and max(r[f"{engine}_vs_jaxeval_cd_rel"]) < 1e-6, r
+        assert r[f"{engine}_winners"]["objects"] == 2 and r[f"{engine}_winners"]["misses"] == [], r
+        assert r["reference"] in r["times"] and engine in r["reference"]
+    np.testing.assert_allclose(runs["brute64"]["brute64_vs_jaxeval_cd_rel"], runs["scipy"]["scipy_vs_jaxeval_cd_rel"],
+                               rtol=1e-4, atol=1e-12)

@@ -33,6 +33,8 @@ from .timing import timeit as _timeit
 
 WORKLOADS = ("chamfer", "align", "d1")
 # bench align's arms for the bounded search's plans (nn_bounded.PLAN): the default plan is the main arm
+REF_NAMES = {"scipy": "scipy cKDTree float64 pipeline (all cores)",  # d1 --ref-engine: the reference row's name
+             "brute64": "float64 brute force pipeline (brute64, {backend})"}
 PLAN_LABELS = {"fused": "fused plan", "bits": "bit-set plan", "lists": "index-list plan"}
 
 
@@ -427,15 +429,25 @@ def bench_d1(args) -> dict:
         t0 = time.perf_counter()
         P.d1_pipeline(sub, ncfg, len(sub))
         rows["JAX tiled brute force (same pipeline)"] = [(time.perf_counter() - t0) / len(sub)]
-    # float64 scipy reference pipeline on all cores: the same samples (the first pass's), same schedule
+    # the float64 reference pipeline (scipy on all cores, or brute64 on this device): the same samples
+    # (the first pass's), the same schedule
     rsm, gsm = drawn
     scale = np.asarray(jax.vmap(A.scale_from_sigmas)(to_device(gsm[3]), to_device(rsm[3])))
+    ref_name = REF_NAMES[args.ref_engine].format(backend=jax.default_backend())
     if sub:
+        if args.ref_engine == "brute64":
+            from .brute64 import brute64_pipeline as ref_pipeline
+        else:
+            ref_pipeline = P.scipy_pipeline
         t0 = time.perf_counter()
-        sp = [P.scipy_pipeline(rsm[0][k], gsm[0][k], float(scale[k]), cfg.align) for k in range(len(sub))]
-        rows["scipy cKDTree float64 pipeline (all cores)"] = [(time.perf_counter() - t0) / len(sub)]
-        result["scipy_vs_jaxeval_cd_rel"] = [float(abs(s["cd"] - out["cd"][k]) / s["cd"]) for k, s in enumerate(sp)]
-        result["scipy_same_start"] = [int(s["start"]) == int(out["align_start"][k]) for k, s in enumerate(sp)]
+        sp = [ref_pipeline(rsm[0][k], gsm[0][k], float(scale[k]), cfg.align) for k in range(len(sub))]
+        rows[ref_name] = [(time.perf_counter() - t0) / len(sub)]
+        e = args.ref_engine
+        result[f"{e}_vs_jaxeval_cd_rel"] = [float(abs(s["cd"] - out["cd"][k]) / s["cd"]) for k, s in enumerate(sp)]
+        result[f"{e}_same_start"] = [int(s["start"]) == int(out["align_start"][k]) for k, s in enumerate(sp)]
+        result[f"{e}_winners"] = P.compare_winners(result["winners"][: len(sub)], {
+            w["object"]: {"start": s["start"], "rmse": s["rmse"], "rotation": s["rotation"]}
+            for w, s in zip(result["winners"], sp)})
     if args.exhaustive_from:
         z = np.load(args.exhaustive_from)
         meta = json.loads(str(z["meta"]))
@@ -480,7 +492,7 @@ def bench_d1(args) -> dict:
                       exhaustive_winner_gap_max=float(((from_ours - ref_min) / ref_min).max()),
                       exhaustive_worst=[f"{items[k].object_id}/{items[k].probe}/{items[k].seed}: {100 * gap[k]:+.4f}%"
                                         for k in np.argsort(-gap)[:5]])
-    result.update(times=rows, device_bytes=mem, reference="scipy cKDTree float64 pipeline (all cores)")
+    result.update(times=rows, device_bytes=mem, reference=ref_name)
     return result
 
 
@@ -545,7 +557,10 @@ def main(argv=None) -> None:
                     "spaced starts and extrapolate its time linearly (0: all)")
     ap.add_argument("--check-exhaustive", action="store_true", help="d1: every winner vs the exhaustive procedure")
     ap.add_argument("--exhaustive-batch", type=int, default=8)
-    ap.add_argument("--ref-objects", type=int, default=2, help="d1: objects timed with the scipy reference")
+    ap.add_argument("--ref-objects", type=int, default=2, help="d1: objects timed with the float64 reference")
+    ap.add_argument("--ref-engine", choices=tuple(REF_NAMES), default="scipy",
+                    help="d1: the float64 reference: scipy cKDTree on all cores, or brute64 (brute force in JAX "
+                         "x64 on this device: a GPU checks the 177 objects in minutes)")
     ap.add_argument("--naive", action="store_true", help="d1: also time the tiled XLA brute-force pipeline")
     ap.add_argument("--stages", default="", help="alignment schedule n_source:n_target:max_iters:keep,... "
                     "(default: AlignConfig's)")

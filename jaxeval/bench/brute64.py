@@ -118,20 +118,23 @@ def icp_brute64(src, tgt, r, t, max_iters: int, rel_tol: float, chunk: int = 163
         return np.asarray(r_d), np.asarray(t_d), np.asarray(rmse), iters
 
 
-def brute64_pipeline(rec_pts, gt_pts, scale: float, cfg: A.AlignConfig, start_ids=None, **kw) -> dict:
+def brute64_pipeline(rec_pts, gt_pts, scale: float, cfg: A.AlignConfig, taus=(0.005, 0.01), start_ids=None,
+                     **kw) -> dict:
     """``protocol.scipy_pipeline``'s exhaustive alignment (one stage over all points, keep 1) with
     ``icp_brute64``: the same float64 inputs and starts, the winner picked as there (the lowest RMSE
-    rounded to float32, the first start among equals). -> {"rmse", "start", "rotation", "rmse_all",
-    "iterations": Kabsch steps over all starts}."""
-    from .protocol import reference_inputs
+    rounded to float32, the first start among equals), the same Chamfer family of the winner. ->
+    {"rmse", "start", "rotation", "rmse_all", "cd", "cd_max", "fscore_<tau>mm", "iterations": Kabsch
+    steps over all starts}."""
+    from .protocol import chamfer_family64, reference_inputs
 
     if len(cfg.stages) != 1 or cfg.stages[0].n_source or cfg.stages[0].n_target:
         raise ValueError("brute64_pipeline runs the exhaustive schedule only: one stage over all points")
     st = cfg.stages[0]
-    src, tgt, r_starts = reference_inputs(rec_pts, gt_pts, scale, cfg.n_starts)[2:]
+    _, c_gt, src, tgt, r_starts = reference_inputs(rec_pts, gt_pts, scale, cfg.n_starts)
     ids = np.arange(cfg.n_starts) if start_ids is None else np.asarray(start_ids)
-    r, _, rmse, iters = icp_brute64(src, tgt, r_starts[ids], np.zeros((len(ids), 3)), st.max_iters,
+    r, t, rmse, iters = icp_brute64(src, tgt, r_starts[ids], np.zeros((len(ids), 3)), st.max_iters,
                                     cfg.rel_tol if st.rel_tol is None else st.rel_tol, **kw)
     b = int(np.argsort(rmse.astype(np.float32), kind="stable")[0])
     return {"rmse": float(rmse[b]), "start": int(ids[b]), "rotation": r[b].ravel().tolist(),
-            "rmse_all": rmse, "iterations": int(iters.sum())}
+            "rmse_all": rmse, "iterations": int(iters.sum()),
+            **chamfer_family64(src @ r[b].T + t[b] + c_gt, gt_pts, taus)}

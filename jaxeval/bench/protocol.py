@@ -297,8 +297,6 @@ def scipy_pipeline(rec_pts, gt_pts, scale: float, cfg: A.AlignConfig, taus=(0.00
     ``_start_rotations`` in JAX), so that only the arithmetic differs (on a near-symmetric object that
     rounding alone can move a start to another minimum, PERFORMANCE.md "Session 15"). Returns {"rmse",
     "start", "cd", ..., "rmse_all" (the first stage's per-start RMSE, in ``start_ids`` order)}."""
-    from scipy.spatial import cKDTree
-
     from ..geometry.rotations import super_fibonacci
 
     if inputs not in ("float64", "float32"):
@@ -324,12 +322,20 @@ def scipy_pipeline(rec_pts, gt_pts, scale: float, cfg: A.AlignConfig, taus=(0.00
         r, t, rmse, ids = r[sel], t[sel], rmse[sel], ids[sel]
     b = int(np.argmin(rmse))
     moved = (src @ r[b].T + t[b]) + c_gt
+    return {"rmse": float(rmse[b]), "start": int(ids[b]), "rotation": r[b].ravel().tolist(), "rmse_all": first,
+            **chamfer_family64(moved, gt_pts, taus)}
+
+
+def chamfer_family64(moved, gt_pts, taus=(0.005, 0.01)) -> dict:
+    """The float64 references' Chamfer family (scipy cKDTree, all cores) of the aligned reconstruction
+    ``moved`` [N, 3] (ground-truth frame, metres) against ``gt_pts`` [M, 3]: {"cd", "cd_max",
+    "fscore_<tau>mm"}."""
+    from scipy.spatial import cKDTree
+
     gt = np.asarray(gt_pts, np.float64)
     d_pg, _ = cKDTree(gt).query(moved, workers=-1)
     d_gp, _ = cKDTree(moved).query(gt, workers=-1)
-    out = {"rmse": float(rmse[b]), "start": int(ids[b]), "rotation": r[b].ravel().tolist(),
-           "cd": 0.5 * (d_pg.mean() + d_gp.mean()),
-           "cd_max": max(d_pg.max(), d_gp.max()), "rmse_all": first}
+    out = {"cd": 0.5 * (d_pg.mean() + d_gp.mean()), "cd_max": max(d_pg.max(), d_gp.max())}
     for tau in taus:
         p, q = (d_pg < tau).mean(), (d_gp < tau).mean()
         out[f"fscore_{tau * 1000:g}mm"] = 2 * p * q / (p + q) if p + q > 0 else 0.0

@@ -1,4 +1,5 @@
 #!/usr/bin/env bash
+# Superseded in session 18 by run_w.sh (the same d1 pass, with the brute64 reference on the GPU for all 177).
 # Prepared in session 17 (not run: the session had 47 s of device time). (1) On the GPU, the exhaustive D1
 # pipeline over the 177 objects on the host draws (bench d1 --samples host: protocol.host_draws, the same
 # numbers on every machine; each winner carries its inputs' digest), at batch 32 like the timing runs; its
