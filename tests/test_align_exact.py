@@ -48,8 +48,8 @@ def test_exhaustive_winner_matches_float64_reference(ycb, name):
     """CI size: 24 starts x 1,200 points, both procedures 100 iterations, rel_tol 1e-5."""
     _, stats = _check_winner(ycb, name, "noisy" if name in ("025_mug", "011_banana", "024_bowl") else "oracle",
                              1200, 24)
-    if stats:  # the host engine (CPU k-d tree): converged points are not searched again
-        assert stats["skipped"] > 0 and stats["searched"] > 0
+    if stats:  # the host engine: the first step searches the k-d tree, later ones re-use or walk
+        assert stats["searched"] > 0 and stats["skipped"] + stats["walked"] > 0
 
 
 def test_cpu_engine_follows_the_float64_reference_start_by_start(ycb):
@@ -99,7 +99,7 @@ def test_device_engines_equal_host_engine(ycb):
     t0 = jnp.zeros((12, 3))
     stats = {}
     host = A.icp_exhaustive_host(src, m, tgt, m, r0, t0, 60, REL_TOL, stats=stats)
-    assert stats["skipped"] > 0 and stats["searched"] > 0 and stats["nodes"] > stats["searched"]
+    assert stats["searched"] > 0 and stats["skipped"] + stats["walked"] > 0 and stats["nodes"] > stats["searched"]
     *_, ref_rmse, ref_iters = align_exhaustive_batched_ref(r, g, s, 12, 60, REL_TOL)
     np.testing.assert_allclose(np.asarray(host[2]), ref_rmse, rtol=1e-6)
     np.testing.assert_array_equal(np.asarray(host[3]), ref_iters)

@@ -29,14 +29,16 @@ def _rot(angle, axis):
     return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
 
 
-def test_moving_queries_on_ycb_match_brute_force(ycb):
+@pytest.mark.parametrize("walk", [False, True])
+def test_moving_queries_on_ycb_match_brute_force(ycb, walk):
     pts, _ = jaxeval.sample_surface(jaxeval.mesh_batch([ycb("024_bowl")]), jax.random.key(0), n=1500)
     g = np.asarray(pts.points[0])
     g = g - g.mean(0)
     rng = np.random.default_rng(0)
     src = (g[rng.permutation(len(g))[:600]] + rng.normal(scale=0.001, size=(600, 3))).astype(np.float32)
     mask = np.arange(len(g)) < 1400  # masked reference points never come back
-    knn = host_nn.WarmKNN(g, mask, 3, len(src), k=6, leaf=8)
+    knn = host_nn.WarmKNN(g, mask, 3, len(src), k=6, leaf=8, walk=walk)
+    assert (knn.walk is not None) == walk
     valid = np.ones(len(src), bool)
     valid[::50] = False  # invalid source points are not searched
     far = src[None] * np.float32(1.0)
@@ -50,8 +52,12 @@ def test_moving_queries_on_ycb_match_brute_force(ycb):
         ref = _brute(g, mask, moved).reshape(3, -1)
         np.testing.assert_array_equal(out[:, valid], ref[:, valid], err_msg=f"iteration {it}")
     st = knn.stats
-    assert st["skipped"] > 0 and st["searched"] > 0  # both paths exercised
     assert st["nodes"] / st["searched"] < 0.25 * len(g)  # a search visits a few nodes, not the tree
+    if walk:  # the first step searched the tree, every later one walked the Delaunay graph
+        assert st["searched"] == 3 * valid.sum() and st["walked"] == 11 * 3 * valid.sum() and st["skipped"] == 0
+        assert st["evals"] / st["walked"] < 0.05 * len(g)  # a walk evaluates a few neighbourhoods
+    else:
+        assert st["skipped"] > 0 and st["searched"] > 0 and st["walked"] == 0  # both tree paths exercised
 
 
 def test_ties_duplicates_and_degenerate_references():
@@ -107,10 +113,12 @@ def test_host_icp_step_matches_float64_numpy(ycb):
     np.testing.assert_allclose(rm, np.sqrt(d2[:, mask].mean(1)), rtol=1e-12)
 
 
-def test_certificates_at_the_margin_near_and_far(ycb):
+@pytest.mark.parametrize("walk", [False, True])
+def test_certificates_at_the_margin_near_and_far(ycb, walk):
     """Queries from on the surface to 8 cm away, moving by steps near their certificate margins
     (the listed radius is the bound that the search proved for every unlisted point, so moves just
-    below it are certified and just above it searched): every answer is the brute-force answer."""
+    below it are certified and just above it searched): every answer is the brute-force answer; the
+    same queries by the Delaunay walk (``walk=True``) too."""
     pts, _ = jaxeval.sample_surface(jaxeval.mesh_batch([ycb("025_mug")]), jax.random.key(3), n=2000)
     g = np.asarray(pts.points[0], np.float32)
     g = g - g.mean(0)
@@ -118,7 +126,7 @@ def test_certificates_at_the_margin_near_and_far(ycb):
     base = g[rng.integers(0, 2000, 800)]
     off = rng.normal(size=(800, 3))
     q0 = (base + off / np.linalg.norm(off, axis=1, keepdims=True) * rng.uniform(0, 0.08, (800, 1))).astype(np.float32)
-    knn = host_nn.WarmKNN(g, np.ones(2000, bool), 2, 800)
+    knn = host_nn.WarmKNN(g, np.ones(2000, bool), 2, 800, walk=walk)
     ones = np.ones(800, bool)
     q = np.stack([q0, q0[::-1]])
     for it in range(10):
@@ -127,7 +135,10 @@ def test_certificates_at_the_margin_near_and_far(ycb):
         step = rng.normal(size=q.shape) * (10.0 ** rng.uniform(-5.5, -3, (2, 800, 1)))
         q = (q + step).astype(np.float32)
     st = knn.stats  # both paths after the first iteration (1,600 unseeded searches)
-    assert st["skipped"] > 0.5 * st["queries"] and st["searched"] > 1600 + 0.03 * st["queries"]
+    if walk:
+        assert st["searched"] == 1600 and st["walked"] == 9 * 1600
+    else:
+        assert st["skipped"] > 0.5 * st["queries"] and st["searched"] > 1600 + 0.03 * st["queries"]
 
 
 def test_query_order_changes_no_answer():
@@ -150,7 +161,7 @@ def test_query_order_changes_no_answer():
         out = knn.step(moved, np.arange(2), valid, seeded=it > 0)
         ref = _brute(tgt, np.ones(1200, bool), moved).reshape(2, -1)
         np.testing.assert_array_equal(out[:, valid], ref[:, valid], err_msg=f"iteration {it}")
-    assert knn.stats["skipped"] > 0 and knn.stats["searched"] > 0
+    assert knn.stats["searched"] > 0 and knn.stats["skipped"] + knn.stats["walked"] > 0
     with pytest.raises(ValueError):
         host_nn.WarmKNN(tgt, np.ones(1200, bool), 2, 400, order=np.zeros(400, int))
 
@@ -182,3 +193,65 @@ def test_masked_icp_forward_rows_are_exact_for_live_starts(ycb):
             want = _brute(g, tmask, moved[k].astype(np.float32))
             np.testing.assert_array_equal(idx[k][smask], want[smask])
             assert (idx[k][~smask] == 0).all()
+
+
+def test_delaunay_walk_equals_the_tree_engine_bit_for_bit(shared_data, monkeypatch):
+    """The CPU exhaustive engine with the Delaunay walk (the default) and without it (the k-d tree's
+    certified re-use and seeded searches, ``JAXEVAL_HOST_WALK=0``) on host draws of three real YCB
+    meshes (a mug, a bowl, a box: curved, thin-walled, flat faces): every start's float64 RMSE, pose and
+    iteration count bit for bit equal, since both give the exact nearest neighbour of every query;
+    the walk ran every seeded query."""
+    import trimesh
+
+    from jaxeval.bench import protocol as P
+    from jaxeval.geometry import align as A
+    from jaxeval.geometry.rotations import quat_to_matrix, super_fibonacci
+
+    r0 = np.asarray(quat_to_matrix(np.asarray(super_fibonacci(24))), np.float64)
+    for name in ("025_mug", "024_bowl", "003_cracker_box"):
+        mesh = trimesh.load(shared_data / "ycb_models" / name / "nontextured.ply", process=False)
+        tgt = P.host_draws(mesh, 1500, 1)[0]
+        src = (P.host_draws(mesh, 1200, 2)[0] * np.float32(0.97)).astype(np.float32)
+        src, tgt = src - src.mean(0), tgt - tgt.mean(0)
+        runs = {}
+        for walk in ("0", "1"):
+            monkeypatch.setenv("JAXEVAL_HOST_WALK", walk)
+            st, r64 = {}, []
+            out = A.icp_exhaustive_host(src, np.ones(1200, bool), tgt, np.ones(1500, bool), r0, np.zeros((24, 3)),
+                                        60, 1e-5, stats=st, rmse64=r64)
+            runs[walk] = (np.asarray(out[0]), np.asarray(out[3]), r64[0], st)
+        (ra, ia, ea, sa), (rb, ib, eb, sb) = runs["0"], runs["1"]
+        np.testing.assert_array_equal(ea, eb, err_msg=name)
+        np.testing.assert_array_equal(ra, rb, err_msg=name)
+        np.testing.assert_array_equal(ia, ib, err_msg=name)
+        assert sa["walked"] == 0 and sb["walked"] == sb["queries"] - 24 * 1200 and sb["searched"] == 24 * 1200, name
+
+
+def test_delaunay_walk_from_any_vertex_and_its_fallbacks():
+    """The walk's answer does not depend on where it starts (every slot-0 start set to a random target
+    point: long walks, the brute-force answers); clouds qhull cannot triangulate with every point a
+    vertex (fewer than 5 points, coplanar, duplicated) get no walk and the k-d tree answers them."""
+    rng = np.random.default_rng(7)
+    tgt = rng.normal(size=(800, 3)).astype(np.float32) * np.float32([0.05, 0.03, 0.02])
+    ptr, idx = host_nn.delaunay_neighbours(tgt.astype(np.float64))
+    assert len(ptr) == 801 and np.diff(ptr).min() >= 4  # every vertex of a 3-D triangulation has >= 4
+    pairs = {(a, b) for a in range(800) for b in idx[ptr[a]:ptr[a + 1]]}
+    assert all((b, a) in pairs for a, b in pairs)  # the neighbour relation is symmetric
+    knn = host_nn.WarmKNN(tgt, np.ones(800, bool), 2, 300)
+    q = rng.normal(size=(2, 300, 3)) * 0.05
+    knn.step(q, np.arange(2), np.ones(300, bool), seeded=False)
+    knn.cache[:, :, 0] = rng.integers(0, 800, (2, 300))
+    q2 = q + rng.normal(size=q.shape) * 0.2  # far and anywhere
+    out = knn.step(q2, np.arange(2), np.ones(300, bool))
+    np.testing.assert_array_equal(out.reshape(-1), _brute(tgt, np.ones(800, bool), q2))
+    assert knn.stats["scans"] > 2 * knn.stats["walked"]  # the walks were long
+    flat = np.c_[rng.normal(size=(200, 2)), np.zeros(200)].astype(np.float32)
+    dup = np.concatenate([tgt[:100], tgt[:10]])
+    for cloud in (tgt[:4], flat, dup):
+        assert host_nn.delaunay_neighbours(cloud.astype(np.float64)) is None
+        knn = host_nn.WarmKNN(cloud, np.ones(len(cloud), bool), 1, 50)
+        assert knn.walk is None
+        qs = rng.normal(size=(3, 1, 50, 3)) * 0.5
+        for it, qq in enumerate(qs):
+            out = knn.step(qq, np.arange(1), np.ones(50, bool), seeded=it > 0)
+            np.testing.assert_array_equal(out.reshape(-1), _brute(cloud, np.ones(len(cloud), bool), qq))

@@ -265,6 +265,10 @@ def bench_align(args) -> dict:
                     rec_o["tree_nodes_per_search"] = stats["nodes"] / max(stats["searched"], 1)
                     rec_o["tree_nodes_per_query"] = stats["nodes"] / pts
                     rec_o["coincident_start_iterations"] = stats["coincident"]
+                if stats.get("walked"):  # the Delaunay walk (host_nn): every seeded query walks
+                    rec_o["walked_share"] = stats["walked"] / pts
+                    rec_o["walk_scans_per_walk"] = stats["scans"] / stats["walked"]
+                    rec_o["walk_distances_per_walk"] = stats["evals"] / stats["walked"]
             al2, t_c2f, c_c2f, ld = run_one(c2f)
             rows["jaxeval coarse-to-fine (pruned)"].append(t_c2f)
             rec_o["coarse_to_fine"] = {"rmse": float(al2.rmse), "start": int(al2.start), "wall_s": t_c2f,

@@ -341,7 +341,9 @@ def _icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, r
     numba is installed): a k-d tree built once per target, and per (start, point) a list of its
     ``k`` nearest target points at its last search, re-used without a search while the move since
     then certifies the best listed point (triangle inequality), else a k-nearest search seeded by
-    the list; exact (float64 distances, lowest index on exact ties) in every case. Each start's
+    the list; exact (float64 distances, lowest index on exact ties) in every case. After a start's
+    first search, by default, walks on the target's Delaunay graph replace both (``host_nn``'s
+    "Delaunay walk": the same answers, 1.5-2.4x less time on the bowl and the mug). Each start's
     points are searched in the source's own k-d leaf order (``host_nn.query_order``: cache
     locality; no answer depends on it).
     ``search="tree"``: the pykdtree path (``_icp_exhaustive_host_tree``). Same arguments and returns

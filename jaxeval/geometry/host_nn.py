@@ -1,4 +1,4 @@
-"""Exact nearest neighbours for the host (CPU) ICP loop: a k-d tree with certified re-use (numba).
+"""Exact nearest neighbours for the host (CPU) ICP loop: a k-d tree, then walks on the Delaunay graph (numba).
 
 Built once per target cloud (``WarmKNN``); every ICP iteration asks for the nearest target point of
 every moved source point of the live starts (``WarmKNN.step``). Each (start, point) keeps, from its
@@ -20,6 +20,22 @@ climb stopped; at least the k-th nearest distance). Exact by construction:
   go to the lowest target index; so the answer is the same function of (q, target) whichever path
   gave it and whatever the seed: the exact nearest valid target point.
 
+- **Delaunay walk** (the default since session 18; ``walk=False`` or ``JAXEVAL_HOST_WALK=0`` keeps the
+  two paths above for every step). The target's Delaunay graph (qhull through scipy, built once per
+  target in about 0.4 s for 10,000 points; ~15 neighbours per point on YCB samples) replaces both
+  paths after a start's first search: from the point's last nearest target point, step to the
+  neighbour that is nearest to q in (d2, index) order while one is nearer. The Voronoi cell of a
+  point is the intersection of the half-spaces bounded by the bisectors with its Delaunay
+  neighbours, so a vertex none of whose neighbours is nearer has q in its cell: it is q's nearest
+  point, wherever the walk started (tested from random starts). Same float64 formula and tie rule
+  as the tree, so the same answers (the CPU engine's RMSEs bit for bit, tested). Clouds qhull cannot
+  triangulate with every point a vertex (fewer than 5, coplanar, duplicated points) keep the tree.
+  Limit: qhull's predicates are floating point; where points are cospherical within rounding a
+  Delaunay edge can be missing, and the walk can then stop at a point whose distance exceeds the
+  true nearest one's by rounding only (a tie in effect). On the bowl and the mug at 512 x 10,000 a
+  walk scans 1.15-1.20 neighbourhoods (~20 distances) on average, where a tree search visits ~20
+  nodes and a quarter of the queries (those far from the surface) needed one.
+
 The first iteration (no list yet) runs the same search unseeded. Each start's points are searched
 in a spatially coherent order (``query_order``: the source cloud's own k-d leaf order, kept under
 any rigid motion; the per-point state is stored in that order), so consecutive searches walk the
@@ -37,6 +53,7 @@ into the padded target, in source order.
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
@@ -329,6 +346,90 @@ def _step_py(moved, rows, src_valid, order, cache, qref, radius, seeded, tgt, bo
     return cnt_s.sum(), cnt_v.sum()
 
 
+def _descend_py(nb_ptr, nb_idx, pxs, pid, v, qx, qy, qz):
+    """From vertex v, steepest descent in (d2, target index) over the Delaunay neighbours until none is
+    closer: then q lies in the vertex's Voronoi cell, so it is q's nearest point. -> (its target
+    index, neighbourhood scans, distances evaluated)."""
+    bd = _pt_d2(pxs, v, qx, qy, qz)
+    bj = pid[v]
+    scans = 0
+    evals = 0
+    while True:
+        a0 = nb_ptr[v]
+        a1 = nb_ptr[v + 1]
+        scans += 1
+        evals += a1 - a0
+        best = -1
+        for a in range(a0, a1):
+            w = nb_idx[a]
+            d = _pt_d2(pxs, w, qx, qy, qz)
+            if d < bd or (d == bd and pid[w] < bj):
+                bd = d
+                bj = pid[w]
+                best = w
+        if best < 0:
+            return bj, scans, evals
+        v = best
+
+
+_descend = numba.njit(cache=True, nogil=True)(_descend_py) if AVAILABLE else _descend_py
+
+
+def _walk_py(moved, rows, src_valid, order, cache, nb_ptr, nb_idx, leaf_of, pxs, pid, out):
+    """The seeded steps with the Delaunay graph (compiled by numba; module docstring, "Delaunay walk").
+    moved [L, N, 3] f64, rows [L] i64, src_valid [N], order [N]; cache [S, N, k] i32 (slot 0: the
+    last nearest target index, refreshed in place); nb_ptr [V + 1] / nb_idx: each vertex's Delaunay
+    neighbours, vertices numbered in the tree's leaf order (pxs [3, V] their coordinates, pid [V] their
+    target indices, leaf_of [M] the inverse) -> out [L, N] i32. Returns (neighbourhood scans, distances
+    evaluated)."""
+    n_l, n = moved.shape[0], moved.shape[1]
+    nq = n_l * n
+    n_chunks = (nq + CHUNK - 1) // CHUNK
+    cnt_s = np.zeros(n_chunks, np.int64)
+    cnt_e = np.zeros(n_chunks, np.int64)
+    for c in numba.prange(n_chunks):
+        n_s = 0
+        n_e = 0
+        for f in range(c * CHUNK, min(nq, (c + 1) * CHUNK)):
+            ll = f // n
+            e = f - ll * n
+            i = order[e]
+            s = rows[ll]
+            if not src_valid[i]:
+                out[ll, i] = 0
+                continue
+            qx = np.float64(moved[ll, i, 0])
+            qy = np.float64(moved[ll, i, 1])
+            qz = np.float64(moved[ll, i, 2])
+            bj, scans, evals = _descend(nb_ptr, nb_idx, pxs, pid, leaf_of[cache[s, e, 0]], qx, qy, qz)
+            n_s += scans
+            n_e += evals
+            cache[s, e, 0] = bj
+            out[ll, i] = bj
+        cnt_s[c] = n_s
+        cnt_e[c] = n_e
+    return cnt_s.sum(), cnt_e.sum()
+
+
+def delaunay_neighbours(pts: np.ndarray):
+    """(nb_ptr [V + 1] i64, nb_idx i32): the Delaunay neighbours of each of pts [V, 3] (qhull through
+    scipy), or None where qhull gives no triangulation with every point as a vertex (fewer than 5
+    points, all coplanar, or duplicates: the walk needs every point reachable; the k-d tree serves
+    those clouds alone)."""
+    from scipy.spatial import Delaunay, QhullError
+
+    if len(pts) < 5:
+        return None
+    try:
+        tri = Delaunay(pts)
+    except (QhullError, ValueError):
+        return None
+    if len(tri.coplanar) or len(np.unique(tri.simplices)) != len(pts):
+        return None
+    ptr, idx = tri.vertex_neighbor_vertices
+    return np.ascontiguousarray(ptr, np.int64), np.ascontiguousarray(idx, np.int32)
+
+
 def _cross_py(sc, w, wsum, tgt, idx, rows, h, ct):
     """Kabsch sums of the live starts (compiled by numba, parallel over starts; float64): sc [N, 3]
     f64 weighted-centred source (w (src - cs)), w [N] f64 weights, wsum their sum (>= 1e-12), tgt
@@ -481,6 +582,7 @@ class HostICP:
 
 
 _STEP = None
+_WALK = None
 
 
 def _kernel():
@@ -488,6 +590,13 @@ def _kernel():
     if _STEP is None:
         _STEP = numba.njit(parallel=True, cache=True, nogil=True)(_step_py)
     return _STEP
+
+
+def _walk_kernel():
+    global _WALK
+    if _WALK is None:
+        _WALK = numba.njit(parallel=True, cache=True, nogil=True)(_walk_py)
+    return _WALK
 
 
 def _readonly(x, dtype):
@@ -500,12 +609,15 @@ def _readonly(x, dtype):
 
 class WarmKNN:
     """The exact nearest-neighbour state of S starts x N source points against one target (module
-    docstring). ``ref`` [M, 3] float32 or float64 metres, ``ref_mask`` [M]; ``k`` points listed per query.
+    docstring). ``ref`` [M, 3] float32 or float64 metres, ``ref_mask`` [M]; ``k`` points listed per query;
+    ``walk``: the Delaunay walk for seeded steps (None: on unless ``JAXEVAL_HOST_WALK=0``; off where qhull
+    gives no triangulation of every valid point, ``self.walk is None``).
     ``stats``: ``searched`` (tree searches), ``skipped`` (certified re-uses), ``nodes`` (tree nodes
-    visited), ``queries``."""
+    visited), ``walked`` (queries answered by a walk), ``scans`` (neighbourhoods scanned), ``evals``
+    (distances evaluated by walks), ``queries``."""
 
     def __init__(self, ref, ref_mask, n_starts: int, n_points: int, k: int = K_LIST, leaf: int = LEAF,
-                 order=None):
+                 order=None, walk: bool | None = None):
         mask = np.asarray(ref_mask, bool)
         self.tgt = np.ascontiguousarray(ref, np.float64)  # float32 targets widened exactly
         valid = np.flatnonzero(mask)
@@ -525,7 +637,16 @@ class WarmKNN:
         self.cache = np.zeros((n_starts, n_points, self.k), np.int32)
         self.qref = np.zeros((n_starts, n_points, 3), np.float64)
         self.radius = np.full((n_starts, n_points), -1.0, np.float64)  # < 0: no list yet
-        self.stats = {"searched": 0, "skipped": 0, "nodes": 0, "queries": 0}
+        self.stats = {"searched": 0, "skipped": 0, "nodes": 0, "queries": 0, "walked": 0, "scans": 0, "evals": 0}
+        # the Delaunay walk for seeded steps (module docstring), vertices in the tree's leaf order
+        if walk is None:
+            walk = os.environ.get("JAXEVAL_HOST_WALK", "1") != "0"
+        self.walk = delaunay_neighbours(self.tree[-4]) if walk and not self.empty else None
+        if self.walk is not None:
+            leaf_of = np.full(len(self.tgt), -1, np.int32)
+            leaf_of[self.tree[-3]] = np.arange(len(self.tree[-3]), dtype=np.int32)
+            self.walk = (*self.walk, leaf_of)
+        self.seen = np.zeros(n_starts, bool)  # starts searched in the tree once (slot 0 of their lists set)
 
     def step(self, moved, rows, src_valid, seeded: bool = True) -> np.ndarray:
         """moved [L, N, 3] float64 or float32 (the live starts ``rows`` [L], in that order; searched as
@@ -535,10 +656,20 @@ class WarmKNN:
         if self.empty:
             return np.zeros((n_l, n), np.int32)
         out = np.empty((n_l, n), np.int32)
+        nv = int(valid.sum()) * n_l
+        if seeded and self.walk is not None and self.seen[rows].all():
+            with numba.parallel_chunksize(1):
+                scans, evals = _walk_kernel()(moved, rows, valid, self.order, self.cache, *self.walk,
+                                              self.tree[-2], self.tree[-3], out)
+            self.stats["walked"] += nv
+            self.stats["scans"] += int(scans)
+            self.stats["evals"] += int(evals)
+            self.stats["queries"] += nv
+            return out
         with numba.parallel_chunksize(1):  # chunks handed out dynamically: no thread idles on a costly half
             searched, nodes = _kernel()(moved, rows, valid, self.order, self.cache, self.qref, self.radius, bool(seeded),
                                         self.tgt, *self.tree, out)
-        nv = int(valid.sum()) * n_l
+        self.seen[rows] = True
         self.stats["searched"] += int(searched)
         self.stats["skipped"] += nv - int(searched)
         self.stats["nodes"] += int(nodes)
@@ -548,6 +679,7 @@ class WarmKNN:
     def load_state(self, cache, qref, radius):
         """Set the lists from arrays in source-point order ([S, N, k], [S, N, 3], [S, N]; benchmarks)."""
         self.cache[:], self.qref[:], self.radius[:] = cache[:, self.order], qref[:, self.order], radius[:, self.order]
+        self.seen[:] = (self.radius >= 0.0).any(1)
 
 
 def query_order(points, leaf: int = LEAF) -> np.ndarray:
