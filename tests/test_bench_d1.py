@@ -221,7 +221,7 @@ def test_brute64_reference_is_icp64_start_by_start(tmp_path, shared_data, monkey
     gt = P.host_draws(mesh, 400, 3)[0]
     rec = (P.host_draws(mesh, 400, 1013)[0] * np.float32(1.02)).astype(np.float32)
     cfg = A.AlignConfig(n_starts=16, stages=(A.Stage(0, 0, 30, 1),))
-    src, tgt, r0 = P.reference_inputs(rec, gt, 1 / 1.02, 16)[2:]
+    src, tgt, r0 = P.reference_inputs(rec, gt, 1 / 1.02, 16)[1:]
     r_ref, t_ref, rmse_ref = P.icp64(src, tgt, r0.copy(), np.zeros((16, 3)), 30, cfg.rel_tol)
     r_b, t_b, rmse_b, iters = B.icp_brute64(src, tgt, r0, np.zeros((16, 3)), 30, cfg.rel_tol, bucket=8)
     np.testing.assert_allclose(rmse_b, rmse_ref, rtol=1e-12)

@@ -130,7 +130,7 @@ def brute64_pipeline(rec_pts, gt_pts, scale: float, cfg: A.AlignConfig, taus=(0.
     if len(cfg.stages) != 1 or cfg.stages[0].n_source or cfg.stages[0].n_target:
         raise ValueError("brute64_pipeline runs the exhaustive schedule only: one stage over all points")
     st = cfg.stages[0]
-    _, c_gt, src, tgt, r_starts = reference_inputs(rec_pts, gt_pts, scale, cfg.n_starts)
+    c_gt, src, tgt, r_starts = reference_inputs(rec_pts, gt_pts, scale, cfg.n_starts)
     ids = np.arange(cfg.n_starts) if start_ids is None else np.asarray(start_ids)
     r, t, rmse, iters = icp_brute64(src, tgt, r_starts[ids], np.zeros((len(ids), 3)), st.max_iters,
                                     cfg.rel_tol if st.rel_tol is None else st.rel_tol, **kw)

@@ -278,14 +278,14 @@ def fps64(points, n: int):
 
 def reference_inputs(rec_pts, gt_pts, scale: float, n_starts: int):
     """The float64 references' inputs (``scipy_pipeline``, ``brute64``): the clouds centred in float64
-    and the reconstruction scaled, and the start rotations. -> (c_rec [3], c_gt [3], src [N, 3],
-    tgt [M, 3], r_starts [n_starts, 3, 3]) float64 numpy."""
+    and the reconstruction scaled, and the start rotations. -> (c_gt [3], src [N, 3], tgt [M, 3],
+    r_starts [n_starts, 3, 3]) float64 numpy."""
     from ..geometry.rotations import quat_to_matrix, super_fibonacci
 
     rec, gt = np.asarray(rec_pts, np.float64), np.asarray(gt_pts, np.float64)
     c_rec, c_gt = rec.mean(0), gt.mean(0)
     r_starts = np.asarray(quat_to_matrix(np.asarray(super_fibonacci(n_starts)))).astype(np.float64)
-    return c_rec, c_gt, scale * (rec - c_rec), gt - c_gt, r_starts
+    return c_gt, scale * (rec - c_rec), gt - c_gt, r_starts
 
 
 def scipy_pipeline(rec_pts, gt_pts, scale: float, cfg: A.AlignConfig, taus=(0.005, 0.01), start_ids=None,
@@ -301,12 +301,12 @@ def scipy_pipeline(rec_pts, gt_pts, scale: float, cfg: A.AlignConfig, taus=(0.00
 
     if inputs not in ("float64", "float32"):
         raise ValueError(f"inputs must be 'float64' or 'float32', not {inputs!r}")
-    c_rec, c_gt, src, tgt, r_starts = reference_inputs(rec_pts, gt_pts, scale, cfg.n_starts)
+    c_gt, src, tgt, r_starts = reference_inputs(rec_pts, gt_pts, scale, cfg.n_starts)
     if inputs == "float32":
         ones = jnp.ones(len(rec_pts), bool)
-        c32, g32, s32, t32 = A._centred(jnp.asarray(rec_pts, jnp.float32), ones, jnp.asarray(gt_pts, jnp.float32),
+        _, g32, s32, t32 = A._centred(jnp.asarray(rec_pts, jnp.float32), ones, jnp.asarray(gt_pts, jnp.float32),
                                         jnp.ones(len(gt_pts), bool), jnp.float32(scale))
-        c_rec, c_gt, src, tgt = (np.asarray(x, np.float64) for x in (c32, g32, s32, t32))
+        c_gt, src, tgt = (np.asarray(x, np.float64) for x in (g32, s32, t32))
         r_starts = np.asarray(A._start_rotations(jnp.asarray(super_fibonacci(cfg.n_starts), jnp.float32)), np.float64)
     ids = np.arange(cfg.n_starts) if start_ids is None else np.asarray(start_ids)
     r, t = r_starts[ids].copy(), np.zeros((len(ids), 3))
