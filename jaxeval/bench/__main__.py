@@ -378,6 +378,7 @@ def bench_d1(args) -> dict:
     from ..geometry import align as A
     from ..geometry import nn as NN
     from ..geometry import nn_bounded as NB
+    from ..geometry import nn_walk as NW
     from ..metrics import accuracy
     from . import protocol as P
     from .schedule import exhaustive_trace
@@ -415,6 +416,7 @@ def bench_d1(args) -> dict:
     result = {"workload": "d1", "objects": n, "stages": [dataclasses.astuple(s_) for s_ in cfg.align.stages],
               "nn_blocks": os.environ.get("JAXEVAL_PALLAS_BLOCKS", "default"),
               "cull_blocks": [NB.BLOCK_Q, NB.BLOCK_R, NB.WARPS, NB.STAGES], "cull_plan": NB.PLAN,
+              "nn_method": cfg.align.resolved().nn_method, "walk_blocks": [NW.K_DEFAULT, NW.BLOCK_Q, NW.WARPS],
               "points": args.points, "starts": args.starts, "batch": batch,
               "unit": "seconds per object", "first_run_s_incl_compile": t_first, "probe_build_s": t_prep,
               "first_run_jax_seconds": jax_s,  # tracing, lowering, compiling (jax.monitoring) within it
@@ -503,13 +505,14 @@ def bench_d1(args) -> dict:
 def _align_config(args):
     from ..geometry import align as A
 
+    nn = {"nn_method": args.nn_method} if getattr(args, "nn_method", "auto") != "auto" else {}
     if not args.stages:
-        return A.AlignConfig(n_starts=args.starts)
+        return A.AlignConfig(n_starts=args.starts, **nn)
     st = []
     for part in args.stages.split(","):
         ns, nt, it, keep = (int(x) for x in part.split(":"))
         st.append(A.Stage(ns, nt, it, keep))
-    return A.AlignConfig(n_starts=args.starts, stages=tuple(st))
+    return A.AlignConfig(n_starts=args.starts, stages=tuple(st), **nn)
 
 
 def _report(result: dict) -> str:
@@ -575,6 +578,9 @@ def main(argv=None) -> None:
                     help="d1: draw the samples on the device (the runner's sampler) or on the host "
                          "(protocol.host_draws: the same numbers on every machine, for winner checks)")
     ap.add_argument("--winners-from", default="", help="d1: compare every winner with a bench_d1 JSON of the same set")
+    ap.add_argument("--nn-method", default="auto", choices=("auto", "brute", "kdtree", "pallas", "grid", "walk"),
+                    help="d1: the alignment's nearest-neighbour search (auto: AlignConfig's; walk: the Delaunay walk "
+                         "engine, geometry.nn_walk)")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--models", default=os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))
     ap.add_argument("--out", default=None, help="JSON output path (default bench_<workload>.json)")

@@ -573,6 +573,47 @@ def _bounded_rows(src, src_mask, tgt, tgt_mask, search=None, certify: bool = Fal
     return rows
 
 
+# the first search of a start in the walk engine: the nearest of this many target points (farthest-point
+# samples) seeds each query's walk
+WALK_SEEDS = 128
+
+
+def _walk_rows(src, src_mask, tgt, tgt_mask, graph, method: str = "auto"):
+    """The exhaustive engine's neighbour search by the target's Delaunay walk (``nn_walk``): ``rows``
+    as ``_bounded_rows`` (no memo). Each query walks from its previous neighbour; a first search
+    walks from the nearest of ``WALK_SEEDS`` farthest-point samples of the target (found by a chunked
+    brute force). Queries go in the source cloud's Morton order (``nn_bounded.spatial_order``), so a
+    Pallas program's lanes walk nearby. ``evaluated`` counts chunk scans times the chunk size."""
+    from . import nn_bounded as NB
+    from . import nn_walk as NW
+
+    n = src.shape[0]
+    order = NB.spatial_order(src, src_mask)
+    inv = jnp.argsort(order)
+    k = graph.table.shape[-1]
+    seeds = farthest_point_sampling(jax.lax.stop_gradient(tgt), tgt_mask, min(WALK_SEEDS, tgt.shape[0]),
+                                    jnp.argmax(tgt_mask).astype(jnp.int32))
+    rep = jax.lax.stop_gradient(tgt)[seeds].astype(jnp.float32)
+    r2 = jnp.where(tgt_mask[seeds], jnp.sum(rep * rep, -1), jnp.inf)
+    w = src_mask[order].astype(jnp.float32)
+
+    def seed(q):  # [3] -> the nearest seed's target index
+        return seeds[jnp.argmin(r2 - 2.0 * jnp.dot(rep, q, precision=HI))]
+
+    def rows(moved, prev=None, memo=None):
+        b = moved.shape[0]
+        q = jax.lax.stop_gradient(moved[:, order]).reshape(-1, 3).astype(jnp.float32)
+        if prev is None:
+            p = jax.lax.map(seed, q, batch_size=min(8192, q.shape[0])).astype(jnp.int32)
+        else:
+            p = prev[:, order].reshape(-1)
+        idx, rounds = NW.search(graph, tgt, q, p, method)
+        evaluated = jnp.sum(rounds.reshape(b, n).astype(jnp.float32) * w) * k
+        return idx.reshape(b, n)[:, inv], evaluated, jnp.sum(w) * b, None
+
+    return rows
+
+
 # the device engine's search with nn_method="pallas": the bounded kernel (True) or the plain fused brute
 # force (JAXEVAL_PALLAS_BOUNDED=0, for A/B benchmarks; the same neighbours up to exact ties)
 PALLAS_BOUNDED = os.environ.get("JAXEVAL_PALLAS_BOUNDED", "1") != "0"
@@ -581,9 +622,23 @@ PALLAS_BOUNDED = os.environ.get("JAXEVAL_PALLAS_BOUNDED", "1") != "0"
 PALLAS_CERTIFY = os.environ.get("JAXEVAL_PALLAS_CERTIFY", "0") == "1"
 
 
+def _walk_graph(tgt, tgt_mask, graph):
+    """``graph`` as device arrays, or ``nn_walk.build`` of concrete ``tgt``; under tracing a graph must
+    be given (the host builds it: ``accuracy.score``)."""
+    from . import nn_walk as NW
+
+    if graph is None:
+        if any(isinstance(a, jax.core.Tracer) for a in (tgt, tgt_mask)):
+            raise ValueError("nn_method='walk' under jit needs the target's Delaunay graph (nn_walk.build) "
+                             "passed as graph=")
+        graph = NW.build(np.asarray(tgt), np.asarray(tgt_mask))
+    return jax.tree_util.tree_map(jnp.asarray, graph)
+
+
 def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float,
                           nn_method: str = "grid", block: int = 64, tile: int = DEFAULT_TILE,
-                          with_stats: bool = False, count_bounded: bool = False, certify: bool | None = None):
+                          with_stats: bool = False, count_bounded: bool = False, certify: bool | None = None,
+                          graph=None):
     """The exhaustive engine as one jittable loop: every iteration sorts the live starts to the front
     and runs the ICP step (``_fit`` -> search -> ``_rmse`` -> ``_accept``) on ``ceil(live / block)``
     blocks of ``block`` starts only, so converged starts leave the launch. The target's search
@@ -593,14 +648,19 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
     and returns as ``icp``; with ``with_stats`` also (point-iterations, reference candidates evaluated,
     queries searched) as float32 totals (the candidates only for the bounded search, else -1;
     ``count_bounded``: also for another ``nn_method``, counting what the bounded kernel would evaluate
-    on the same queries)."""
+    on the same queries). With ``nn_method="walk"`` every search walks the target's Delaunay graph
+    (``graph``: an ``nn_walk.Graph`` of ``tgt``, built on the host; None: built here from concrete
+    arrays), candidates counted as chunk scans times the chunk size."""
     s_, n = r0.shape[0], src.shape[0]
     b = min(block, s_)
     nb_max = -(-s_ // b)
     w = src_mask.astype(jnp.float32)
     bounded = (nn_method == "pallas" and PALLAS_BOUNDED) or count_bounded
     certify = bounded and (PALLAS_CERTIFY if certify is None else certify)
-    if bounded:
+    if nn_method == "walk":
+        bounded = True  # its candidates are counted
+        nn_rows = _walk_rows(src, src_mask, tgt, tgt_mask, _walk_graph(tgt, tgt_mask, graph))
+    elif bounded:
         other = None if nn_method == "pallas" and PALLAS_BOUNDED else device_searcher(tgt, tgt_mask, nn_method, tile)
         nn_rows = _bounded_rows(src, src_mask, tgt, tgt_mask, other, certify)
     else:
@@ -660,15 +720,15 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
 
 
 def icp_exhaustive(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, config: "AlignConfig",
-                   stats=None):
+                   stats=None, graph=None):
     """The exhaustive engine with ``config``'s (resolved) backend: the host engine for the k-d tree
     (eager only), else the jittable device engine (``nn_method="auto"`` on a GPU: the bounded Pallas
     kernel). ``stats`` (dict): the host engine's search counts, or the device engine's queries and
-    candidates evaluated (eager calls)."""
+    candidates evaluated (eager calls). ``graph``: the target's ``nn_walk.Graph`` for ``nn_method="walk"``."""
     if config.loop == "host":
         return icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters, rel_tol, stats)
     out = icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters, rel_tol, config.nn_method,
-                                config.block, config.tile, with_stats=stats is not None)
+                                config.block, config.tile, with_stats=stats is not None, graph=graph)
     if stats is None:
         return out
     if not isinstance(out[4], jax.core.Tracer):  # eager callers (benchmarks): the search counts
@@ -759,12 +819,14 @@ def _align_exhaustive_cpu(rec, rec_mask, gt, gt_mask, s, config: AlignConfig, st
 
 def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=None,
                  gt_vertices=None, gt_vertex_mask=None, config: AlignConfig = AlignConfig(),
-                 scale=None, stats=None) -> Alignment:
+                 scale=None, stats=None, graph=None) -> Alignment:
     """Align one reconstruction sample set to one ground-truth sample set.
 
     rec: [N, 3], gt: [M, 3] surface samples (metres) with masks; optional mesh vertices ([V, 3] +
     masks) for the paper's vertex-PCA scale, or a precomputed ``scale`` (scalar). Returns an
     unbatched Alignment. ``stats`` (dict, optional): the exhaustive host engine's search counts.
+    ``graph``: the ground truth's ``nn_walk.Graph`` (``nn_method="walk"``; built here when omitted and
+    the arrays are concrete).
     With ``config.loop == "host"`` (the CPU k-d tree default) it runs eagerly
     and cannot be traced by jit/vmap; use ``loop="device"`` for that. The eager glue around the ICP
     (centring, starts, the winner) is jitted in a few programs: eager jnp ops compile one program each."""
@@ -792,7 +854,8 @@ def align_single(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=
     if config.engine_resolved() == "exhaustive":  # every start at full resolution, to convergence
         last = config.stages[-1]
         tol = config.rel_tol if last.rel_tol is None else last.rel_tol
-        r, t, rmse, iters = icp_exhaustive(src, rec_mask, tgt, gt_mask, r, t, last.max_iters, tol, config, stats)
+        r, t, rmse, iters = icp_exhaustive(src, rec_mask, tgt, gt_mask, r, t, last.max_iters, tol, config, stats,
+                                           graph)
         if stats is not None and not isinstance(rmse, jax.core.Tracer):
             stats["rmse_all"] = np.asarray(rmse)  # every start's final RMSE (benchmarks)
         return _winner(r, t, rmse, iters, start_ids, s, c_rec, c_gt)

@@ -30,7 +30,7 @@ DEFAULT_TILE = 1024
 HI = jax.lax.Precision.HIGHEST
 
 
-METHODS = ("auto", "brute", "kdtree", "pallas", "grid")
+METHODS = ("auto", "brute", "kdtree", "pallas", "grid", "walk")
 
 
 # What "auto" picks on an accelerator: the fused Pallas kernel on a GPU (its Triton build gave the brute
@@ -52,7 +52,17 @@ def resolve_method(method: str) -> str:
     if method == "auto":
         return "kdtree" if jax.default_backend() == "cpu" else accelerator_default()
     if method not in METHODS:
-        raise ValueError(f"unknown nearest-neighbour method {method!r} (auto | brute | kdtree | pallas | grid)")
+        raise ValueError(f"unknown nearest-neighbour method {method!r} (auto | brute | kdtree | pallas | grid | walk)")
+    return method
+
+
+def single_method(method: str) -> str:
+    """The method for a search without a previous neighbour or a target graph: "walk" (the exhaustive
+    device engine's Delaunay walk, ``nn_walk``) means the fused Pallas kernel on a GPU and the tiled
+    brute force elsewhere; others as ``resolve_method``."""
+    method = resolve_method(method)
+    if method == "walk":
+        return "pallas" if jax.default_backend() == "gpu" else "brute"
     return method
 
 
@@ -146,7 +156,7 @@ def nn_index(query, ref, ref_mask, tile: int = DEFAULT_TILE, method: str = "auto
     hint): blocks of inactive queries may be skipped and then return index 0."""
     query = jax.lax.stop_gradient(query)
     ref = jax.lax.stop_gradient(ref)
-    method = resolve_method(method)
+    method = single_method(method)
     if method == "pallas":
         from .nn_pallas import nn_index_pallas
 
@@ -187,7 +197,7 @@ def searcher(ref, ref_mask, method: str = "auto", tile: int = DEFAULT_TILE, para
     ``pure_callback`` of ``nn_index``);
     ``grid``: one ``grid_nn.build``; ``pallas``: the fused kernel's prepared arrays; ``brute``: the
     tiled brute force (nothing to build). ``auto`` as ``resolve_method``."""
-    method = resolve_method(method)
+    method = single_method(method)
     traced = any(isinstance(a, jax.core.Tracer) for a in (ref, ref_mask))
     if method == "kdtree" and not traced:
         tree = HostKDTree(ref, ref_mask, parallel)
@@ -218,7 +228,7 @@ def search_each(query, query_mask, refs, ref_masks, method: str = "auto", tile: 
     idx [S, Q] int32 through ``searcher`` (one structure per reference). Eagerly with ``kdtree`` only
     the masked query rows are searched (the others are 0) in single-threaded trees, and a reference
     with no valid point gives all 0; the device methods search every row (static shapes, vmapped over S)."""
-    method = resolve_method(method)
+    method = single_method(method)
     traced = any(isinstance(a, jax.core.Tracer) for a in (query, query_mask, refs, ref_masks))
     if method == "kdtree" and not traced:
         q, qm = np.asarray(query), np.asarray(query_mask, bool)

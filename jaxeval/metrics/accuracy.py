@@ -94,11 +94,11 @@ def sample_meshes(meshes, seeds, cfg: D1Config, batch_size: int = 1, buckets=Non
     return out
 
 
-def _score_single(rec, rec_n, rec_ok, rec_sig, gt, gt_n, gt_ok, gt_sig, cfg: D1Config):
+def _score_single(rec, rec_n, rec_ok, rec_sig, gt, gt_n, gt_ok, gt_sig, cfg: D1Config, gt_graph=None):
     pm = jnp.broadcast_to(rec_ok, rec.shape[:1])
     gm = jnp.broadcast_to(gt_ok, gt.shape[:1])
     scale = scale_from_sigmas(gt_sig, rec_sig) if cfg.align.estimate_scale else to_device(1.0, rec.dtype)
-    al = align_single(rec, pm, gt, gm, config=cfg.align, scale=scale)
+    al = align_single(rec, pm, gt, gm, config=cfg.align, scale=scale, graph=gt_graph)
     moved = al.apply(rec)
     nc = cfg.normal_consistency
     ch = chamfer_single(moved, pm, gt, gm, cfg.taus, jnp.matmul(rec_n, al.rotation.T, precision=jax.lax.Precision.HIGHEST) if nc else None,
@@ -110,12 +110,14 @@ def _score_single(rec, rec_n, rec_ok, rec_sig, gt, gt_n, gt_ok, gt_sig, cfg: D1C
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
-def score_kernel(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_sigmas, cfg: D1Config):
+def score_kernel(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_sigmas, cfg: D1Config,
+                 gt_graph=None):
     """Scale, align and score (one compile for a given n_points): rec, gt: [B, n, 3] samples with
     normals [B, n, 3], valid [B], sigmas [B, 3] from ``sample_kernel`` -> dict of [B, ...] columns
-    (Chamfer family, alignment, ``sample_ok``)."""
-    fn = lambda *a: _score_single(*a, cfg=cfg)  # noqa: E731
-    return jax.vmap(fn)(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_sigmas)
+    (Chamfer family, alignment, ``sample_ok``). ``gt_graph``: the ground truths' ``nn_walk.Graph``
+    ([B, ...] leaves) for the walk engine (``nn_method="walk"``), else None."""
+    fn = lambda *a: _score_single(*a[:8], cfg=cfg, gt_graph=a[8])  # noqa: E731
+    return jax.vmap(fn)(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_sigmas, gt_graph)
 
 
 def _shard_map(fn, mesh, spec):
@@ -129,16 +131,16 @@ def _shard_map(fn, mesh, spec):
 
 @functools.partial(jax.jit, static_argnames=("cfg", "mesh"))
 def score_kernel_sharded(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_sigmas,
-                         cfg: D1Config, mesh):
+                         cfg: D1Config, mesh, gt_graph=None):
     """``score_kernel`` with the batch axis split over the devices of ``mesh`` (a 1-D mesh named
     "batch", ``jaxeval.batching.batch_mesh()``): each device scores its own items (``shard_map``, so
     the fused Pallas kernels and the ICP while loop run unpartitioned per device). B must be a
     multiple of the device count. Items are independent, so the results equal the one-device run."""
     from jax.sharding import PartitionSpec as P
 
-    fn = lambda *a: jax.vmap(lambda *b: _score_single(*b, cfg=cfg))(*a)  # noqa: E731
+    fn = lambda *a: jax.vmap(lambda *b: _score_single(*b[:8], cfg=cfg, gt_graph=b[8]))(*a)  # noqa: E731
     return _shard_map(fn, mesh, P("batch"))(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid,
-                                            gt_sigmas)
+                                            gt_sigmas, gt_graph)
 
 
 def score(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_sigmas, cfg: D1Config,
@@ -146,17 +148,25 @@ def score(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_
     """``score_kernel`` where the alignment runs on the device (GPU: one jitted launch per batch,
     sharded over all local devices when there are several and B divides evenly; ``mesh``: "auto",
     None for one device, or a ``batching.batch_mesh``); with the CPU k-d tree backend (host ICP
-    loop) item by item. Returns host numpy columns [B, ...]."""
+    loop) item by item. Returns host numpy columns [B, ...]. With the walk engine
+    (``nn_method="walk"``) the ground truths' Delaunay graphs are built here, on the host."""
     cfg = dataclasses.replace(cfg, align=cfg.align.resolved())
     args = (rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_sigmas)
     if cfg.align.loop == "device":
+        graph = None
+        if cfg.align.nn_method == "walk" and cfg.align.engine_resolved() == "exhaustive":
+            from ..geometry import nn_walk
+
+            g = np.asarray(gt)
+            masks = np.broadcast_to(np.asarray(gt_valid, bool).reshape(-1, 1), g.shape[:2])
+            graph = nn_walk.build_many(g, masks)
         if isinstance(mesh, str):
             from ..batching import batch_mesh
 
             mesh = batch_mesh()
         if mesh is not None and rec.shape[0] % mesh.size == 0:
-            return jax.device_get(score_kernel_sharded(*args, cfg=cfg, mesh=mesh))
-        return jax.device_get(score_kernel(*args, cfg=cfg))
+            return jax.device_get(score_kernel_sharded(*args, cfg=cfg, mesh=mesh, gt_graph=graph))
+        return jax.device_get(score_kernel(*args, cfg=cfg, gt_graph=graph))
     items = [jax.device_get(_score_single(*[a[b] for a in args], cfg=cfg)) for b in range(rec.shape[0])]
     return {k: np.stack([it[k] for it in items]) for k in items[0]}
 

@@ -1,0 +1,343 @@
+"""Exact nearest neighbours by walking the target's Delaunay graph, for the exhaustive device engine.
+
+Between two ICP iterations a source point moves little, so its new nearest target point is its old
+one or a few steps away. The Delaunay graph of the target cloud answers that search exactly: from
+any start vertex, step to the nearest of the current vertex's Delaunay neighbours while one is
+strictly nearer; a vertex none of whose neighbours is nearer has the query in its Voronoi cell, i.e.
+it is the nearest point (the greedy walk on a Delaunay graph cannot stop at a local minimum). The
+second nearest point is a Delaunay neighbour of the nearest, so the walk's last scan also sees it.
+
+Two halves, as MJX splits ``put_model`` from ``step``:
+
+- **Host** (``build``, numpy and qhull through scipy; no JAX): the graph of one target cloud as padded
+  chunk lists, ``Graph(first [M] int32, table [C, K] int32, nxt [C] int32)``: vertex v's neighbours are
+  the entries of chunk ``first[v]``, then of ``nxt[first[v]]``, ... (``-1`` ends a list; ``M`` pads a
+  chunk). ``C`` is a static capacity (``capacity``) so a batch of graphs stacks into one array.
+  Degenerate clouds still get a graph on which the walk is exact: duplicated points share their
+  twin's list, an exactly coplanar (collinear) cloud gets the Delaunay graph of its 2-D (1-D)
+  coordinates in its own plane (line) (a query's nearest point is that of its projection), and fewer
+  than 5 distinct points get the complete graph. Masked-out points are in no list.
+- **Device** (``walk``, ``walk_xla``; jittable, static shapes): queries [Q, 3] metres and a start
+  vertex per query [Q] int32 -> (idx [Q] int32, rounds [Q] int32: chunks scanned, so ``rounds * K``
+  candidates). ``walk`` is a Pallas (Triton) kernel, one program per ``block_q`` queries, each lane
+  walking on its own (a program runs until its slowest lane stops); ``walk_xla`` is the same state
+  machine as XLA array ops over all queries (CPUs, tests). Both give the same index.
+
+Exactness, in float32: distances are direct differences ``(qx - px)^2 + ...``; the walk moves only on a
+strict decrease, so it terminates, and it stops at a vertex whose float32 distance no Delaunay
+neighbour beats. That vertex is the brute force's answer except where float32 cannot order the
+candidates (ties and near ties within rounding), as for every float32 search here (README "What is
+exact"); the tests count mismatches against cKDTree and the fused brute force.
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import functools
+import hashlib
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import pallas as pl
+
+from .nn_pallas import _compiler_params
+
+# neighbours per chunk (mean Delaunay degree of a surface sample: ~14-16), queries per Pallas program
+# and its warps; JAXEVAL_WALK="K,BLOCK_Q,WARPS" overrides (device A/B runs)
+K_DEFAULT, BLOCK_Q, WARPS = (int(x) for x in os.environ.get("JAXEVAL_WALK", "16,128,4").split(","))
+FAR = 1e18  # the padding point's coordinates (its squared distance stays finite in float32)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Graph:
+    """A target cloud's Delaunay graph as chunk lists: first [..., M] int32 (the first chunk of each
+    vertex), table [..., C, K] int32 (neighbour indices; M pads), nxt [..., C] int32 (the next chunk
+    of the same vertex, -1: none). Chunk 0 is empty (all padding, no next): masked-out vertices
+    point to it."""
+
+    first: jax.Array
+    table: jax.Array
+    nxt: jax.Array
+
+
+# ----------------------------------------------------------------------------------------------- host
+
+
+def _delaunay_edges(p: np.ndarray):
+    """(ptr, idx) CSR neighbours of distinct points p [U, d] (d = 1, 2, 3) by qhull, or None where qhull
+    gives no triangulation with every point as a vertex."""
+    from scipy.spatial import Delaunay, QhullError
+
+    u, d = p.shape
+    if u <= d + 1:  # a single simplex or less: every pair is an edge
+        return None
+    if d == 1:
+        order = np.argsort(p[:, 0], kind="stable")
+        src = np.concatenate([order[:-1], order[1:]])
+        dst = np.concatenate([order[1:], order[:-1]])
+        return _csr(u, src, dst)
+    try:
+        tri = Delaunay(p)
+    except (QhullError, ValueError):
+        return None
+    if len(tri.coplanar) or len(np.unique(tri.simplices)) != u:
+        return None
+    ptr, idx = tri.vertex_neighbor_vertices
+    return np.asarray(ptr, np.int64), np.asarray(idx, np.int64)
+
+
+def _csr(u: int, src: np.ndarray, dst: np.ndarray):
+    order = np.lexsort((dst, src))
+    src, dst = src[order], dst[order]
+    ptr = np.zeros(u + 1, np.int64)
+    np.add.at(ptr, src + 1, 1)
+    return np.cumsum(ptr), dst.astype(np.int64)
+
+
+def _affine_frame(p: np.ndarray):
+    """(rank, coordinates of p [U, 3] in its affine hull [U, rank]): exact coplanar / collinear sets
+    (singular values below 1e-12 of the largest) drop to the plane's (line's) principal axes."""
+    c = p - p.mean(0)
+    _, s, vt = np.linalg.svd(c, full_matrices=False)
+    if s[0] == 0.0:
+        return 0, c[:, :0]
+    rank = int(np.sum(s > 1e-12 * s[0]))
+    return rank, c @ vt[:rank].T
+
+
+def neighbours(points: np.ndarray, mask: np.ndarray | None = None):
+    """Delaunay neighbours of every valid point of ``points`` [M, 3] -> (ptr [M + 1] int64, idx int64)
+    CSR over the input indices (masked-out points: empty lists), for any cloud (module docstring)."""
+    p = np.asarray(points, np.float64)
+    m = p.shape[0]
+    valid = np.ones(m, bool) if mask is None else np.asarray(mask, bool).reshape(m)
+    vid = np.flatnonzero(valid & np.all(np.isfinite(p), axis=1))
+    lists = [np.zeros(0, np.int64)] * m
+    if len(vid):
+        uniq, first_of, inv = np.unique(p[vid], axis=0, return_index=True, return_inverse=True)
+        inv = inv.reshape(-1)
+        rep = vid[first_of]  # the input index standing for each distinct point
+        rank, coords = _affine_frame(uniq)
+        edges = _delaunay_edges(coords) if rank >= 1 else None
+        u = len(uniq)
+        if edges is None:  # complete graph (few points, or qhull refused)
+            if u > 64:
+                raise ValueError(f"no Delaunay graph for a cloud of {u} distinct points (qhull refused it)")
+            full = np.arange(u)
+            per_u = [rep[full[full != a]] for a in range(u)]
+        else:
+            ptr, idx = edges
+            per_u = [rep[idx[ptr[a]:ptr[a + 1]]] for a in range(u)]
+        for k, i in enumerate(vid):
+            lists[i] = per_u[inv[k]]
+    sizes = np.array([len(x) for x in lists], np.int64)
+    ptr = np.concatenate([[0], np.cumsum(sizes)])
+    idx = np.concatenate(lists) if sizes.sum() else np.zeros(0, np.int64)
+    return ptr, idx
+
+
+def chunks_needed(ptr: np.ndarray, k: int = K_DEFAULT) -> int:
+    """Chunks a CSR graph takes (``build``'s C before padding), the empty chunk included."""
+    return 1 + int(np.sum(-(-np.diff(ptr) // k)))
+
+
+def capacity(m: int, need: int = 0, k: int = K_DEFAULT) -> int:
+    """A static chunk capacity for clouds of ``m`` points: 2 m / (k / 16) rounded up to 1,024 (a mean
+    degree of ~32 at k = 16; surface samples have ~16), or the next power-of-two multiple of that
+    holding ``need`` chunks."""
+    cap = max(1024, -(-(2 * m * 16 // k) // 1024) * 1024)
+    while cap < need:
+        cap *= 2
+    return cap
+
+
+def build(points: np.ndarray, mask: np.ndarray | None = None, k: int = K_DEFAULT, cap: int | None = None) -> Graph:
+    """The host half: ``points`` [M, 3], ``mask`` [M] -> a numpy ``Graph`` with C = ``cap`` chunks
+    (default ``capacity(M, need)``; a ``cap`` too small raises ValueError)."""
+    ptr, idx = neighbours(points, mask)
+    m = len(ptr) - 1
+    need = chunks_needed(ptr, k)
+    cap = capacity(m, need, k) if cap is None else int(cap)
+    if need > cap:
+        raise ValueError(f"the Delaunay graph needs {need} chunks of {k}, capacity {cap}")
+    return _from_csr(ptr, idx, m, k, cap)
+
+
+_CACHE: "collections.OrderedDict[bytes, tuple]" = collections.OrderedDict()
+CACHE_SIZE = 256  # graphs kept by content (a sweep scores many reconstructions against one ground truth)
+
+
+def _cached_neighbours(points, mask):
+    key = hashlib.sha1(np.ascontiguousarray(points).tobytes() + np.ascontiguousarray(mask).tobytes()
+                       + str(points.dtype).encode()).digest()
+    hit = _CACHE.get(key)
+    if hit is None:
+        hit = neighbours(points, mask)
+        _CACHE[key] = hit
+        while len(_CACHE) > CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    else:
+        _CACHE.move_to_end(key)
+    return hit
+
+
+def build_many(clouds, masks, k: int = K_DEFAULT, workers: int | None = None) -> Graph:
+    """``build`` for B clouds [B, M, 3] with one common capacity, stacked into [B, ...] numpy leaves.
+    Each distinct cloud is triangulated once (the last ``CACHE_SIZE`` distinct clouds are remembered
+    by content), on ``workers`` threads (default: all cores; qhull releases the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    clouds = np.asarray(clouds)
+    masks = np.asarray(masks, bool)
+    b, m = clouds.shape[:2]
+    keys = [clouds[i].tobytes() + masks[i].tobytes() for i in range(b)]
+    first = {}
+    for i, key in enumerate(keys):
+        first.setdefault(key, i)
+    todo = sorted(first.values())
+    with ThreadPoolExecutor(max(1, min(len(todo), workers or os.cpu_count() or 1))) as ex:
+        done = dict(zip(todo, ex.map(lambda i: _cached_neighbours(clouds[i], masks[i]), todo)))
+    csr = [done[first[key]] for key in keys]
+    cap = capacity(m, max(chunks_needed(p, k) for p, _ in csr), k)
+    graphs = [_from_csr(p, i, m, k, cap) for p, i in csr]
+    return Graph(*(np.stack([getattr(g, f) for g in graphs]) for f in ("first", "table", "nxt")))
+
+
+def _from_csr(ptr, idx, m, k, cap) -> Graph:
+    """CSR neighbours -> chunk lists (chunk 0 the empty chunk, then each vertex's chunks in order)."""
+    deg = np.diff(ptr)
+    nch = -(-deg // k)
+    start = 1 + np.concatenate([[0], np.cumsum(nch)[:-1]])
+    first = np.where(nch > 0, start, 0).astype(np.int32)
+    table = np.full((cap, k), m, np.int32)
+    nxt = np.full(cap, -1, np.int32)
+    owner = np.repeat(np.arange(m), deg)
+    pos = np.arange(len(idx)) - ptr[owner]
+    table[start[owner] + pos // k, pos % k] = idx
+    for v in np.flatnonzero(nch > 1):  # few vertices have more than one chunk
+        c = np.arange(start[v], start[v] + nch[v] - 1)
+        nxt[c] = c + 1
+    return Graph(first=first, table=table, nxt=nxt)
+
+
+# --------------------------------------------------------------------------------------------- device
+
+
+def _padded(ref):
+    """ref [M, 3] -> [M + 1, 3] float32 with the padding point (index M) far away."""
+    r = jax.lax.stop_gradient(ref).astype(jnp.float32)
+    return jnp.concatenate([r, jnp.full((1, 3), FAR, jnp.float32)])
+
+
+@jax.jit
+def walk_xla(graph: Graph, ref, query, start):
+    """The walk as XLA array ops: ref [M, 3], query [Q, 3] metres, start [Q] int32 (any valid vertex)
+    -> (idx [Q] int32, rounds [Q] int32). Each round scans one chunk of every active query."""
+    r = _padded(ref)
+    q = jax.lax.stop_gradient(query).astype(jnp.float32)
+    def dist(i):  # [...] vertex indices -> squared distances to the matching queries
+        p = r[i]
+        d = q.reshape(q.shape[:1] + (1,) * (p.ndim - 2) + (3,)) - p
+        return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
+
+    cur = start.astype(jnp.int32)
+    state = (cur, dist(cur[:, None])[:, 0], graph.first[cur], jnp.ones(q.shape[0], bool),
+             jnp.zeros(q.shape[0], jnp.int32))
+
+    def body(st):
+        cur, dcur, c, act, rounds = st
+        ids = graph.table[jnp.maximum(c, 0)]  # [Q, K]
+        d = dist(ids)
+        j = jnp.argmin(d, axis=1)
+        dbest = jnp.take_along_axis(d, j[:, None], 1)[:, 0]
+        better = act & (dbest < dcur)
+        nid = jnp.take_along_axis(ids, j[:, None], 1)[:, 0]
+        cur2 = jnp.where(better, nid, cur)
+        c2 = jnp.where(better, graph.first[cur2], jnp.where(act, graph.nxt[jnp.maximum(c, 0)], c))
+        act2 = act & (better | (c2 >= 0))
+        return cur2, jnp.where(better, dbest, dcur), c2, act2, rounds + act.astype(jnp.int32)
+
+    cur, _, _, _, rounds = jax.lax.while_loop(lambda st: jnp.any(st[3]), body, state)
+    return cur, rounds
+
+
+def _kernel(qx_ref, qy_ref, qz_ref, s_ref, first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref,
+            idx_ref, rnd_ref, *, k: int):
+    """One program: block_q queries, each lane walking from s_ref's vertex until it stops."""
+    q = (qx_ref[...], qy_ref[...], qz_ref[...])
+
+    def dist(i):
+        dx = q[0] - rx_ref[i]
+        dy = q[1] - ry_ref[i]
+        dz = q[2] - rz_ref[i]
+        return dx * dx + dy * dy + dz * dz
+
+    cur = s_ref[...]
+    zero = jnp.zeros(cur.shape, jnp.int32)
+    state = (cur, dist(cur), first_ref[cur], zero + 1, zero)
+
+    def cond(st):
+        return jnp.max(st[3]) > 0
+
+    def body(st):
+        cur, dcur, c, act, rounds = st
+        live = act > 0
+        cc = jnp.maximum(c, 0)
+
+        def slot(s, carry):
+            best, bid = carry
+            u = tab_ref[cc * k + s]
+            d = dist(u)
+            nearer = d < best
+            return jnp.where(nearer, d, best), jnp.where(nearer, u, bid)
+
+        best, bid = jax.lax.fori_loop(0, k, slot, (jnp.full(dcur.shape, jnp.inf, jnp.float32), cur))
+        better = live & (best < dcur)
+        cur2 = jnp.where(better, bid, cur)
+        c2 = jnp.where(better, first_ref[cur2], jnp.where(live, nxt_ref[cc], c))
+        act2 = jnp.where(live & (better | (c2 >= 0)), 1, 0)
+        return cur2, jnp.where(better, best, dcur), c2, act2, rounds + act
+
+    cur, _, _, _, rounds = jax.lax.while_loop(cond, body, state)
+    idx_ref[...] = cur
+    rnd_ref[...] = rounds
+
+
+@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "interpret"))
+def walk(graph: Graph, ref, query, start, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
+         interpret: bool = False):
+    """The walk as one Pallas kernel (``walk_xla``'s arguments and index; ``rounds`` likewise)."""
+    q = jax.lax.stop_gradient(query).astype(jnp.float32)
+    n = q.shape[0]
+    pad = (-n) % block_q
+    q = jnp.pad(q, ((0, pad), (0, 0)))
+    s = jnp.pad(start.astype(jnp.int32), (0, pad))
+    r = _padded(ref)
+    m1 = r.shape[0]
+    c, k = graph.table.shape
+    qspec = pl.BlockSpec((block_q,), lambda i: (i,))
+    full = lambda size: pl.BlockSpec((size,), lambda i: (0,))  # noqa: E731
+    extra = {} if interpret else {"compiler_params": _compiler_params(num_warps, 1)}
+    idx, rounds = pl.pallas_call(
+        functools.partial(_kernel, k=k),
+        grid=((n + pad) // block_q,),
+        in_specs=[qspec] * 4 + [full(m1 - 1), full(c * k), full(c)] + [full(m1)] * 3,
+        out_specs=(qspec, qspec),
+        out_shape=(jax.ShapeDtypeStruct((n + pad,), jnp.int32), jax.ShapeDtypeStruct((n + pad,), jnp.int32)),
+        interpret=interpret,
+        name="delaunay_walk",
+        **extra,
+    )(q[:, 0], q[:, 1], q[:, 2], s, graph.first, graph.table.reshape(-1), graph.nxt, r[:, 0], r[:, 1], r[:, 2])
+    return idx[:n], rounds[:n]
+
+
+def search(graph: Graph, ref, query, start, method: str = "auto"):
+    """``walk`` on a GPU ("auto"), ``walk_xla`` elsewhere (or as ``method`` says: "pallas" | "xla")."""
+    if method == "auto":
+        method = "pallas" if jax.default_backend() == "gpu" else "xla"
+    if method == "pallas":
+        return walk(graph, ref, query, start, interpret=jax.default_backend() == "cpu")
+    return walk_xla(graph, ref, query, start)
