@@ -167,3 +167,62 @@ def test_engine_choice_and_coarse_to_fine_is_named():
     assert ex["engine"] == "exhaustive" and len(ex["stages"]) == 1 and ex["n_starts"] == 512
     paper = (conf / "profile" / "paper.yaml").read_text()
     assert "override /align: exhaustive" in paper
+
+
+def test_walk_engine_winners_through_d1_score_match_float64_reference(ycb):
+    """The Delaunay walk engine (``nn_method="walk"``, the GPU default) at CI size, through the jitted D1
+    scoring launch that builds the ground truths' graphs on the host (``accuracy.score``): five real YCB
+    objects in one batch, each winner within 0.1% of the float64 scipy exhaustive reference (or a second
+    minimum of it within 0.1%), the reconstruction pre-scaled by the reference's scale."""
+    from jaxeval.metrics import accuracy
+
+    n, s_ = 1200, 24
+    cases = [_case(ycb, name, "noisy" if name in ("025_mug", "011_banana", "024_bowl") else "oracle", n)
+             for name in OBJECTS]
+    rec = np.stack([s * (r - r.mean(0)) + r.mean(0) for _, r, s in cases]).astype(np.float32)
+    gt = np.stack([g for g, _, _ in cases])
+    b = len(cases)
+    align = A.AlignConfig.exhaustive(s_, MAX_ITERS, REL_TOL, nn_method="walk", loop="device", estimate_scale=False)
+    cfg = accuracy.D1Config(n_points=n, align=align, normal_consistency=False)
+    ones, zeros = np.ones(b, bool), np.zeros((b, n, 3), np.float32)
+    sig = np.ones((b, 3), np.float32)
+    out = accuracy.score(rec, zeros, ones, sig, gt, zeros, ones, sig, cfg=cfg, mesh=None)
+    for k, (name, (g, _, _)) in enumerate(zip(OBJECTS, cases)):
+        ref_rmse, _, _, ref_start, all_rmse, _ = align_exhaustive_batched_ref(rec[k], g, 1.0, s_, MAX_ITERS, REL_TOL)
+        ours, start = float(out["align_rmse"][k]), int(out["align_start"][k])
+        msg = (name, ours, ref_rmse, start, ref_start)
+        assert abs(ours - ref_rmse) / ref_rmse < 1e-3, msg
+        assert abs(all_rmse[start] - ref_rmse) / ref_rmse < 1e-3, msg
+
+
+def test_walk_engine_equals_the_brute_force_engine(ycb):
+    """Start by start the walk engine gives the tiled brute-force engine's results within float32 rounding
+    (the same neighbours, ties aside), evaluating far fewer candidates; its certified re-use skips most
+    points and changes no result bit; traced without a graph it falls back to the brute force."""
+    g, r, s = _case(ycb, "011_banana", "noisy", 400)
+    src, tgt = jnp.asarray(s * (r - r.mean(0))), jnp.asarray(g - g.mean(0))
+    m = jnp.ones(400, bool)
+    r0 = A.quat_to_matrix(jnp.asarray(A.super_fibonacci(12), jnp.float32))
+    t0 = jnp.zeros((12, 3))
+    from jaxeval.geometry import nn_walk as NW
+
+    graph = jax.tree_util.tree_map(jnp.asarray, NW.build(np.asarray(tgt), np.ones(400, bool)))
+
+    def run(nn, certify=None, with_graph=True):
+        fn = lambda a, b_, gr: A.icp_exhaustive_device(a, m, b_, m, r0, t0, 60, REL_TOL, nn, block=5,  # noqa: E731
+                                                       with_stats=True, certify=certify,
+                                                       graph=gr if with_graph else None)
+        return jax.jit(fn)(src, tgt, graph)
+
+    brute, walk, cert = run("brute"), run("walk", False), run("walk", True)
+    np.testing.assert_allclose(np.asarray(walk[2]), np.asarray(brute[2]), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(walk[0]), np.asarray(brute[0]), atol=2e-4)
+    assert np.max(np.abs(np.asarray(walk[3]) - np.asarray(brute[3]))) <= 1
+    queries, candidates = float(walk[4]), float(walk[5])
+    assert queries == float(brute[4]) > 0 and 0 < candidates < 0.2 * queries * 400
+    for k in range(4):
+        np.testing.assert_array_equal(np.asarray(cert[k]), np.asarray(walk[k]))
+    assert float(cert[6]) < 0.7 * queries and float(cert[5]) < candidates
+    fallback = run("walk", with_graph=False)
+    for k in range(4):
+        np.testing.assert_array_equal(np.asarray(fallback[k]), np.asarray(brute[k]))

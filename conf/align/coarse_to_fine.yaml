@@ -7,7 +7,7 @@ dedupe_deg: 10.0
 scale_from: vertices       # vertices (the paper) | samples
 estimate_scale: true
 tile: 1024                 # brute-force tile rows (memory O(tile x N))
-nn_method: auto            # auto (kdtree on CPU, the fused Pallas kernel on GPUs) | brute | kdtree | pallas (fused kernel) | grid
+nn_method: auto            # auto (kdtree on CPU, the fused Pallas kernel on GPUs) | brute | kdtree | pallas (fused kernel) | grid | walk (exhaustive engine only; elsewhere as auto on a GPU)
 engine: coarse_to_fine     # a documented approximation: pruned starts (align=exhaustive is exact)
 block: 64
 stages:

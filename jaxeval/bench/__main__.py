@@ -210,15 +210,28 @@ def bench_align(args) -> dict:
                     float(out.rmse)
                     return out, t, c, ld
                 rcfg = cfg.resolved(traced=True)
-                f = jax.jit(lambda a, b, s: A.align_single(a, ones, b, ones, config=rcfg, scale=s))
+                graph = None
+                if rcfg.nn_method == "walk" and rcfg.engine_resolved() == "exhaustive":  # built on the host, timed
+                    from ..geometry import nn_walk as NW
+
+                    graph = NW.build_many(np.asarray(gt)[None], np.ones((1, gt.shape[0]), bool))
+                    graph = jax.tree_util.tree_map(lambda x: to_device(x[0]), graph)
+                f = jax.jit(lambda a, b, s, gr: A.align_single(a, ones, b, ones, config=rcfg, scale=s, graph=gr))
                 l0 = os.getloadavg()[0]
-                t = statistics.median(_timeit(lambda: f(rec, gt, scale), args.repeat))
-                return f(rec, gt, scale), t, float("nan"), (l0, os.getloadavg()[0])
+                t = statistics.median(_timeit(lambda: f(rec, gt, scale, graph), args.repeat))
+                return f(rec, gt, scale, graph), t, float("nan"), (l0, os.getloadavg()[0])
 
             if not on_cpu:  # the device engine's search counts, from one eager call
                 A.align_single(rec, ones, gt, ones, config=exh.resolved(), scale=scale, stats=stats)
             al, t_exh, c_exh, ld = run_one(exh, stats if on_cpu else None)
             rows["jaxeval exhaustive"].append(t_exh)
+            if not on_cpu and exh.resolved(traced=True).nn_method == "walk":  # A/B: the bounded Pallas kernel
+                with _switched(A, AUTO_EXHAUSTIVE_ACCELERATOR="pallas"):
+                    al_p, t_p, _, _ = run_one(exh)
+                rows.setdefault("jaxeval exhaustive, bounded Pallas kernel", []).append(t_p)
+                rec_o["exhaustive_bounded"] = {"rmse": float(al_p.rmse), "start": int(al_p.start), "wall_s": t_p}
+                print(f"{name}/{probe} exhaustive, bounded Pallas kernel: {t_p:.2f} s, rmse {float(al_p.rmse):.6e}, "
+                      f"start {int(al_p.start)}", flush=True)
             if not on_cpu and exh.resolved(traced=True).nn_method == "pallas":  # A/B: the unbounded fused kernel
                 with _switched(A, PALLAS_BOUNDED=False):
                     al_p, t_p, _, _ = run_one(exh)

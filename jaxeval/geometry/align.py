@@ -31,7 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .nn import DEFAULT_TILE, HostKDTree, accelerator_default, nn_index, resolve_method, safe_sqrt, searcher, traced_method
+from .nn import (DEFAULT_TILE, HostKDTree, accelerator_default, nn_index, resolve_method, safe_sqrt, searcher,
+                 single_method, traced_method)
 from .rotations import quat_to_matrix, rotation_angle, super_fibonacci
 from .sampling import farthest_point_sampling
 from ..types import to_device
@@ -39,9 +40,10 @@ from ..types import to_device
 # float32 matmuls at full precision: GPUs default to TF32, which picks wrong nearest neighbours
 HI = jax.lax.Precision.HIGHEST
 
-# the exhaustive engine's neighbour search on an accelerator for nn_method="auto": None follows
-# nn.accelerator_default() (the fused Pallas kernel on a GPU: 28x the grid search on an H100 at 64
-# starts, PERFORMANCE.md session 9); JAXEVAL_AUTO_EXHAUSTIVE_NN=brute|grid|pallas overrides
+# the exhaustive engine's neighbour search on an accelerator for nn_method="auto": None means the Delaunay
+# walk on a GPU (nn_walk: 2.1x the bounded Pallas kernel over the D1 pass on an H100, the same winners
+# against the float64 reference; PERFORMANCE.md session 19) and nn.accelerator_default() elsewhere;
+# JAXEVAL_AUTO_EXHAUSTIVE_NN=brute|grid|pallas|walk overrides
 AUTO_EXHAUSTIVE_ACCELERATOR = os.environ.get("JAXEVAL_AUTO_EXHAUSTIVE_NN") or None
 
 
@@ -94,7 +96,7 @@ class AlignConfig:
         tiled brute force on a CPU (no host callback)."""
         nn = traced_method(self.nn_method) if traced else resolve_method(self.nn_method)
         if self.nn_method == "auto" and jax.default_backend() != "cpu" and self.engine_resolved() == "exhaustive":
-            nn = AUTO_EXHAUSTIVE_ACCELERATOR or accelerator_default()
+            nn = AUTO_EXHAUSTIVE_ACCELERATOR or ("walk" if jax.default_backend() == "gpu" else accelerator_default())
         loop = self.loop if self.loop != "auto" else ("host" if nn == "kdtree" else "device")
         if nn == "kdtree" and loop == "device":
             raise ValueError("nn_method='kdtree' needs loop='host' (see icp)")
@@ -578,12 +580,15 @@ def _bounded_rows(src, src_mask, tgt, tgt_mask, search=None, certify: bool = Fal
 WALK_SEEDS = 128
 
 
-def _walk_rows(src, src_mask, tgt, tgt_mask, graph, method: str = "auto"):
+def _walk_rows(src, src_mask, tgt, tgt_mask, graph, certify: bool = False, method: str = "auto"):
     """The exhaustive engine's neighbour search by the target's Delaunay walk (``nn_walk``): ``rows``
-    as ``_bounded_rows`` (no memo). Each query walks from its previous neighbour; a first search
-    walks from the nearest of ``WALK_SEEDS`` farthest-point samples of the target (found by a chunked
-    brute force). Queries go in the source cloud's Morton order (``nn_bounded.spatial_order``), so a
-    Pallas program's lanes walk nearby. ``evaluated`` counts chunk scans times the chunk size."""
+    as ``_bounded_rows``. Each query walks from its previous neighbour; a first search walks from the
+    nearest of ``WALK_SEEDS`` farthest-point samples of the target (found by a chunked brute force).
+    Queries go in the source cloud's Morton order (``nn_bounded.spatial_order``), so a Pallas program's
+    lanes walk nearby. ``evaluated`` counts chunk scans times the chunk size. ``certify``: ``memo``
+    (per start, in that order: where each point was last walked [B, n, 3] and its ``nn_walk.margin``
+    [B, n]) lets a point that moved less than its margin keep its neighbour unwalked (the same
+    neighbour: ``nn_walk.certified``)."""
     from . import nn_bounded as NB
     from . import nn_walk as NW
 
@@ -607,11 +612,26 @@ def _walk_rows(src, src_mask, tgt, tgt_mask, graph, method: str = "auto"):
             p = jax.lax.map(seed, q, batch_size=min(8192, q.shape[0])).astype(jnp.int32)
         else:
             p = prev[:, order].reshape(-1)
-        idx, rounds = NW.search(graph, tgt, q, p, method)
+        skip = None
+        if certify and memo is not None:
+            skip = NW.certified(q, memo[0].reshape(-1, 3), memo[1].reshape(-1))
+        idx, rounds, d1, d2 = NW.search(graph, tgt, q, p, skip, method)
         evaluated = jnp.sum(rounds.reshape(b, n).astype(jnp.float32) * w) * k
-        return idx.reshape(b, n)[:, inv], evaluated, jnp.sum(w) * b, None
+        searched = jnp.sum(w) * b if skip is None else jnp.sum(jnp.where(skip.reshape(b, n), 0.0, w))
+        new_memo = None
+        if certify:
+            at, keep = q.reshape(b, n, 3), NW.margin(d1, d2).reshape(b, n)
+            if skip is not None:
+                sk = skip.reshape(b, n)
+                at, keep = jnp.where(sk[..., None], memo[0], at), jnp.where(sk, memo[1], keep)
+            new_memo = (at, keep)
+        return idx.reshape(b, n)[:, inv], evaluated, searched, new_memo
 
     return rows
+
+
+# the walk engine's certified re-use (nn_walk.certified): off until a GPU measures it
+WALK_CERTIFY = os.environ.get("JAXEVAL_WALK_CERTIFY", "0") == "1"
 
 
 # the device engine's search with nn_method="pallas": the bounded kernel (True) or the plain fused brute
@@ -623,14 +643,11 @@ PALLAS_CERTIFY = os.environ.get("JAXEVAL_PALLAS_CERTIFY", "0") == "1"
 
 
 def _walk_graph(tgt, tgt_mask, graph):
-    """``graph`` as device arrays, or ``nn_walk.build`` of concrete ``tgt``; under tracing a graph must
-    be given (the host builds it: ``accuracy.score``)."""
+    """``graph`` as device arrays, or ``nn_walk.build`` of concrete ``tgt`` (the host builds it for
+    traced callers: ``accuracy.score``)."""
     from . import nn_walk as NW
 
     if graph is None:
-        if any(isinstance(a, jax.core.Tracer) for a in (tgt, tgt_mask)):
-            raise ValueError("nn_method='walk' under jit needs the target's Delaunay graph (nn_walk.build) "
-                             "passed as graph=")
         graph = NW.build(np.asarray(tgt), np.asarray(tgt_mask))
     return jax.tree_util.tree_map(jnp.asarray, graph)
 
@@ -650,17 +667,22 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
     ``count_bounded``: also for another ``nn_method``, counting what the bounded kernel would evaluate
     on the same queries). With ``nn_method="walk"`` every search walks the target's Delaunay graph
     (``graph``: an ``nn_walk.Graph`` of ``tgt``, built on the host; None: built here from concrete
-    arrays), candidates counted as chunk scans times the chunk size."""
+    arrays, and under tracing the search falls back to ``nn.single_method("walk")``), candidates counted
+    as chunk scans times the chunk size; ``certify`` (None: ``WALK_CERTIFY``) skips points whose
+    neighbour provably did not change (``_walk_rows``)."""
     s_, n = r0.shape[0], src.shape[0]
     b = min(block, s_)
     nb_max = -(-s_ // b)
     w = src_mask.astype(jnp.float32)
+    if nn_method == "walk" and graph is None and any(isinstance(a, jax.core.Tracer) for a in (tgt, tgt_mask)):
+        nn_method = single_method(nn_method)  # traced without the host's graph: the bounded kernel / brute force
     bounded = (nn_method == "pallas" and PALLAS_BOUNDED) or count_bounded
-    certify = bounded and (PALLAS_CERTIFY if certify is None else certify)
     if nn_method == "walk":
         bounded = True  # its candidates are counted
-        nn_rows = _walk_rows(src, src_mask, tgt, tgt_mask, _walk_graph(tgt, tgt_mask, graph))
+        certify = WALK_CERTIFY if certify is None else certify
+        nn_rows = _walk_rows(src, src_mask, tgt, tgt_mask, _walk_graph(tgt, tgt_mask, graph), certify)
     elif bounded:
+        certify = PALLAS_CERTIFY if certify is None else certify
         other = None if nn_method == "pallas" and PALLAS_BOUNDED else device_searcher(tgt, tgt_mask, nn_method, tile)
         nn_rows = _bounded_rows(src, src_mask, tgt, tgt_mask, other, certify)
     else:

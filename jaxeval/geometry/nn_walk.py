@@ -44,9 +44,10 @@ from jax.experimental import pallas as pl
 
 from .nn_pallas import _compiler_params
 
-# neighbours per chunk (mean Delaunay degree of a surface sample: ~14-16), queries per Pallas program
-# and its warps; JAXEVAL_WALK="K,BLOCK_Q,WARPS" overrides (device A/B runs)
-K_DEFAULT, BLOCK_Q, WARPS = (int(x) for x in os.environ.get("JAXEVAL_WALK", "16,128,4").split(","))
+# neighbours per chunk (mean Delaunay degree of a surface sample: ~14-16), queries per Pallas program and
+# its warps; JAXEVAL_WALK="K,BLOCK_Q,WARPS" overrides (device A/B runs). 16, 32, 1: the fastest of session
+# 19's sweep on an H100 (PERFORMANCE.md)
+K_DEFAULT, BLOCK_Q, WARPS = (int(x) for x in os.environ.get("JAXEVAL_WALK", "16,32,1").split(",")[:3])
 FAR = 1e18  # the padding point's coordinates (its squared distance stays finite in float32)
 
 
@@ -233,40 +234,50 @@ def _padded(ref):
 
 
 @jax.jit
-def walk_xla(graph: Graph, ref, query, start):
-    """The walk as XLA array ops: ref [M, 3], query [Q, 3] metres, start [Q] int32 (any valid vertex)
-    -> (idx [Q] int32, rounds [Q] int32). Each round scans one chunk of every active query."""
+def walk_xla(graph: Graph, ref, query, start, skip=None):
+    """The walk as XLA array ops: ref [M, 3], query [Q, 3] metres, start [Q] int32 (any valid vertex),
+    skip [Q] bool (optional: lanes that keep ``start`` unwalked) -> (idx [Q] int32, rounds [Q] int32,
+    d1 [Q], d2 [Q] float32: the squared distances to ``idx`` and to the nearest of its Delaunay
+    neighbours, i.e. the second nearest point; +inf where skipped). Each round scans one chunk of every
+    active query; a chunk's nearest entry wins, ties to the first."""
     r = _padded(ref)
     q = jax.lax.stop_gradient(query).astype(jnp.float32)
+    inf = jnp.float32(jnp.inf)
+
     def dist(i):  # [...] vertex indices -> squared distances to the matching queries
         p = r[i]
         d = q.reshape(q.shape[:1] + (1,) * (p.ndim - 2) + (3,)) - p
         return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
 
     cur = start.astype(jnp.int32)
-    state = (cur, dist(cur[:, None])[:, 0], graph.first[cur], jnp.ones(q.shape[0], bool),
-             jnp.zeros(q.shape[0], jnp.int32))
+    act = jnp.ones(q.shape[0], bool) if skip is None else ~skip
+    state = (cur, dist(cur[:, None])[:, 0], graph.first[cur], act, jnp.zeros(q.shape[0], jnp.int32),
+             jnp.full(q.shape[0], inf))
 
     def body(st):
-        cur, dcur, c, act, rounds = st
+        cur, dcur, c, act, rounds, sec = st
         ids = graph.table[jnp.maximum(c, 0)]  # [Q, K]
         d = dist(ids)
-        j = jnp.argmin(d, axis=1)
+        j = jnp.argmin(d, axis=1)  # ties: the first in the chunk, as the kernel's strict "<"
         dbest = jnp.take_along_axis(d, j[:, None], 1)[:, 0]
-        better = act & (dbest < dcur)
         nid = jnp.take_along_axis(ids, j[:, None], 1)[:, 0]
+        better = act & (dbest < dcur)
         cur2 = jnp.where(better, nid, cur)
         c2 = jnp.where(better, graph.first[cur2], jnp.where(act, graph.nxt[jnp.maximum(c, 0)], c))
         act2 = act & (better | (c2 >= 0))
-        return cur2, jnp.where(better, dbest, dcur), c2, act2, rounds + act.astype(jnp.int32)
+        sec2 = jnp.where(better, inf, jnp.where(act, jnp.minimum(sec, dbest), sec))
+        return cur2, jnp.where(better, dbest, dcur), c2, act2, rounds + act.astype(jnp.int32), sec2
 
-    cur, _, _, _, rounds = jax.lax.while_loop(lambda st: jnp.any(st[3]), body, state)
-    return cur, rounds
+    cur, dcur, _, _, rounds, sec = jax.lax.while_loop(lambda st: jnp.any(st[3]), body, state)
+    return cur, rounds, dcur, sec
 
 
-def _kernel(qx_ref, qy_ref, qz_ref, s_ref, first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref,
-            idx_ref, rnd_ref, *, k: int):
-    """One program: block_q queries, each lane walking from s_ref's vertex until it stops."""
+def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref,
+            idx_ref, rnd_ref, d1_ref, d2_ref, *, k: int):
+    """One program: block_q queries, each lane walking from s_ref's vertex until it stops (k_ref: 1 keeps
+    the start unwalked), a chunk's entries loaded one at a time (session 19 measured [block_q, k] tile
+    loads slower on an H100: PERFORMANCE.md); the chunk's nearest entry wins, ties to the first, as in
+    ``walk_xla``."""
     q = (qx_ref[...], qy_ref[...], qz_ref[...])
 
     def dist(i):
@@ -276,68 +287,93 @@ def _kernel(qx_ref, qy_ref, qz_ref, s_ref, first_ref, tab_ref, nxt_ref, rx_ref, 
         return dx * dx + dy * dy + dz * dz
 
     cur = s_ref[...]
-    zero = jnp.zeros(cur.shape, jnp.int32)
-    state = (cur, dist(cur), first_ref[cur], zero + 1, zero)
+    inf = jnp.full(cur.shape, jnp.inf, jnp.float32)
+    state = (cur, dist(cur), first_ref[cur], 1 - k_ref[...], jnp.zeros(cur.shape, jnp.int32), inf)
 
     def cond(st):
         return jnp.max(st[3]) > 0
 
     def body(st):
-        cur, dcur, c, act, rounds = st
+        cur, dcur, c, act, rounds, sec = st
         live = act > 0
         cc = jnp.maximum(c, 0)
 
-        def slot(s, carry):
+        def slot(s, carry):  # one entry of every lane's chunk; a later entry wins only when strictly nearer
             best, bid = carry
             u = tab_ref[cc * k + s]
             d = dist(u)
             nearer = d < best
             return jnp.where(nearer, d, best), jnp.where(nearer, u, bid)
 
-        best, bid = jax.lax.fori_loop(0, k, slot, (jnp.full(dcur.shape, jnp.inf, jnp.float32), cur))
+        best, bid = jax.lax.fori_loop(0, k, slot, (inf, cur))
         better = live & (best < dcur)
         cur2 = jnp.where(better, bid, cur)
         c2 = jnp.where(better, first_ref[cur2], jnp.where(live, nxt_ref[cc], c))
         act2 = jnp.where(live & (better | (c2 >= 0)), 1, 0)
-        return cur2, jnp.where(better, best, dcur), c2, act2, rounds + act
+        sec2 = jnp.where(better, inf, jnp.where(live, jnp.minimum(sec, best), sec))
+        return cur2, jnp.where(better, best, dcur), c2, act2, rounds + act, sec2
 
-    cur, _, _, _, rounds = jax.lax.while_loop(cond, body, state)
+    cur, dcur, _, _, rounds, sec = jax.lax.while_loop(cond, body, state)
     idx_ref[...] = cur
     rnd_ref[...] = rounds
+    d1_ref[...] = dcur
+    d2_ref[...] = sec
 
 
 @functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "interpret"))
-def walk(graph: Graph, ref, query, start, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
+def walk(graph: Graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
          interpret: bool = False):
-    """The walk as one Pallas kernel (``walk_xla``'s arguments and index; ``rounds`` likewise)."""
+    """The walk as one Pallas kernel (``walk_xla``'s arguments and returns, the same values)."""
     q = jax.lax.stop_gradient(query).astype(jnp.float32)
     n = q.shape[0]
     pad = (-n) % block_q
     q = jnp.pad(q, ((0, pad), (0, 0)))
     s = jnp.pad(start.astype(jnp.int32), (0, pad))
+    kp = jnp.pad(jnp.zeros(n, jnp.int32) if skip is None else skip.astype(jnp.int32), (0, pad))
     r = _padded(ref)
     m1 = r.shape[0]
     c, k = graph.table.shape
     qspec = pl.BlockSpec((block_q,), lambda i: (i,))
     full = lambda size: pl.BlockSpec((size,), lambda i: (0,))  # noqa: E731
     extra = {} if interpret else {"compiler_params": _compiler_params(num_warps, 1)}
-    idx, rounds = pl.pallas_call(
+    i32, f32 = (jax.ShapeDtypeStruct((n + pad,), t) for t in (jnp.int32, jnp.float32))
+    out = pl.pallas_call(
         functools.partial(_kernel, k=k),
         grid=((n + pad) // block_q,),
-        in_specs=[qspec] * 4 + [full(m1 - 1), full(c * k), full(c)] + [full(m1)] * 3,
-        out_specs=(qspec, qspec),
-        out_shape=(jax.ShapeDtypeStruct((n + pad,), jnp.int32), jax.ShapeDtypeStruct((n + pad,), jnp.int32)),
+        in_specs=[qspec] * 5 + [full(m1 - 1), full(c * k), full(c)] + [full(m1)] * 3,
+        out_specs=(qspec,) * 4,
+        out_shape=(i32, i32, f32, f32),
         interpret=interpret,
         name="delaunay_walk",
         **extra,
-    )(q[:, 0], q[:, 1], q[:, 2], s, graph.first, graph.table.reshape(-1), graph.nxt, r[:, 0], r[:, 1], r[:, 2])
-    return idx[:n], rounds[:n]
+    )(q[:, 0], q[:, 1], q[:, 2], s, kp, graph.first, graph.table.reshape(-1), graph.nxt, r[:, 0], r[:, 1], r[:, 2])
+    return tuple(x[:n] for x in out)
 
 
-def search(graph: Graph, ref, query, start, method: str = "auto"):
+def search(graph: Graph, ref, query, start, skip=None, method: str = "auto"):
     """``walk`` on a GPU ("auto"), ``walk_xla`` elsewhere (or as ``method`` says: "pallas" | "xla")."""
     if method == "auto":
         method = "pallas" if jax.default_backend() == "gpu" else "xla"
     if method == "pallas":
-        return walk(graph, ref, query, start, interpret=jax.default_backend() == "cpu")
-    return walk_xla(graph, ref, query, start)
+        return walk(graph, ref, query, start, skip, interpret=jax.default_backend() == "cpu")
+    return walk_xla(graph, ref, query, start, skip)
+
+
+# A certificate (``certified``): a query whose nearest point is v at squared distance d1, the second
+# nearest at d2, keeps v after any move shorter than (sqrt(d2) - sqrt(d1)) / 2 (triangle inequality);
+# the margin is shrunk by CERT_SLACK of sqrt(d2) for the float32 rounding of both distances.
+CERT_SLACK = 1e-5
+
+
+def margin(d1, d2):
+    """[Q] squared distances to the nearest and second nearest -> [Q] metres: the move under which the
+    nearest point provably stays (<= 0: none)."""
+    a, b = jnp.sqrt(jnp.maximum(d1, 0.0)), jnp.sqrt(jnp.maximum(d2, 0.0))
+    return jnp.where(jnp.isfinite(b), 0.5 * (b - a) - CERT_SLACK * b, 0.0)
+
+
+def certified(query, at, keep):
+    """query [Q, 3] now, at [Q, 3] where it was last walked, keep [Q] its ``margin`` -> [Q] bool: its
+    nearest point is still the one found there."""
+    d = jax.lax.stop_gradient(query).astype(jnp.float32) - at
+    return jnp.sqrt(jnp.sum(d * d, -1)) < keep

@@ -279,8 +279,8 @@ class AccuracyPlugin:
                 problems.append(f"align.stages[{i}] has a negative size or keep < 1")
             if s.n_source > n or s.n_target > n:
                 problems.append(f"align.stages[{i}] subset sizes exceed n_points={n}")
-        if a.nn_method not in ("auto", "brute", "kdtree", "pallas", "grid"):
-            problems.append(f"align.nn_method={a.nn_method!r} must be one of auto, brute, kdtree, pallas, grid")
+        if a.nn_method not in ("auto", "brute", "kdtree", "pallas", "grid", "walk"):
+            problems.append(f"align.nn_method={a.nn_method!r} must be one of auto, brute, kdtree, pallas, grid, walk")
         if getattr(a, "engine", "auto") not in ("auto", "exhaustive", "coarse_to_fine"):
             problems.append(f"align.engine={a.engine!r} must be one of auto, exhaustive, coarse_to_fine")
         if a.scale_from not in ("vertices", "samples"):

@@ -62,7 +62,7 @@ def main(out_path):
                 f = jax.jit(lambda q, p, graph=graph, bq=bq, w=w: NW.walk(graph, g, q, p, block_q=bq, num_warps=w,
                                                                          interpret=cpu))
                 try:
-                    idx, rounds = (np.asarray(x) for x in f(q, p_walk))
+                    idx, rounds = (np.asarray(x) for x in f(q, p_walk)[:2])
                     row = {**base, "arm": f"walk k{k} q{bq} w{w}", "ms": timed(lambda: f(q, p_walk)),
                            "equal_unbounded": float(np.mean(idx == ref)), "rounds_mean": float(rounds.mean()),
                            "rounds_max": int(rounds.max()), "candidates_per_query": float(rounds.mean()) * k}

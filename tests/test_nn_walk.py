@@ -1,0 +1,170 @@
+"""The Delaunay walk (jaxeval.geometry.nn_walk: host graph build, XLA and Pallas walks, certificates) against
+float64 references: scipy's cKDTree on real YCB clouds moving as under ICP, far and on-surface queries, and
+a float64 brute force on degenerate clouds (duplicates, a plane, a line, a handful of points, masks).
+Known answers beside them: a query on a target point returns that point, a cloud of one valid point
+returns it, and a graph too large for its capacity is refused."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+import jaxeval
+from jaxeval.geometry import nn_walk as NW
+
+
+def _dev(graph):
+    return jax.tree_util.tree_map(jnp.asarray, graph)
+
+
+def _ref64(ref, mask, q):
+    """(index, squared distance, second squared distance) of the nearest valid point, float64 cKDTree."""
+    vid = np.flatnonzero(mask)
+    d, i = cKDTree(np.asarray(ref, np.float64)[vid]).query(np.asarray(q, np.float64), k=2)
+    return vid[i[:, 0]], d[:, 0] ** 2, d[:, 1] ** 2
+
+
+def _check(ref, mask, q, idx, d1=None, d2=None):
+    """Every answer is the nearest valid point, or one whose distance is within float32 rounding of it."""
+    want, w1, w2 = _ref64(ref, mask, q)
+    idx = np.asarray(idx)
+    assert np.all(np.asarray(mask)[idx])
+    got = np.sum((np.asarray(q, np.float64) - np.asarray(ref, np.float64)[idx]) ** 2, -1)
+    tol = 4e-7 * np.maximum(w1, 1e-12) + 1e-14
+    bad = np.flatnonzero(np.abs(got - w1) > tol)
+    assert len(bad) == 0, (len(bad), bad[:5], got[bad[:5]], w1[bad[:5]])
+    if d1 is not None:  # the kernel's own float32 distances: its nearest and second nearest
+        np.testing.assert_allclose(np.asarray(d1), w1, rtol=2e-5, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(d2), w2, rtol=2e-5, atol=1e-12)
+    return float(np.mean(idx == want))
+
+
+@pytest.fixture(scope="module")
+def mug():
+    import trimesh
+
+    from conftest import ycb_mesh_path
+
+    mesh = trimesh.load(ycb_mesh_path("025_mug"), process=False)
+    pts, _ = jaxeval.sample_surface(jaxeval.mesh_batch([mesh]), jax.random.key(0), n=3000)
+    q0, _ = jaxeval.sample_surface(jaxeval.mesh_batch([mesh]), jax.random.key(1), n=3000)
+    return np.asarray(pts.points[0]), np.asarray(q0.points[0])
+
+
+def test_walk_is_the_nearest_point_on_a_ycb_cloud(mug):
+    g, q0 = mug
+    m = np.ones(len(g), bool)
+    m[::11] = False  # masked points are never an answer
+    graph = NW.build(g, m)
+    assert graph.table.shape[1] == NW.K_DEFAULT and graph.first.shape == (len(g),)
+    assert np.all(graph.first[~m] == 0) and not np.isin(np.flatnonzero(~m), graph.table).any()
+    rng = np.random.default_rng(0)
+    sets = {"near": q0 + rng.normal(0, 1e-3, q0.shape), "mid": q0 + rng.normal(0, 5e-3, q0.shape),
+            "far": q0 * 3.0 + np.array([0.5, -0.2, 1.0]), "on": g[m]}
+    valid = np.flatnonzero(m)
+    gd = jnp.asarray(g)
+    for label, q in sets.items():
+        q = q.astype(np.float32)
+        start = valid[rng.integers(0, len(valid), len(q))].astype(np.int32)  # any vertex: from anywhere
+        idx, rounds, d1, d2 = NW.walk_xla(_dev(graph), gd, jnp.asarray(q), jnp.asarray(start))
+        share = _check(g, m, q, idx, d1, d2)
+        assert share > 0.999, (label, share)
+        assert np.all(np.asarray(rounds) >= 1)
+        if label == "on":  # known answer: a query on a target point is that point
+            np.testing.assert_array_equal(np.asarray(idx), valid)
+    # the Pallas kernel (its interpreter here) gives the XLA walk's answers, rounds and distances
+    q = sets["mid"][:600].astype(np.float32)
+    start = valid[rng.integers(0, len(valid), len(q))].astype(np.int32)
+    skip = jnp.asarray(rng.random(len(q)) < 0.3)
+    a = NW.walk(_dev(graph), gd, jnp.asarray(q), jnp.asarray(start), skip, block_q=64, interpret=True)
+    b = NW.walk_xla(_dev(graph), gd, jnp.asarray(q), jnp.asarray(start), skip)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    sk = np.asarray(skip)
+    np.testing.assert_array_equal(np.asarray(a[0])[sk], start[sk])  # a skipped lane keeps its start
+    assert np.all(np.asarray(a[1])[sk] == 0) and np.all(np.isinf(np.asarray(a[3])[sk]))
+
+
+def test_certificates_never_change_the_answer(mug):
+    """A query moved by less than its margin has the same nearest point (the float64 tree's), and the
+    margin is not vacuous: most small moves are certified."""
+    g, q0 = mug
+    m = np.ones(len(g), bool)
+    graph, gd = _dev(NW.build(g, m)), jnp.asarray(g)
+    rng = np.random.default_rng(1)
+    q = (q0 + rng.normal(0, 2e-3, q0.shape)).astype(np.float32)
+    idx, _, d1, d2 = NW.walk_xla(graph, gd, jnp.asarray(q), jnp.zeros(len(q), jnp.int32))
+    keep = NW.margin(d1, d2)
+    assert float(jnp.min(keep)) >= -1e-9 and float(jnp.median(keep)) > 0
+    for scale in (0.3, 0.99, 3.0):  # moves of a fraction / multiple of each margin, in random directions
+        u = rng.normal(size=q.shape)
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        moved = (q + scale * np.asarray(keep)[:, None] * u).astype(np.float32)
+        ok = np.asarray(NW.certified(jnp.asarray(moved), jnp.asarray(q), keep))
+        want = _ref64(g, m, moved)[0]
+        assert np.all(np.asarray(idx)[ok] == want[ok]), scale
+        if scale < 1:
+            assert ok.mean() > 0.95
+        else:
+            assert ok.mean() < 0.05
+
+
+@pytest.mark.parametrize("case", ["duplicates", "plane", "line", "few", "one", "masked_half"])
+def test_degenerate_clouds(case):
+    rng = np.random.default_rng(2)
+    if case == "duplicates":  # a lattice with every point twice: ties everywhere
+        g = np.stack(np.meshgrid(*[np.arange(6.0)] * 3), -1).reshape(-1, 3) * 0.01
+        g = np.concatenate([g, g])[rng.permutation(2 * len(g))]
+    elif case == "plane":  # coplanar (a tilted plane): walked in the plane's own coordinates
+        from scipy.spatial.transform import Rotation
+
+        g = np.c_[rng.random((300, 2)) * 0.1, np.zeros(300)] @ Rotation.random(random_state=3).as_matrix().T
+    elif case == "line":
+        g = np.outer(rng.random(200), [0.03, -0.01, 0.05]) + 0.1
+    elif case == "few":
+        g = rng.random((4, 3)) * 0.1
+    elif case == "one":
+        g = rng.random((5, 3)) * 0.1
+    else:
+        g = rng.random((400, 3)) * 0.1
+    g = g.astype(np.float32)
+    m = np.ones(len(g), bool)
+    if case == "one":
+        m[:] = False
+        m[3] = True
+    if case == "masked_half":
+        m[rng.random(len(g)) < 0.5] = False
+    graph = NW.build(g, m)
+    q = (g[rng.integers(0, len(g), 500)] + rng.normal(0, 0.02, (500, 3))).astype(np.float32)
+    start = np.flatnonzero(m)[rng.integers(0, m.sum(), 500)].astype(np.int32)
+    idx = NW.walk_xla(_dev(graph), jnp.asarray(g), jnp.asarray(q), jnp.asarray(start))[0]
+    if case == "one":  # known answer: the only valid point
+        assert np.all(np.asarray(idx) == 3)
+    else:
+        _check(g, m, q, idx)
+
+
+def test_capacity_and_build_many_cache(monkeypatch, mug):
+    g, _ = mug
+    m = np.ones(len(g), bool)
+    ptr, _ = NW.neighbours(g, m)
+    need = NW.chunks_needed(ptr)
+    with pytest.raises(ValueError, match="chunks"):
+        NW.build(g, m, cap=need - 1)
+    assert NW.capacity(len(g), need) >= need and NW.capacity(len(g), 10 * need) >= 10 * need
+    calls = []
+    real = NW.neighbours
+    monkeypatch.setattr(NW, "neighbours", lambda p, mk: calls.append(1) or real(p, mk))
+    NW._CACHE.clear()
+    other = g[::-1].copy()
+    many = NW.build_many(np.stack([g, other, g]), np.ones((3, len(g)), bool))
+    assert len(calls) == 2  # each distinct cloud triangulated once
+    np.testing.assert_array_equal(many.table[0], many.table[2])
+    NW.build_many(np.stack([g]), np.ones((1, len(g)), bool))
+    assert len(calls) == 2  # remembered by content
+    one = NW.build(g, m, cap=many.table.shape[1])  # build itself keeps nothing
+    assert len(calls) == 3
+    np.testing.assert_array_equal(many.first[0], one.first)
+    np.testing.assert_array_equal(many.table[0], one.table)
