@@ -171,14 +171,16 @@ def test_engine_choice_and_coarse_to_fine_is_named():
 
 def test_walk_engine_winners_through_d1_score_match_float64_reference(ycb):
     """The Delaunay walk engine (``nn_method="walk"``, the GPU default) at CI size, through the jitted D1
-    scoring launch that builds the ground truths' graphs on the host (``accuracy.score``): five real YCB
-    objects in one batch, each winner within 0.1% of the float64 scipy exhaustive reference (or a second
-    minimum of it within 0.1%), the reconstruction pre-scaled by the reference's scale."""
+    scoring launch that builds the ground truths' graphs on the host (``accuracy.score``): the bowl, the mug
+    and the cracker box in one batch, each winner within 0.1% of the float64 scipy exhaustive reference (or
+    a second minimum of it within 0.1%), the reconstruction pre-scaled by the reference's scale. (Three
+    objects at 1,000 points: the XLA walk on a CPU runs every round over the whole batch, ~12 s for five.)"""
     from jaxeval.metrics import accuracy
 
-    n, s_ = 1200, 24
+    n, s_ = 1000, 24
+    names = OBJECTS[:3]
     cases = [_case(ycb, name, "noisy" if name in ("025_mug", "011_banana", "024_bowl") else "oracle", n)
-             for name in OBJECTS]
+             for name in names]
     rec = np.stack([s * (r - r.mean(0)) + r.mean(0) for _, r, s in cases]).astype(np.float32)
     gt = np.stack([g for g, _, _ in cases])
     b = len(cases)
@@ -187,7 +189,7 @@ def test_walk_engine_winners_through_d1_score_match_float64_reference(ycb):
     ones, zeros = np.ones(b, bool), np.zeros((b, n, 3), np.float32)
     sig = np.ones((b, 3), np.float32)
     out = accuracy.score(rec, zeros, ones, sig, gt, zeros, ones, sig, cfg=cfg, mesh=None)
-    for k, (name, (g, _, _)) in enumerate(zip(OBJECTS, cases)):
+    for k, (name, (g, _, _)) in enumerate(zip(names, cases)):
         ref_rmse, _, _, ref_start, all_rmse, _ = align_exhaustive_batched_ref(rec[k], g, 1.0, s_, MAX_ITERS, REL_TOL)
         ours, start = float(out["align_rmse"][k]), int(out["align_start"][k])
         msg = (name, ours, ref_rmse, start, ref_start)

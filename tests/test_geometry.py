@@ -487,8 +487,8 @@ def test_icp_pallas_equals_brute_force(ycb):
 
 def test_auto_neighbour_search_per_backend(monkeypatch) -> None:
     """``nn_method: auto``: the k-d tree on a CPU (the brute force under tracing); on a GPU the fused
-    Pallas kernel, for the exhaustive engine too (PERFORMANCE.md session 9); the brute force on other
-    accelerators; the environment overrides."""
+    Pallas kernel (PERFORMANCE.md session 9), and for the exhaustive engine the Delaunay walk (session
+    19); the brute force on other accelerators; the environment overrides."""
     import jax
 
     from jaxeval.geometry import align as A
@@ -498,10 +498,11 @@ def test_auto_neighbour_search_per_backend(monkeypatch) -> None:
     monkeypatch.setattr(A, "AUTO_EXHAUSTIVE_ACCELERATOR", None)
     ex = A.AlignConfig.exhaustive(n_starts=8)
     assert NN.resolve_method("auto") == "kdtree" and NN.traced_method("auto") == "brute"
-    for backend, want in (("gpu", "pallas"), ("tpu", "brute")):
+    for backend, want, exhaustive in (("gpu", "pallas", "walk"), ("tpu", "brute", "brute")):
         monkeypatch.setattr(jax, "default_backend", lambda b=backend: b)
         assert NN.resolve_method("auto") == NN.traced_method("auto") == want
-        assert ex.resolved().nn_method == want and ex.resolved().loop == "device"
+        assert ex.resolved().nn_method == exhaustive and ex.resolved().loop == "device"
+        assert NN.single_method("walk") == want  # a search without a graph or previous neighbour
     monkeypatch.setattr(A, "AUTO_EXHAUSTIVE_ACCELERATOR", "grid")
     assert ex.resolved().nn_method == "grid" and NN.resolve_method("auto") == "brute"
     monkeypatch.setattr(NN, "_AUTO_NN_ENV", "grid")

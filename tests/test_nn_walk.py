@@ -111,7 +111,7 @@ def test_certificates_never_change_the_answer(mug):
             assert ok.mean() < 0.05
 
 
-@pytest.mark.parametrize("case", ["duplicates", "plane", "line", "few", "one", "masked_half"])
+@pytest.mark.parametrize("case", ["duplicates", "plane", "slab", "line", "few", "one", "masked_half"])
 def test_degenerate_clouds(case):
     rng = np.random.default_rng(2)
     if case == "duplicates":  # a lattice with every point twice: ties everywhere
@@ -121,6 +121,8 @@ def test_degenerate_clouds(case):
         from scipy.spatial.transform import Rotation
 
         g = np.c_[rng.random((300, 2)) * 0.1, np.zeros(300)] @ Rotation.random(random_state=3).as_matrix().T
+    elif case == "slab":  # nearly coplanar (1e-11 thick): qhull's defaults leave points out, joggled it keeps all
+        g = np.c_[rng.random((2000, 2)) * 0.1, 1e-12 * rng.random(2000)]
     elif case == "line":
         g = np.outer(rng.random(200), [0.03, -0.01, 0.05]) + 0.1
     elif case == "few":

@@ -15,19 +15,24 @@ Two halves, as MJX splits ``put_model`` from ``step``:
   chunk). ``C`` is a static capacity (``capacity``) so a batch of graphs stacks into one array.
   Degenerate clouds still get a graph on which the walk is exact: duplicated points share their
   twin's list, an exactly coplanar (collinear) cloud gets the Delaunay graph of its 2-D (1-D)
-  coordinates in its own plane (line) (a query's nearest point is that of its projection), and fewer
-  than 5 distinct points get the complete graph. Masked-out points are in no list.
-- **Device** (``walk``, ``walk_xla``; jittable, static shapes): queries [Q, 3] metres and a start
-  vertex per query [Q] int32 -> (idx [Q] int32, rounds [Q] int32: chunks scanned, so ``rounds * K``
-  candidates). ``walk`` is a Pallas (Triton) kernel, one program per ``block_q`` queries, each lane
+  coordinates in its own plane (line) (a query's nearest point is that of its projection), a nearly
+  degenerate one the graph of its joggled points (``_delaunay_edges``), and fewer than 5 distinct
+  points the complete graph. Masked-out points are in no list.
+- **Device** (``walk``, ``walk_xla``; jittable, static shapes): queries [Q, 3] metres, a start vertex
+  per query [Q] int32 and optionally lanes to skip [Q] bool -> (idx [Q] int32, rounds [Q] int32: chunks
+  scanned, so ``rounds * K`` candidates, d1 and d2 [Q] float32: squared distances to the nearest and
+  second nearest). ``walk`` is a Pallas (Triton) kernel, one program per ``block_q`` queries, each lane
   walking on its own (a program runs until its slowest lane stops); ``walk_xla`` is the same state
-  machine as XLA array ops over all queries (CPUs, tests). Both give the same index.
+  machine as XLA array ops over all queries (CPUs, tests). Both give the same values.
+- **Certificates** (``margin``, ``certified``): a query moved by less than half the gap between its
+  nearest and second nearest distances keeps its nearest point (triangle inequality), so the engine
+  can skip walking it (``align._walk_rows``, ``JAXEVAL_WALK_CERTIFY``).
 
 Exactness, in float32: distances are direct differences ``(qx - px)^2 + ...``; the walk moves only on a
 strict decrease, so it terminates, and it stops at a vertex whose float32 distance no Delaunay
 neighbour beats. That vertex is the brute force's answer except where float32 cannot order the
 candidates (ties and near ties within rounding), as for every float32 search here (README "What is
-exact"); the tests count mismatches against cKDTree and the fused brute force.
+exact"); the tests check every answer's distance against cKDTree's in float64.
 """
 from __future__ import annotations
 
@@ -69,7 +74,10 @@ class Graph:
 
 def _delaunay_edges(p: np.ndarray):
     """(ptr, idx) CSR neighbours of distinct points p [U, d] (d = 1, 2, 3) by qhull, or None where qhull
-    gives no triangulation with every point as a vertex."""
+    gives no triangulation with every point as a vertex. Where the default options leave points out
+    (nearly degenerate sets: qhull merges them as coplanar), the input is joggled ("QJ", a relative
+    ~1e-11 perturbation): the graph of the perturbed points, on which the walk can only err at ties
+    within that perturbation, far below float32's resolution."""
     from scipy.spatial import Delaunay, QhullError
 
     u, d = p.shape
@@ -80,11 +88,14 @@ def _delaunay_edges(p: np.ndarray):
         src = np.concatenate([order[:-1], order[1:]])
         dst = np.concatenate([order[1:], order[:-1]])
         return _csr(u, src, dst)
-    try:
-        tri = Delaunay(p)
-    except (QhullError, ValueError):
-        return None
-    if len(tri.coplanar) or len(np.unique(tri.simplices)) != u:
+    for options in (None, "QJ"):  # qhull's defaults, then joggled input (every point a vertex)
+        try:
+            tri = Delaunay(p, qhull_options=options)
+        except (QhullError, ValueError):
+            continue
+        if not len(tri.coplanar) and len(np.unique(tri.simplices)) == u:
+            break
+    else:
         return None
     ptr, idx = tri.vertex_neighbor_vertices
     return np.asarray(ptr, np.int64), np.asarray(idx, np.int64)
