@@ -250,6 +250,8 @@ def icp(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, ti
     (``icp_exhaustive_host``: numba float64 step, exact neighbours; the pykdtree path without numba)."""
     if loop == "host":
         return icp_exhaustive_host(src, src_mask, tgt, tgt_mask, r0, t0, max_iters, rel_tol)
+    if nn_method == "walk":  # the exhaustive engine's search; a schedule's stages take the fused kernel
+        nn_method = single_method(nn_method)
     prepared = None
     if nn_method == "pallas":  # target arrays built once per stage; converged starts skipped
         from .nn_pallas import prepare_ref
