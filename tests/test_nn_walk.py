@@ -80,8 +80,10 @@ def test_walk_is_the_nearest_point_on_a_ycb_cloud(mug):
     skip = jnp.asarray(rng.random(len(q)) < 0.3)
     a = NW.walk(_dev(graph), gd, jnp.asarray(q), jnp.asarray(start), skip, block_q=64, interpret=True)
     b = NW.walk_xla(_dev(graph), gd, jnp.asarray(q), jnp.asarray(start), skip)
-    for x, y in zip(a, b):
+    c = NW.walk(_dev(graph), gd, jnp.asarray(q), jnp.asarray(start), skip, block_q=64, interpret=True, unroll=True)
+    for x, y, z in zip(a, b, c):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        np.testing.assert_array_equal(np.asarray(z), np.asarray(y))
     sk = np.asarray(skip)
     np.testing.assert_array_equal(np.asarray(a[0])[sk], start[sk])  # a skipped lane keeps its start
     assert np.all(np.asarray(a[1])[sk] == 0) and np.all(np.isinf(np.asarray(a[3])[sk]))

@@ -53,6 +53,8 @@ from .nn_pallas import _compiler_params
 # its warps; JAXEVAL_WALK="K,BLOCK_Q,WARPS" overrides (device A/B runs). 16, 32, 1: the fastest of session
 # 19's sweep on an H100 (PERFORMANCE.md)
 K_DEFAULT, BLOCK_Q, WARPS = (int(x) for x in os.environ.get("JAXEVAL_WALK", "16,32,1").split(",")[:3])
+# the kernel's chunk scan as straight-line code (JAXEVAL_WALK_UNROLL=1; not measured on a GPU yet)
+UNROLL = os.environ.get("JAXEVAL_WALK_UNROLL", "0") == "1"
 FAR = 1e18  # the padding point's coordinates (its squared distance stays finite in float32)
 
 
@@ -284,11 +286,11 @@ def walk_xla(graph: Graph, ref, query, start, skip=None):
 
 
 def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref,
-            idx_ref, rnd_ref, d1_ref, d2_ref, *, k: int):
+            idx_ref, rnd_ref, d1_ref, d2_ref, *, k: int, unroll: bool):
     """One program: block_q queries, each lane walking from s_ref's vertex until it stops (k_ref: 1 keeps
     the start unwalked), a chunk's entries loaded one at a time (session 19 measured [block_q, k] tile
     loads slower on an H100: PERFORMANCE.md); the chunk's nearest entry wins, ties to the first, as in
-    ``walk_xla``."""
+    ``walk_xla``. ``unroll``: the chunk's slots as straight-line code instead of a loop (the same values)."""
     q = (qx_ref[...], qy_ref[...], qz_ref[...])
 
     def dist(i):
@@ -316,7 +318,12 @@ def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, r
             nearer = d < best
             return jnp.where(nearer, d, best), jnp.where(nearer, u, bid)
 
-        best, bid = jax.lax.fori_loop(0, k, slot, (inf, cur))
+        if unroll:  # the k slots traced one after another: their loads may be issued ahead of the compares
+            best, bid = inf, cur
+            for j in range(k):
+                best, bid = slot(j, (best, bid))
+        else:
+            best, bid = jax.lax.fori_loop(0, k, slot, (inf, cur))
         better = live & (best < dcur)
         cur2 = jnp.where(better, bid, cur)
         c2 = jnp.where(better, first_ref[cur2], jnp.where(live, nxt_ref[cc], c))
@@ -331,9 +338,9 @@ def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, r
     d2_ref[...] = sec
 
 
-@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "interpret"))
+@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "interpret", "unroll"))
 def walk(graph: Graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
-         interpret: bool = False):
+         interpret: bool = False, unroll: bool = UNROLL):
     """The walk as one Pallas kernel (``walk_xla``'s arguments and returns, the same values)."""
     q = jax.lax.stop_gradient(query).astype(jnp.float32)
     n = q.shape[0]
@@ -349,7 +356,7 @@ def walk(graph: Graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, 
     extra = {} if interpret else {"compiler_params": _compiler_params(num_warps, 1)}
     i32, f32 = (jax.ShapeDtypeStruct((n + pad,), t) for t in (jnp.int32, jnp.float32))
     out = pl.pallas_call(
-        functools.partial(_kernel, k=k),
+        functools.partial(_kernel, k=k, unroll=unroll),
         grid=((n + pad) // block_q,),
         in_specs=[qspec] * 5 + [full(m1 - 1), full(c * k), full(c)] + [full(m1)] * 3,
         out_specs=(qspec,) * 4,
