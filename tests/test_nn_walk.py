@@ -113,19 +113,23 @@ def test_certificates_never_change_the_answer(mug):
             assert ok.mean() < 0.05
 
 
-@pytest.mark.parametrize("case", ["duplicates", "plane", "slab", "line", "few", "one", "masked_half"])
+@pytest.mark.parametrize("case", ["duplicates", "flat", "plane", "slab", "axis", "line", "few", "one", "masked_half"])
 def test_degenerate_clouds(case):
     rng = np.random.default_rng(2)
     if case == "duplicates":  # a lattice with every point twice: ties everywhere
         g = np.stack(np.meshgrid(*[np.arange(6.0)] * 3), -1).reshape(-1, 3) * 0.01
         g = np.concatenate([g, g])[rng.permutation(2 * len(g))]
-    elif case == "plane":  # coplanar (a tilted plane): walked in the plane's own coordinates
+    elif case == "flat":  # exactly coplanar in float32: the Delaunay graph of the plane's 2-D coordinates
+        g = np.c_[rng.random((300, 2)) * 0.1, np.full(300, 0.02)]
+    elif case == "plane":  # a tilted plane: coplanar up to float32 rounding (qhull, joggled)
         from scipy.spatial.transform import Rotation
 
         g = np.c_[rng.random((300, 2)) * 0.1, np.zeros(300)] @ Rotation.random(random_state=3).as_matrix().T
-    elif case == "slab":  # nearly coplanar (1e-11 thick): qhull's defaults leave points out, joggled it keeps all
+    elif case == "slab":  # 1e-12 m thick: qhull's defaults leave points out, joggled it keeps all
         g = np.c_[rng.random((2000, 2)) * 0.1, 1e-12 * rng.random(2000)]
-    elif case == "line":
+    elif case == "axis":  # exactly collinear in float32: neighbours along the line
+        g = np.c_[rng.random(200) * 0.1, np.full(200, 0.01), np.full(200, -0.02)]
+    elif case == "line":  # a tilted line: collinear up to float32 rounding
         g = np.outer(rng.random(200), [0.03, -0.01, 0.05]) + 0.1
     elif case == "few":
         g = rng.random((4, 3)) * 0.1
@@ -134,6 +138,8 @@ def test_degenerate_clouds(case):
     else:
         g = rng.random((400, 3)) * 0.1
     g = g.astype(np.float32)
+    if case in ("flat", "axis"):
+        assert NW._affine_frame(np.unique(g.astype(np.float64), axis=0))[0] == (2 if case == "flat" else 1)
     m = np.ones(len(g), bool)
     if case == "one":
         m[:] = False
