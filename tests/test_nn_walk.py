@@ -81,9 +81,11 @@ def test_walk_is_the_nearest_point_on_a_ycb_cloud(mug):
     a = NW.walk(_dev(graph), gd, jnp.asarray(q), jnp.asarray(start), skip, block_q=64, interpret=True)
     b = NW.walk_xla(_dev(graph), gd, jnp.asarray(q), jnp.asarray(start), skip)
     c = NW.walk(_dev(graph), gd, jnp.asarray(q), jnp.asarray(start), skip, block_q=64, interpret=True, unroll=True)
-    for x, y, z in zip(a, b, c):
+    e = NW.walk(_dev(graph), gd, jnp.asarray(q), jnp.asarray(start), skip, block_q=64, interpret=True, coords=True)
+    for x, y, z, u in zip(a, b, c, e):  # the scan's variants (unrolled, coordinates beside the indices) too
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
         np.testing.assert_array_equal(np.asarray(z), np.asarray(y))
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(y))
     sk = np.asarray(skip)
     np.testing.assert_array_equal(np.asarray(a[0])[sk], start[sk])  # a skipped lane keeps its start
     assert np.all(np.asarray(a[1])[sk] == 0) and np.all(np.isinf(np.asarray(a[3])[sk]))

@@ -541,7 +541,7 @@ def _bounded_rows(src, src_mask, tgt, tgt_mask, search=None, certify: bool = Fal
             return (idx,) + NB.tiles_evaluated(tiles, q, p, use, idx, second=True)
         return idx, NB.tiles_evaluated(tiles, q, p, use), None
 
-    def rows(moved, prev=None, memo=None):
+    def rows(moved, prev=None, memo=None, inactive=None):  # inactive: unused (the walk's)
         b = moved.shape[0]
         q = jnp.pad(moved[:, order], ((0, 0), (0, pad), (0, 0))).reshape(-1, 3)
         qm = jnp.broadcast_to(valid, (b, n + pad)).reshape(-1)
@@ -590,7 +590,8 @@ def _walk_rows(src, src_mask, tgt, tgt_mask, graph, certify: bool = False, metho
     lanes walk nearby. ``evaluated`` counts chunk scans times the chunk size. ``certify``: ``memo``
     (per start, in that order: where each point was last walked [B, n, 3] and its ``nn_walk.margin``
     [B, n]) lets a point that moved less than its margin keep its neighbour unwalked (the same
-    neighbour: ``nn_walk.certified``)."""
+    neighbour: ``nn_walk.certified``); the points left are compacted, in order, to the front of the
+    launch, so a Pallas program holds only points to walk or none."""
     from . import nn_bounded as NB
     from . import nn_walk as NW
 
@@ -607,17 +608,27 @@ def _walk_rows(src, src_mask, tgt, tgt_mask, graph, certify: bool = False, metho
     def seed(q):  # [3] -> the nearest seed's target index
         return seeds[jnp.argmin(r2 - 2.0 * jnp.dot(rep, q, precision=HI))]
 
-    def rows(moved, prev=None, memo=None):
+    def rows(moved, prev=None, memo=None, inactive=None):
         b = moved.shape[0]
         q = jax.lax.stop_gradient(moved[:, order]).reshape(-1, 3).astype(jnp.float32)
         if prev is None:
             p = jax.lax.map(seed, q, batch_size=min(8192, q.shape[0])).astype(jnp.int32)
         else:
             p = prev[:, order].reshape(-1)
-        skip = None
+        skip = None if inactive is None else jnp.repeat(inactive, n)  # whole starts: whole programs
         if certify and memo is not None:
-            skip = NW.certified(q, memo[0].reshape(-1, 3), memo[1].reshape(-1))
-        idx, rounds, d1, d2 = NW.search(graph, tgt, q, p, skip, method)
+            cert = NW.certified(q, memo[0].reshape(-1, 3), memo[1].reshape(-1))
+            skip = cert if skip is None else skip | cert
+        if skip is None or not certify:
+            idx, rounds, d1, d2 = NW.search(graph, tgt, q, p, skip, method)
+        else:  # the points to walk, compacted in order to the front: a program past them has no lane to walk
+            use, total = ~skip, q.shape[0]
+            dest = jnp.where(use, jnp.cumsum(use, dtype=jnp.int32) - 1, total)  # total: out of range, dropped
+            tail = jnp.arange(total) >= jnp.sum(use, dtype=jnp.int32)
+            out = NW.search(graph, tgt, jnp.zeros_like(q).at[dest].set(q, mode="drop"),
+                            jnp.zeros_like(p).at[dest].set(p, mode="drop"), tail, method)
+            back = jnp.minimum(dest, total - 1)
+            idx, rounds, d1, d2 = (jnp.where(use, x[back], other) for x, other in zip(out, (p, 0, jnp.inf, jnp.inf)))
         evaluated = jnp.sum(rounds.reshape(b, n).astype(jnp.float32) * w) * k
         searched = jnp.sum(w) * b if skip is None else jnp.sum(jnp.where(skip.reshape(b, n), 0.0, w))
         new_memo = None
@@ -690,7 +701,7 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
     else:
         search = device_searcher(tgt, tgt_mask, nn_method, tile)
 
-        def nn_rows(moved, prev=None, memo=None):  # [B, n, 3] -> [B, n]
+        def nn_rows(moved, prev=None, memo=None, inactive=None):  # [B, n, 3] -> [B, n]
             idx = search(moved.reshape(-1, 3)).reshape(moved.shape[:2])
             return idx, jnp.float32(-1.0), jnp.sum(w) * moved.shape[0], None
 
@@ -711,12 +722,15 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
              jnp.arange(nb_max * b) >= s_, jnp.zeros(nb_max * b, jnp.int32))
 
     def one_block(j, carry):
-        st, order, cnt, memo = carry
+        st, order, cnt, memo, n_blocks = carry
         k, r, t, idx, rmse, done, iters = st
         ids = jax.lax.dynamic_slice(order, (j * b,), (b,))
         r_new, t_new, moved = _fit(src, src_mask, tgt, idx[ids])
         sub_memo = None if memo is None else jax.tree_util.tree_map(lambda x: x[ids], memo)
-        idx_new, ev, sr, sub_memo = nn_rows(moved, idx[ids], sub_memo)
+        # starts whose step _accept discards: converged ones, and under vmap (another object's longer loop)
+        # every start of a block past this object's own count; the walk skips their points (the same results)
+        inactive = done[ids] | (j >= n_blocks)
+        idx_new, ev, sr, sub_memo = nn_rows(moved, idx[ids], sub_memo, inactive)
         if memo is not None:  # a rejected step ends its start, so its memo is never read again
             memo = jax.tree_util.tree_map(lambda x, y: x.at[ids].set(y), memo, sub_memo)
         sub = (k, r[ids], t[ids], idx[ids], rmse[ids], done[ids], iters[ids])
@@ -724,14 +738,14 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
                                                            _rmse(moved, tgt, idx_new, src_mask), rel_tol)
         st = (k, r.at[ids].set(r_s), t.at[ids].set(t_s), idx.at[ids].set(idx_s), rmse.at[ids].set(rmse_s),
               done.at[ids].set(done_s), iters.at[ids].set(it_s))
-        return st, order, cnt + jnp.stack([jnp.sum(w) * b, ev, sr]), memo
+        return st, order, cnt + jnp.stack([jnp.sum(w) * b, ev, sr]), memo, n_blocks
 
     def step(carry):
         st, cnt, memo = carry
         done = st[5]
         order = jnp.argsort(done, stable=True).astype(jnp.int32)  # live starts first
         n_blocks = (jnp.sum(~done) + b - 1) // b
-        st, _, cnt, memo = jax.lax.fori_loop(0, n_blocks, one_block, (st, order, cnt, memo))
+        st, _, cnt, memo, _ = jax.lax.fori_loop(0, n_blocks, one_block, (st, order, cnt, memo, n_blocks))
         return (st[0] + 1,) + st[1:], cnt, memo
 
     state, counts, _ = jax.lax.while_loop(lambda c: (c[0][0] < max_iters) & ~jnp.all(c[0][5]), step,

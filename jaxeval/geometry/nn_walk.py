@@ -55,6 +55,9 @@ from .nn_pallas import _compiler_params
 K_DEFAULT, BLOCK_Q, WARPS = (int(x) for x in os.environ.get("JAXEVAL_WALK", "16,32,1").split(",")[:3])
 # the kernel's chunk scan as straight-line code (JAXEVAL_WALK_UNROLL=1; not measured on a GPU yet)
 UNROLL = os.environ.get("JAXEVAL_WALK_UNROLL", "0") == "1"
+# the chunks' coordinates stored beside their indices (JAXEVAL_WALK_COORDS=1; not measured on a GPU yet):
+# a scan's loads then all hang off the chunk index, not off the entry's index (one dependent load fewer)
+COORDS = os.environ.get("JAXEVAL_WALK_COORDS", "0") == "1"
 FAR = 1e18  # the padding point's coordinates (its squared distance stays finite in float32)
 
 
@@ -285,19 +288,28 @@ def walk_xla(graph: Graph, ref, query, start, skip=None):
     return cur, rounds, dcur, sec
 
 
-def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref,
-            idx_ref, rnd_ref, d1_ref, d2_ref, *, k: int, unroll: bool):
+def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, *rest,
+            k: int, unroll: bool, coords: bool):
     """One program: block_q queries, each lane walking from s_ref's vertex until it stops (k_ref: 1 keeps
     the start unwalked), a chunk's entries loaded one at a time (session 19 measured [block_q, k] tile
     loads slower on an H100: PERFORMANCE.md); the chunk's nearest entry wins, ties to the first, as in
-    ``walk_xla``. ``unroll``: the chunk's slots as straight-line code instead of a loop (the same values)."""
+    ``walk_xla``. ``unroll``: the chunk's slots as straight-line code instead of a loop; ``coords``: an
+    entry's coordinates read from the chunk's own copy (``rest`` starts with tx, ty, tz [C * K]) instead
+    of through its index (the same values either way)."""
+    if coords:
+        tx_ref, ty_ref, tz_ref, idx_ref, rnd_ref, d1_ref, d2_ref = rest
+    else:
+        idx_ref, rnd_ref, d1_ref, d2_ref = rest
     q = (qx_ref[...], qy_ref[...], qz_ref[...])
 
-    def dist(i):
-        dx = q[0] - rx_ref[i]
-        dy = q[1] - ry_ref[i]
-        dz = q[2] - rz_ref[i]
+    def dist_to(px, py, pz):
+        dx = q[0] - px
+        dy = q[1] - py
+        dz = q[2] - pz
         return dx * dx + dy * dy + dz * dz
+
+    def dist(i):
+        return dist_to(rx_ref[i], ry_ref[i], rz_ref[i])
 
     cur = s_ref[...]
     inf = jnp.full(cur.shape, jnp.inf, jnp.float32)
@@ -313,8 +325,9 @@ def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, r
 
         def slot(s, carry):  # one entry of every lane's chunk; a later entry wins only when strictly nearer
             best, bid = carry
-            u = tab_ref[cc * k + s]
-            d = dist(u)
+            at = cc * k + s
+            u = tab_ref[at]
+            d = dist_to(tx_ref[at], ty_ref[at], tz_ref[at]) if coords else dist(u)
             nearer = d < best
             return jnp.where(nearer, d, best), jnp.where(nearer, u, bid)
 
@@ -338,10 +351,12 @@ def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, r
     d2_ref[...] = sec
 
 
-@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "interpret", "unroll"))
+@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "interpret", "unroll", "coords"))
 def walk(graph: Graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
-         interpret: bool = False, unroll: bool = UNROLL):
-    """The walk as one Pallas kernel (``walk_xla``'s arguments and returns, the same values)."""
+         interpret: bool = False, unroll: bool = UNROLL, coords: bool = COORDS):
+    """The walk as one Pallas kernel (``walk_xla``'s arguments and returns, the same values). ``coords``:
+    the chunks' coordinates ([C * K] x 3 float32, gathered here by XLA from ``ref``) go in beside their
+    indices."""
     q = jax.lax.stop_gradient(query).astype(jnp.float32)
     n = q.shape[0]
     pad = (-n) % block_q
@@ -355,16 +370,18 @@ def walk(graph: Graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, 
     full = lambda size: pl.BlockSpec((size,), lambda i: (0,))  # noqa: E731
     extra = {} if interpret else {"compiler_params": _compiler_params(num_warps, 1)}
     i32, f32 = (jax.ShapeDtypeStruct((n + pad,), t) for t in (jnp.int32, jnp.float32))
+    flat = graph.table.reshape(-1)
+    extra_in = tuple(r[flat, j] for j in range(3)) if coords else ()
     out = pl.pallas_call(
-        functools.partial(_kernel, k=k, unroll=unroll),
+        functools.partial(_kernel, k=k, unroll=unroll, coords=coords),
         grid=((n + pad) // block_q,),
-        in_specs=[qspec] * 5 + [full(m1 - 1), full(c * k), full(c)] + [full(m1)] * 3,
+        in_specs=[qspec] * 5 + [full(m1 - 1), full(c * k), full(c)] + [full(m1)] * 3 + [full(c * k)] * len(extra_in),
         out_specs=(qspec,) * 4,
         out_shape=(i32, i32, f32, f32),
         interpret=interpret,
         name="delaunay_walk",
         **extra,
-    )(q[:, 0], q[:, 1], q[:, 2], s, kp, graph.first, graph.table.reshape(-1), graph.nxt, r[:, 0], r[:, 1], r[:, 2])
+    )(q[:, 0], q[:, 1], q[:, 2], s, kp, graph.first, flat, graph.nxt, r[:, 0], r[:, 1], r[:, 2], *extra_in)
     return tuple(x[:n] for x in out)
 
 

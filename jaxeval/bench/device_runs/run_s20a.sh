@@ -1,8 +1,12 @@
 #!/usr/bin/env bash
-# Prepared in session 19 for the next device session (~6 min): the walk engine's untried arms on every fourth of the
-# 177 objects (host draws, batch 32, warm pass), back to back with the default and the bounded kernel: certified
-# re-use (JAXEVAL_WALK_CERTIFY=1), the chunk scan unrolled (JAXEVAL_WALK_UNROLL=1), both; then the default over all
-# 177 with its winners against session 18's brute64 rows. Each arm's whole log comes back (d1_q4_NAME.log).
+# Prepared in session 19 for the next device session (~7 min; session 20 had no device time and added two arms):
+# the walk engine's untried arms on every fourth of the 177 objects (host draws, batch 32, warm pass), back to back
+# with the default and the bounded kernel: certified re-use (JAXEVAL_WALK_CERTIFY=1; since session 20 its
+# uncertified points compacted to the front of the launch), the chunk scan unrolled (JAXEVAL_WALK_UNROLL=1), both,
+# the chunks' coordinates beside their indices (JAXEVAL_WALK_COORDS=1), coordinates with certified re-use; then the
+# default over all 177 with its winners against session 18's brute64 rows. Each arm's whole log comes back
+# (d1_q4_NAME.log), and after the default a profile of its warm pass (profile_d1.py). Session 20's CPU model
+# (walk_lanes.py) puts certified re-use at 1.3-1.6x fewer program rounds of the walk kernel (PERFORMANCE.md).
 cd "$(dirname "$0")/../../.."
 . jaxeval/bench/device_runs/env.sh
 nvidia-smi --query-gpu=name --format=csv,noheader | head -1
@@ -15,9 +19,14 @@ arm() {  # NAME ITEMS ENV... : one pass pair, its log kept, its winners compared
   [ -f $O/d1_$name.json ] && python3 jaxeval/bench/device_runs/compare_winners.py $O/d1_$name.json $B64 | tail -1
 }
 arm q4_walk 0:177:4 JAXEVAL_AUTO_EXHAUSTIVE_NN=walk
+log profile  # where the default's warm pass spends device time (profile_d1.py: the walk kernel's share)
+timeout 120 python3 jaxeval/bench/device_runs/profile_d1.py $O/profile_d1.json 0:177:4 > $O/profile_d1.log 2>&1
+head -32 $O/profile_d1.log
 arm q4_walk_cert 0:177:4 JAXEVAL_WALK_CERTIFY=1
 arm q4_walk_unroll 0:177:4 JAXEVAL_WALK_UNROLL=1
 arm q4_walk_cert_unroll 0:177:4 JAXEVAL_WALK_CERTIFY=1 JAXEVAL_WALK_UNROLL=1
+arm q4_walk_coords 0:177:4 JAXEVAL_WALK_COORDS=1
+arm q4_walk_cert_coords 0:177:4 JAXEVAL_WALK_CERTIFY=1 JAXEVAL_WALK_COORDS=1
 arm q4_pallas 0:177:4 JAXEVAL_AUTO_EXHAUSTIVE_NN=pallas
 T_ARM=150 arm all_walk 0:177 JAXEVAL_AUTO_EXHAUSTIVE_NN=walk
 log done
