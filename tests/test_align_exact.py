@@ -228,3 +228,30 @@ def test_walk_engine_equals_the_brute_force_engine(ycb):
     fallback = run("walk", with_graph=False)
     for k in range(4):
         np.testing.assert_array_equal(np.asarray(fallback[k]), np.asarray(brute[k]))
+
+
+def test_walk_engine_under_vmap_equals_one_object_at_a_time(ycb):
+    """vmapped over objects (as ``accuracy.score_kernel`` batches them) the walk engine gives each object's
+    own results bitwise, though its loops then run to the longest object's count: the walk skips the
+    points of converged starts and of blocks past an object's own count (``inactive``); known answer:
+    such skips are counted, so fewer points are searched than point-iterations run."""
+    from jaxeval.geometry import nn_walk as NW
+
+    cases = [_case(ycb, name, "noisy", 400) for name in ("011_banana", "025_mug")]
+    src = jnp.asarray(np.stack([s * (r - r.mean(0)) for g, r, s in cases]))
+    tgt = jnp.asarray(np.stack([g - g.mean(0) for g, r, s in cases]))
+    m = jnp.ones(400, bool)
+    r0 = A.quat_to_matrix(jnp.asarray(A.super_fibonacci(12), jnp.float32))
+    t0 = jnp.zeros((12, 3))
+    graphs = jax.tree_util.tree_map(jnp.asarray, NW.build_many([np.asarray(x) for x in tgt], [np.ones(400, bool)] * 2))
+    fn = lambda a, b_, gr: A.icp_exhaustive_device(a, m, b_, m, r0, t0, 60, REL_TOL, "walk", block=5,  # noqa: E731
+                                                   with_stats=True, graph=gr)
+    both = jax.jit(jax.vmap(fn))(src, tgt, graphs)
+    iters = []
+    for i in range(2):
+        one = jax.jit(fn)(src[i], tgt[i], jax.tree_util.tree_map(lambda x: x[i], graphs))
+        for k in range(4):
+            np.testing.assert_array_equal(np.asarray(both[k][i]), np.asarray(one[k]))
+        assert float(one[6]) < float(one[4])  # converged starts inside live blocks were not walked
+        iters.append(np.asarray(one[3]))
+    assert not np.array_equal(np.sort(iters[0]), np.sort(iters[1]))  # the two loops differ in length
