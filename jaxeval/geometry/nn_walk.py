@@ -55,9 +55,10 @@ from .nn_pallas import _compiler_params
 K_DEFAULT, BLOCK_Q, WARPS = (int(x) for x in os.environ.get("JAXEVAL_WALK", "16,32,1").split(",")[:3])
 # the kernel's chunk scan as straight-line code (JAXEVAL_WALK_UNROLL=1; not measured on a GPU yet)
 UNROLL = os.environ.get("JAXEVAL_WALK_UNROLL", "0") == "1"
-# the chunks' coordinates stored beside their indices (JAXEVAL_WALK_COORDS=1; not measured on a GPU yet):
-# a scan's loads then all hang off the chunk index, not off the entry's index (one dependent load fewer)
-COORDS = os.environ.get("JAXEVAL_WALK_COORDS", "0") == "1"
+# the chunks' coordinates stored beside their indices (JAXEVAL_WALK_COORDS=1: three [C * K] arrays; 2: one
+# [C * K, 4] array, an entry's x, y, z, 0 in one 16-byte load; 0: off; not measured on a GPU yet): a scan's
+# loads then all hang off the chunk index, not off the entry's index (one dependent load fewer)
+COORDS = int(os.environ.get("JAXEVAL_WALK_COORDS", "0"))
 FAR = 1e18  # the padding point's coordinates (its squared distance stays finite in float32)
 
 
@@ -289,15 +290,18 @@ def walk_xla(graph: Graph, ref, query, start, skip=None):
 
 
 def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, *rest,
-            k: int, unroll: bool, coords: bool):
+            k: int, unroll: bool, coords: int):
     """One program: block_q queries, each lane walking from s_ref's vertex until it stops (k_ref: 1 keeps
     the start unwalked), a chunk's entries loaded one at a time (session 19 measured [block_q, k] tile
     loads slower on an H100: PERFORMANCE.md); the chunk's nearest entry wins, ties to the first, as in
     ``walk_xla``. ``unroll``: the chunk's slots as straight-line code instead of a loop; ``coords``: an
-    entry's coordinates read from the chunk's own copy (``rest`` starts with tx, ty, tz [C * K]) instead
-    of through its index (the same values either way)."""
-    if coords:
+    entry's coordinates read from the chunk's own copy instead of through its index (``rest`` starts with
+    tx, ty, tz [C * K] for 1, with t4 [C * K, 4] for 2, whose columns are taken out by exact one-hot sums);
+    the same values either way."""
+    if coords == 1:
         tx_ref, ty_ref, tz_ref, idx_ref, rnd_ref, d1_ref, d2_ref = rest
+    elif coords == 2:
+        t4_ref, idx_ref, rnd_ref, d1_ref, d2_ref = rest
     else:
         idx_ref, rnd_ref, d1_ref, d2_ref = rest
     q = (qx_ref[...], qy_ref[...], qz_ref[...])
@@ -327,7 +331,14 @@ def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, r
             best, bid = carry
             at = cc * k + s
             u = tab_ref[at]
-            d = dist_to(tx_ref[at], ty_ref[at], tz_ref[at]) if coords else dist(u)
+            if coords == 2:
+                p4 = t4_ref[at, :]  # [block_q, 4]
+                col = jax.lax.broadcasted_iota(jnp.int32, p4.shape, 1)
+                d = dist_to(*(jnp.sum(jnp.where(col == j, p4, 0.0), axis=1) for j in range(3)))
+            elif coords == 1:
+                d = dist_to(tx_ref[at], ty_ref[at], tz_ref[at])
+            else:
+                d = dist(u)
             nearer = d < best
             return jnp.where(nearer, d, best), jnp.where(nearer, u, bid)
 
@@ -353,10 +364,10 @@ def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, r
 
 @functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "interpret", "unroll", "coords"))
 def walk(graph: Graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
-         interpret: bool = False, unroll: bool = UNROLL, coords: bool = COORDS):
-    """The walk as one Pallas kernel (``walk_xla``'s arguments and returns, the same values). ``coords``:
-    the chunks' coordinates ([C * K] x 3 float32, gathered here by XLA from ``ref``) go in beside their
-    indices."""
+         interpret: bool = False, unroll: bool = UNROLL, coords: int = COORDS):
+    """The walk as one Pallas kernel (``walk_xla``'s arguments and returns, the same values). ``coords``
+    (``COORDS``): the chunks' coordinates, gathered here by XLA from ``ref``, go in beside their indices
+    (1: as three [C * K] float32 arrays, 2: as one [C * K, 4])."""
     q = jax.lax.stop_gradient(query).astype(jnp.float32)
     n = q.shape[0]
     pad = (-n) % block_q
@@ -371,11 +382,15 @@ def walk(graph: Graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, 
     extra = {} if interpret else {"compiler_params": _compiler_params(num_warps, 1)}
     i32, f32 = (jax.ShapeDtypeStruct((n + pad,), t) for t in (jnp.int32, jnp.float32))
     flat = graph.table.reshape(-1)
-    extra_in = tuple(r[flat, j] for j in range(3)) if coords else ()
+    if coords == 2:
+        extra_in = (jnp.concatenate([r[flat], jnp.zeros((flat.shape[0], 1), jnp.float32)], 1),)
+    else:
+        extra_in = tuple(r[flat, j] for j in range(3)) if coords else ()
     out = pl.pallas_call(
         functools.partial(_kernel, k=k, unroll=unroll, coords=coords),
         grid=((n + pad) // block_q,),
-        in_specs=[qspec] * 5 + [full(m1 - 1), full(c * k), full(c)] + [full(m1)] * 3 + [full(c * k)] * len(extra_in),
+        in_specs=[qspec] * 5 + [full(m1 - 1), full(c * k), full(c)] + [full(m1)] * 3
+        + ([pl.BlockSpec((c * k, 4), lambda i: (0, 0))] if coords == 2 else [full(c * k)] * len(extra_in)),
         out_specs=(qspec,) * 4,
         out_shape=(i32, i32, f32, f32),
         interpret=interpret,

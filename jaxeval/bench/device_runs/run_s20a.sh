@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
-# Prepared in session 19 for the next device session (~7 min; session 20 had no device time and added two arms):
+# Prepared in session 19 for the next device session (~8 min; session 20 had no device time and added three arms and a profile):
 # the walk engine's untried arms on every fourth of the 177 objects (host draws, batch 32, warm pass), back to back
 # with the default and the bounded kernel: certified re-use (JAXEVAL_WALK_CERTIFY=1; since session 20 its
 # uncertified points compacted to the front of the launch), the chunk scan unrolled (JAXEVAL_WALK_UNROLL=1), both,
-# the chunks' coordinates beside their indices (JAXEVAL_WALK_COORDS=1), coordinates with certified re-use; then the
+# the chunks' coordinates beside their indices (JAXEVAL_WALK_COORDS=1: three arrays; 2: one [C * K, 4] array, one
+# 16-byte load per entry; 2 unrolled; every variant cross-lowers to Triton in the CPU tests); then the
 # default over all 177 with its winners against session 18's brute64 rows. Each arm's whole log comes back
 # (d1_q4_NAME.log), and after the default a profile of its warm pass (profile_d1.py). Session 20's CPU model
 # (walk_lanes.py) puts certified re-use at 1.3-1.6x fewer program rounds of the walk kernel (PERFORMANCE.md).
@@ -26,7 +27,8 @@ arm q4_walk_cert 0:177:4 JAXEVAL_WALK_CERTIFY=1
 arm q4_walk_unroll 0:177:4 JAXEVAL_WALK_UNROLL=1
 arm q4_walk_cert_unroll 0:177:4 JAXEVAL_WALK_CERTIFY=1 JAXEVAL_WALK_UNROLL=1
 arm q4_walk_coords 0:177:4 JAXEVAL_WALK_COORDS=1
-arm q4_walk_cert_coords 0:177:4 JAXEVAL_WALK_CERTIFY=1 JAXEVAL_WALK_COORDS=1
+arm q4_walk_coords4 0:177:4 JAXEVAL_WALK_COORDS=2
+arm q4_walk_coords4_unroll 0:177:4 JAXEVAL_WALK_COORDS=2 JAXEVAL_WALK_UNROLL=1
 arm q4_pallas 0:177:4 JAXEVAL_AUTO_EXHAUSTIVE_NN=pallas
 T_ARM=150 arm all_walk 0:177 JAXEVAL_AUTO_EXHAUSTIVE_NN=walk
 log done
