@@ -59,6 +59,10 @@ UNROLL = os.environ.get("JAXEVAL_WALK_UNROLL", "0") == "1"
 # [C * K, 4] array, an entry's x, y, z, 0 in one 16-byte load; 0: off; not measured on a GPU yet): a scan's
 # loads then all hang off the chunk index, not off the entry's index (one dependent load fewer)
 COORDS = int(os.environ.get("JAXEVAL_WALK_COORDS", "0"))
+# queries per lane (JAXEVAL_WALK_REFILL=R > 1: a lane walks R queries one after another, ``_kernel_refill``;
+# 1: one each; not measured on a GPU yet: session 20's CPU model, walk_lanes.py, puts the lanes' use at
+# 0.56-0.58 with one query each and 0.71 / 0.78 with 4 / 8)
+REFILL = int(os.environ.get("JAXEVAL_WALK_REFILL", "1"))
 FAR = 1e18  # the padding point's coordinates (its squared distance stays finite in float32)
 
 
@@ -289,56 +293,44 @@ def walk_xla(graph: Graph, ref, query, start, skip=None):
     return cur, rounds, dcur, sec
 
 
-def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, *rest,
-            k: int, unroll: bool, coords: int):
-    """One program: block_q queries, each lane walking from s_ref's vertex until it stops (k_ref: 1 keeps
-    the start unwalked), a chunk's entries loaded one at a time (session 19 measured [block_q, k] tile
-    loads slower on an H100: PERFORMANCE.md); the chunk's nearest entry wins, ties to the first, as in
-    ``walk_xla``. ``unroll``: the chunk's slots as straight-line code instead of a loop; ``coords``: an
-    entry's coordinates read from the chunk's own copy instead of through its index (``rest`` starts with
-    tx, ty, tz [C * K] for 1, with t4 [C * K, 4] for 2, whose columns are taken out by exact one-hot sums);
-    the same values either way."""
-    if coords == 1:
-        tx_ref, ty_ref, tz_ref, idx_ref, rnd_ref, d1_ref, d2_ref = rest
-    elif coords == 2:
-        t4_ref, idx_ref, rnd_ref, d1_ref, d2_ref = rest
-    else:
-        idx_ref, rnd_ref, d1_ref, d2_ref = rest
-    q = (qx_ref[...], qy_ref[...], qz_ref[...])
+def _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, t_refs, *, k: int, unroll: bool, coords: int):
+    """The kernels' walk as two closures over the graph's refs: ``dist(q, i)`` (q: three [L] coordinate
+    vectors, i [L] vertices -> [L] squared distances, direct differences) and ``step(q, st)``, one round
+    of every lane: a live lane scans its current chunk, its entries loaded one at a time (session 19
+    measured [block_q, k] tile loads slower on an H100: PERFORMANCE.md); the chunk's nearest entry wins,
+    ties to the first, and moves the lane when strictly nearer, as in ``walk_xla``. ``unroll``: the slots
+    as straight-line code instead of a loop; ``coords``: an entry's coordinates read from the chunk's own
+    copy instead of through its index (``t_refs``: tx, ty, tz [C * K] for 1, t4 [C * K, 4] for 2, whose
+    columns are taken out by exact one-hot sums); the same values either way. st: (cur, dcur, chunk,
+    act, rounds, sec) [L] each."""
 
-    def dist_to(px, py, pz):
+    def dist_to(q, px, py, pz):
         dx = q[0] - px
         dy = q[1] - py
         dz = q[2] - pz
         return dx * dx + dy * dy + dz * dz
 
-    def dist(i):
-        return dist_to(rx_ref[i], ry_ref[i], rz_ref[i])
+    def dist(q, i):
+        return dist_to(q, rx_ref[i], ry_ref[i], rz_ref[i])
 
-    cur = s_ref[...]
-    inf = jnp.full(cur.shape, jnp.inf, jnp.float32)
-    state = (cur, dist(cur), first_ref[cur], 1 - k_ref[...], jnp.zeros(cur.shape, jnp.int32), inf)
-
-    def cond(st):
-        return jnp.max(st[3]) > 0
-
-    def body(st):
+    def step(q, st):
         cur, dcur, c, act, rounds, sec = st
         live = act > 0
         cc = jnp.maximum(c, 0)
+        inf = jnp.full(cur.shape, jnp.inf, jnp.float32)
 
         def slot(s, carry):  # one entry of every lane's chunk; a later entry wins only when strictly nearer
             best, bid = carry
             at = cc * k + s
             u = tab_ref[at]
             if coords == 2:
-                p4 = t4_ref[at, :]  # [block_q, 4]
+                p4 = t_refs[0][at, :]  # [L, 4]
                 col = jax.lax.broadcasted_iota(jnp.int32, p4.shape, 1)
-                d = dist_to(*(jnp.sum(jnp.where(col == j, p4, 0.0), axis=1) for j in range(3)))
+                d = dist_to(q, *(jnp.sum(jnp.where(col == j, p4, 0.0), axis=1) for j in range(3)))
             elif coords == 1:
-                d = dist_to(tx_ref[at], ty_ref[at], tz_ref[at])
+                d = dist_to(q, t_refs[0][at], t_refs[1][at], t_refs[2][at])
             else:
-                d = dist(u)
+                d = dist(q, u)
             nearer = d < best
             return jnp.where(nearer, d, best), jnp.where(nearer, u, bid)
 
@@ -355,40 +347,116 @@ def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, r
         sec2 = jnp.where(better, inf, jnp.where(live, jnp.minimum(sec, best), sec))
         return cur2, jnp.where(better, best, dcur), c2, act2, rounds + act, sec2
 
-    cur, dcur, _, _, rounds, sec = jax.lax.while_loop(cond, body, state)
+    return dist, step
+
+
+def _split(rest, coords: int):
+    """A kernel's trailing refs -> (the coordinate copies, the four outputs)."""
+    n_t = {0: 0, 1: 3, 2: 1}[coords]
+    return rest[:n_t], rest[n_t:]
+
+
+def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, *rest,
+            k: int, unroll: bool, coords: int):
+    """One program: block_q queries, each lane walking from s_ref's vertex until it stops (k_ref: 1 keeps
+    the start unwalked); the program runs until its slowest lane stops (``_walker``)."""
+    t_refs, (idx_ref, rnd_ref, d1_ref, d2_ref) = _split(rest, coords)
+    dist, step = _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, t_refs, k=k, unroll=unroll,
+                         coords=coords)
+    q = (qx_ref[...], qy_ref[...], qz_ref[...])
+    cur = s_ref[...]
+    inf = jnp.full(cur.shape, jnp.inf, jnp.float32)
+    state = (cur, dist(q, cur), first_ref[cur], 1 - k_ref[...], jnp.zeros(cur.shape, jnp.int32), inf)
+    cur, dcur, _, _, rounds, sec = jax.lax.while_loop(lambda st: jnp.max(st[3]) > 0, lambda st: step(q, st), state)
     idx_ref[...] = cur
     rnd_ref[...] = rounds
     d1_ref[...] = dcur
     d2_ref[...] = sec
 
 
-@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "interpret", "unroll", "coords"))
+def _kernel_refill(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref,
+                   *rest, k: int, unroll: bool, coords: int, refill: int):
+    """One program: [refill, block_q] queries, lane l walking those of column l one after another (a lane
+    whose walk stops records it and takes its next query in the same round), so the program runs until
+    its busiest lane's sum of rounds instead of each row's slowest lane: the same values as ``_kernel``.
+    Rows are picked by exact one-hot sums (one value plus zeros) and recorded in registers, stored once."""
+    t_refs, outs = _split(rest, coords)
+    dist, step = _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, t_refs, k=k, unroll=unroll,
+                         coords=coords)
+    qall = (qx_ref[...], qy_ref[...], qz_ref[...])  # [refill, block_q]
+    sall, kall = s_ref[...], k_ref[...]
+    rows = jax.lax.broadcasted_iota(jnp.int32, sall.shape, 0)
+    lanes = sall.shape[1]
+
+    def pick(a, ptr):  # [refill, L], [L] -> each lane's row ptr (0 past the last row)
+        return jnp.sum(jnp.where(rows == ptr[None, :], a, jnp.zeros_like(a)), axis=0)
+
+    def begin(ptr):  # the lanes' state for their query in row ptr (none past the last row)
+        q = tuple(pick(a, ptr) for a in qall)
+        cur = pick(sall, ptr)
+        act = jnp.where(ptr < refill, 1 - pick(kall, ptr), 0)
+        return q, (cur, dist(q, cur), first_ref[cur], act, jnp.zeros((lanes,), jnp.int32),
+                   jnp.full((lanes,), jnp.inf, jnp.float32))
+
+    def body(carry):
+        ptr, q, st, res = carry
+        st = step(q, st)
+        fin = (st[3] == 0) & (ptr < refill)  # these lanes' queries are done: record them, take the next
+        hit = (rows == ptr[None, :]) & fin[None, :]
+        res = tuple(jnp.where(hit, v[None, :], r) for v, r in zip((st[0], st[4], st[1], st[5]), res))
+        ptr = ptr + fin.astype(jnp.int32)
+        q2, st2 = begin(ptr)
+        q = tuple(jnp.where(fin, x, y) for x, y in zip(q2, q))
+        st = tuple(jnp.where(fin, x, y) for x, y in zip(st2, st))
+        return ptr, q, st, res
+
+    ptr = jnp.zeros((lanes,), jnp.int32)
+    q, st = begin(ptr)
+    res = (jnp.zeros_like(sall), jnp.zeros_like(sall), jnp.zeros(sall.shape, jnp.float32),
+           jnp.zeros(sall.shape, jnp.float32))
+    _, _, _, res = jax.lax.while_loop(lambda c: jnp.max(jnp.where(c[0] < refill, 1, 0)) > 0, body, (ptr, q, st, res))
+    for ref, v in zip(outs, res):
+        ref[...] = v
+
+
+@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "interpret", "unroll", "coords", "refill"))
 def walk(graph: Graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
-         interpret: bool = False, unroll: bool = UNROLL, coords: int = COORDS):
+         interpret: bool = False, unroll: bool = UNROLL, coords: int = COORDS, refill: int = REFILL):
     """The walk as one Pallas kernel (``walk_xla``'s arguments and returns, the same values). ``coords``
     (``COORDS``): the chunks' coordinates, gathered here by XLA from ``ref``, go in beside their indices
-    (1: as three [C * K] float32 arrays, 2: as one [C * K, 4])."""
+    (1: as three [C * K] float32 arrays, 2: as one [C * K, 4]). ``refill`` (``REFILL``) > 1: programs of
+    [refill, block_q] queries, a lane walking its column's one after another (``_kernel_refill``)."""
     q = jax.lax.stop_gradient(query).astype(jnp.float32)
     n = q.shape[0]
-    pad = (-n) % block_q
+    per = block_q * max(refill, 1)
+    pad = (-n) % per
     q = jnp.pad(q, ((0, pad), (0, 0)))
     s = jnp.pad(start.astype(jnp.int32), (0, pad))
     kp = jnp.pad(jnp.zeros(n, jnp.int32) if skip is None else skip.astype(jnp.int32), (0, pad))
     r = _padded(ref)
     m1 = r.shape[0]
     c, k = graph.table.shape
-    qspec = pl.BlockSpec((block_q,), lambda i: (i,))
     full = lambda size: pl.BlockSpec((size,), lambda i: (0,))  # noqa: E731
     extra = {} if interpret else {"compiler_params": _compiler_params(num_warps, 1)}
-    i32, f32 = (jax.ShapeDtypeStruct((n + pad,), t) for t in (jnp.int32, jnp.float32))
     flat = graph.table.reshape(-1)
     if coords == 2:
         extra_in = (jnp.concatenate([r[flat], jnp.zeros((flat.shape[0], 1), jnp.float32)], 1),)
     else:
         extra_in = tuple(r[flat, j] for j in range(3)) if coords else ()
+    per_query = [q[:, 0], q[:, 1], q[:, 2], s, kp]
+    if refill > 1:  # [rows, block_q] arrays, a program's block [refill, block_q]
+        per_query = [x.reshape(-1, block_q) for x in per_query]
+        qspec = pl.BlockSpec((refill, block_q), lambda i: (i, 0))
+        shape = ((n + pad) // block_q, block_q)
+        kernel = functools.partial(_kernel_refill, k=k, unroll=unroll, coords=coords, refill=refill)
+    else:
+        qspec = pl.BlockSpec((block_q,), lambda i: (i,))
+        shape = (n + pad,)
+        kernel = functools.partial(_kernel, k=k, unroll=unroll, coords=coords)
+    i32, f32 = (jax.ShapeDtypeStruct(shape, t) for t in (jnp.int32, jnp.float32))
     out = pl.pallas_call(
-        functools.partial(_kernel, k=k, unroll=unroll, coords=coords),
-        grid=((n + pad) // block_q,),
+        kernel,
+        grid=((n + pad) // per,),
         in_specs=[qspec] * 5 + [full(m1 - 1), full(c * k), full(c)] + [full(m1)] * 3
         + ([pl.BlockSpec((c * k, 4), lambda i: (0, 0))] if coords == 2 else [full(c * k)] * len(extra_in)),
         out_specs=(qspec,) * 4,
@@ -396,8 +464,8 @@ def walk(graph: Graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, 
         interpret=interpret,
         name="delaunay_walk",
         **extra,
-    )(q[:, 0], q[:, 1], q[:, 2], s, kp, graph.first, flat, graph.nxt, r[:, 0], r[:, 1], r[:, 2], *extra_in)
-    return tuple(x[:n] for x in out)
+    )(*per_query, graph.first, flat, graph.nxt, r[:, 0], r[:, 1], r[:, 2], *extra_in)
+    return tuple(x.reshape(-1)[:n] for x in out)
 
 
 def search(graph: Graph, ref, query, start, skip=None, method: str = "auto"):

@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
-# Prepared in session 19 for the next device session (~8 min; session 20 had no device time and added three arms and a profile):
-# the walk engine's untried arms on every fourth of the 177 objects (host draws, batch 32, warm pass), back to back
-# with the default and the bounded kernel: certified re-use (JAXEVAL_WALK_CERTIFY=1; since session 20 its
-# uncertified points compacted to the front of the launch), the chunk scan unrolled (JAXEVAL_WALK_UNROLL=1), both,
-# the chunks' coordinates beside their indices (JAXEVAL_WALK_COORDS=1: three arrays; 2: one [C * K, 4] array, one
-# 16-byte load per entry; 2 unrolled; every variant cross-lowers to Triton in the CPU tests); then the
-# default over all 177 with its winners against session 18's brute64 rows. Each arm's whole log comes back
-# (d1_q4_NAME.log), and after the default a profile of its warm pass (profile_d1.py). Session 20's CPU model
-# (walk_lanes.py) puts certified re-use at 1.3-1.6x fewer program rounds of the walk kernel (PERFORMANCE.md).
+# Prepared in session 19 for the next device session, extended in session 20 (no device time then; ~7 min): the walk
+# engine's untried arms on every fourth of the 177 objects (host draws, batch 32, warm pass), back to back with the
+# default and the bounded kernel: certified re-use (JAXEVAL_WALK_CERTIFY=1; since session 20 its uncertified points
+# compacted to the front of the launch), the chunk scan unrolled (JAXEVAL_WALK_UNROLL=1), the chunks' coordinates
+# packed beside their indices (JAXEVAL_WALK_COORDS=2: one 16-byte load per entry), both, lanes that walk 4 or 8
+# queries one after another (JAXEVAL_WALK_REFILL), refill with packed coordinates. Every variant cross-lowers to
+# Triton in the CPU tests (test_nn_walk.py). After the default: a profile of its warm pass (profile_d1.py: the walk
+# kernel's share of device time). Each arm's whole log comes back (d1_q4_NAME.log); run_s20b.sh then runs the default
+# and the best arm over all 177. Session 20's CPU model (walk_lanes.py, PERFORMANCE.md) puts certified re-use at
+# 1.3-1.6x fewer program rounds of the walk kernel and refill 4 / 8 at 1.25x / 1.4x.
 cd "$(dirname "$0")/../../.."
 . jaxeval/bench/device_runs/env.sh
 nvidia-smi --query-gpu=name --format=csv,noheader | head -1
@@ -25,10 +26,10 @@ timeout 120 python3 jaxeval/bench/device_runs/profile_d1.py $O/profile_d1.json 0
 head -32 $O/profile_d1.log
 arm q4_walk_cert 0:177:4 JAXEVAL_WALK_CERTIFY=1
 arm q4_walk_unroll 0:177:4 JAXEVAL_WALK_UNROLL=1
-arm q4_walk_cert_unroll 0:177:4 JAXEVAL_WALK_CERTIFY=1 JAXEVAL_WALK_UNROLL=1
-arm q4_walk_coords 0:177:4 JAXEVAL_WALK_COORDS=1
 arm q4_walk_coords4 0:177:4 JAXEVAL_WALK_COORDS=2
 arm q4_walk_coords4_unroll 0:177:4 JAXEVAL_WALK_COORDS=2 JAXEVAL_WALK_UNROLL=1
+arm q4_walk_refill4 0:177:4 JAXEVAL_WALK_REFILL=4
+arm q4_walk_refill8 0:177:4 JAXEVAL_WALK_REFILL=8
+arm q4_walk_refill4_coords4 0:177:4 JAXEVAL_WALK_REFILL=4 JAXEVAL_WALK_COORDS=2
 arm q4_pallas 0:177:4 JAXEVAL_AUTO_EXHAUSTIVE_NN=pallas
-T_ARM=150 arm all_walk 0:177 JAXEVAL_AUTO_EXHAUSTIVE_NN=walk
 log done
