@@ -36,6 +36,15 @@ def test_every_group_default_file_equals_its_dataclass(name):
         assert getattr(load(cls, _yaml(off), name), "enabled", False) is False
 
 
+def test_occlusion_group_defaults_build_the_kernel_defaults():
+    """A library caller's ``D4Config()`` (``occlusion.evaluate_objects``' default) is the D4 the CLI runs
+    with conf/occlusion/default.yaml: one set of defaults, not two."""
+    from jaxeval.metrics.occlusion import D4Config, OcclusionConfig
+
+    built, _ = OcclusionConfig().build()
+    assert built == D4Config(), (built, D4Config())
+
+
 def test_top_level_defaults_equal_run_config():
     d = yaml.safe_load((CONF / "config.yaml").read_text())
     top = {k: v for k, v in d.items() if k in RunConfig.__dataclass_fields__}
