@@ -7,8 +7,9 @@
 # queries one after another (JAXEVAL_WALK_REFILL), refill with packed coordinates. Every variant cross-lowers to
 # Triton in the CPU tests (test_nn_walk.py). After the default: a profile of its warm pass (profile_d1.py: the walk
 # kernel's share of device time). Each arm's whole log comes back (d1_q4_NAME.log); run_s20b.sh then runs the default
-# and the best arm over all 177. Session 20's CPU model (walk_lanes.py, PERFORMANCE.md) puts certified re-use at
-# 1.3-1.6x fewer program rounds of the walk kernel and refill 4 / 8 at 1.25x / 1.4x.
+# and the best arm over all 177. The CPU model (walk_lanes.py, PERFORMANCE.md "Sessions 20-21", vmap of four objects)
+# puts certified re-use at 1.31-1.47x fewer program rounds of the walk kernel than the default and refill 4 / 8 at
+# 1.26x / 1.37x. Ten arms of ~50 s: near the call's 600 s; each arm's rows come back as it finishes.
 cd "$(dirname "$0")/../../.."
 . jaxeval/bench/device_runs/env.sh
 nvidia-smi --query-gpu=name --format=csv,noheader | head -1
