@@ -3,6 +3,7 @@ scipy exhaustive reference of the same procedure (tests/reference.py), on real Y
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import jax
 import jax.numpy as jnp
@@ -230,11 +231,34 @@ def test_walk_engine_equals_the_brute_force_engine(ycb):
         np.testing.assert_array_equal(np.asarray(fallback[k]), np.asarray(brute[k]))
 
 
+def test_fused_fit_equals_the_dot_fit(ycb):
+    """The walk engine's fit without dots (``kabsch``/``_move`` with ``fused``, A.FUSED_FIT) recovers a known
+    rigid transform of a real YCB cloud as the dot version does, and both agree within float32 rounding
+    on a weighted fit to another sample set (the correspondences of an ICP step)."""
+    g, r, _ = _case(ycb, "025_mug", "noisy", 400)
+    src = jnp.asarray(r - r.mean(0), jnp.float32)
+    rot = A.quat_to_matrix(jnp.asarray([0.3, -0.5, 0.6, 0.55], jnp.float32) / np.linalg.norm([0.3, -0.5, 0.6, 0.55]))
+    t = jnp.asarray([0.01, -0.02, 0.005], jnp.float32)
+    w = jnp.asarray((np.arange(400) % 7 != 0).astype(np.float32))  # some points masked out
+    for fused in (False, True):
+        r_, t_ = A.kabsch(src, src @ rot.T + t, w, fused)
+        np.testing.assert_allclose(np.asarray(r_), np.asarray(rot), atol=2e-6)
+        np.testing.assert_allclose(np.asarray(t_), np.asarray(t), atol=2e-7)
+    tgt = jnp.asarray(g - g.mean(0), jnp.float32)
+    dot, fus = A.kabsch(src, tgt, w), A.kabsch(src, tgt, w, True)
+    np.testing.assert_allclose(np.asarray(fus[0]), np.asarray(dot[0]), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(fus[1]), np.asarray(dot[1]), atol=1e-7)
+    rs, ts = jnp.stack([rot, dot[0]]), jnp.stack([t, dot[1]])
+    np.testing.assert_allclose(np.asarray(A._move(src, rs, ts, True)), np.asarray(A._move(src, rs, ts)), atol=1e-7)
+
+
 def test_walk_engine_under_vmap_equals_one_object_at_a_time(ycb):
     """vmapped over objects (as ``accuracy.score_kernel`` batches them) the walk engine gives each object's
-    own results bitwise, though its loops then run to the longest object's count: the walk skips the
-    points of converged starts and of blocks past an object's own count (``inactive``); known answer:
-    such skips are counted, so fewer points are searched than point-iterations run."""
+    own results and search counts bitwise, though its loops then run to the longest object's count: the
+    walk skips the points of converged starts and of blocks past an object's own count (``inactive``);
+    known answer: such skips are counted, so fewer points are searched than point-iterations run. Under
+    the named axis (``A.OBJECTS``) the loops' trip counts are uniform (``A.uniform_trips``), so the
+    compiled program selects no [B, starts, n] neighbour indices between trips (an unnamed vmap does)."""
     from jaxeval.geometry import nn_walk as NW
 
     cases = [_case(ycb, name, "noisy", 400) for name in ("011_banana", "025_mug")]
@@ -246,11 +270,14 @@ def test_walk_engine_under_vmap_equals_one_object_at_a_time(ycb):
     graphs = jax.tree_util.tree_map(jnp.asarray, NW.build_many([np.asarray(x) for x in tgt], [np.ones(400, bool)] * 2))
     fn = lambda a, b_, gr: A.icp_exhaustive_device(a, m, b_, m, r0, t0, 60, REL_TOL, "walk", block=5,  # noqa: E731
                                                    with_stats=True, graph=gr)
-    both = jax.jit(jax.vmap(fn))(src, tgt, graphs)
+    compiled = jax.jit(jax.vmap(fn, axis_name=A.OBJECTS)).lower(src, tgt, graphs).compile()
+    if A.UNIFORM_TRIPS:
+        assert not re.findall(r"= s32\[2,15,400\]\S* select\(", compiled.as_text())  # 12 starts in blocks of 5
+    both = compiled(src, tgt, graphs)
     iters = []
     for i in range(2):
         one = jax.jit(fn)(src[i], tgt[i], jax.tree_util.tree_map(lambda x: x[i], graphs))
-        for k in range(4):
+        for k in range(7):
             np.testing.assert_array_equal(np.asarray(both[k][i]), np.asarray(one[k]))
         assert float(one[6]) < float(one[4])  # converged starts inside live blocks were not walked
         iters.append(np.asarray(one[3]))

@@ -46,6 +46,29 @@ HI = jax.lax.Precision.HIGHEST
 # JAXEVAL_AUTO_EXHAUSTIVE_NN=brute|grid|pallas|walk overrides
 AUTO_EXHAUSTIVE_ACCELERATOR = os.environ.get("JAXEVAL_AUTO_EXHAUSTIVE_NN") or None
 
+# The name of the vmap axis over objects (``align``, ``accuracy.score_kernel``). Under a vmap with a batched
+# predicate, a while loop runs every object until the last one is done and selects, on every trip, the
+# whole carry between each object's new and old state (JAX's batching rule): in the exhaustive engine that
+# is the [B, 512, n] neighbour indices once per block of starts (an H100 profile of the D1 pass, session
+# 22: ~12% of device time in that select). ``uniform_trips`` gives the loops one trip count for the named
+# axis instead; an object's trips past its own count change nothing (its blocks are inactive, its done
+# starts keep their state), so the results are the same, bit for bit. JAXEVAL_UNIFORM_TRIPS=0: the select.
+OBJECTS = "objects"
+UNIFORM_TRIPS = os.environ.get("JAXEVAL_UNIFORM_TRIPS", "1") != "0"
+
+
+def uniform_trips(n):
+    """``n`` (an int32 trip count, or a bool "go on") as its maximum over the vmap axis ``OBJECTS`` when
+    traced under it, else ``n`` unchanged (no such axis: nothing to make uniform)."""
+    if not UNIFORM_TRIPS:
+        return n
+    try:
+        if n.dtype == jnp.bool_:
+            return jax.lax.pmax(n.astype(jnp.int32), OBJECTS) > 0
+        return jax.lax.pmax(n, OBJECTS)
+    except NameError:  # not under a vmap named OBJECTS
+        return n
+
 
 @dataclasses.dataclass(frozen=True)
 class Stage:
@@ -155,13 +178,18 @@ def scale_from_sigmas(sg, sr):
     return jnp.sort(ratio)[1]
 
 
-def kabsch(src, tgt, w):
+def kabsch(src, tgt, w, fused: bool = False):
     """Weighted rigid fit without scale or reflection: argmin sum w |R src + t - tgt|^2.
-    src, tgt: [N, 3]; w: [N] -> (R [3, 3], t [3])."""
+    src, tgt: [N, 3]; w: [N] -> (R [3, 3], t [3]). ``fused``: the cross-covariance as products and one
+    sum over N instead of a dot (XLA then fuses ``tgt``'s gather into the sum instead of writing the
+    gathered points out for a matrix multiply; the same value up to float32 rounding)."""
     wsum = jnp.maximum(jnp.sum(w), 1e-12)
     cs = jnp.sum(src * w[:, None], 0) / wsum
     ct = jnp.sum(tgt * w[:, None], 0) / wsum
-    h = jnp.einsum("ni,nj->ij", (src - cs) * w[:, None], tgt - ct, precision=HI)
+    if fused:
+        h = jnp.sum(((src - cs) * w[:, None])[:, :, None] * (tgt - ct)[:, None, :], 0)
+    else:
+        h = jnp.einsum("ni,nj->ij", (src - cs) * w[:, None], tgt - ct, precision=HI)
     u, _, vt = jnp.linalg.svd(h)
     d = jnp.sign(jnp.linalg.det(jnp.matmul(vt.T, u.T, precision=HI)))
     d = jnp.where(d == 0, 1.0, d)
@@ -177,8 +205,12 @@ def _correspond(src, src_mask, tgt, tgt_mask, r, t, tile, nn_method: str = "auto
     return idx, _rmse(moved, tgt, idx, src_mask)
 
 
-def _move(src, r, t):
-    """[S, N, 3] source points under each start's transform."""
+def _move(src, r, t, fused: bool = False):
+    """[S, N, 3] source points under each start's transform. ``fused``: as products and sums over the
+    three coordinates instead of a dot (XLA computes them inside their consumers, in the consumers'
+    layout, instead of a matrix multiply's [N, S * 3] output; the same value up to float32 rounding)."""
+    if fused:
+        return jnp.sum(r[:, None, :, :] * src[None, :, None, :], -1) + t[:, None, :]
     return jnp.einsum("sij,nj->sni", r, src, precision=HI) + t[:, None, :]
 
 
@@ -188,11 +220,11 @@ def _rmse(moved, tgt, idx, src_mask):
     return safe_sqrt(jnp.sum(d2 * w, -1) / jnp.maximum(jnp.sum(w), 1.0))
 
 
-def _fit(src, src_mask, tgt, idx):
-    """Kabsch update of every start from its correspondences idx [S, N]."""
+def _fit(src, src_mask, tgt, idx, fused: bool = False):
+    """Kabsch update of every start from its correspondences idx [S, N] (``fused``: ``kabsch``'s)."""
     w = src_mask.astype(src.dtype)
-    r, t = jax.vmap(lambda i: kabsch(src, tgt[i], w))(idx)
-    return r, t, _move(src, r, t)
+    r, t = jax.vmap(lambda i: kabsch(src, tgt[i], w, fused))(idx)
+    return r, t, _move(src, r, t, fused)
 
 
 def _accept(state, r_new, t_new, idx_new, rmse_new, rel_tol):
@@ -266,7 +298,7 @@ def icp(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float, ti
     moved = _move(src, r0, t0)
     idx = _nn_all(moved, tgt, tgt_mask, tile, nn_method, None, prepared)
     state = _start_state(r0, t0, idx, _rmse(moved, tgt, idx, src_mask))
-    state = jax.lax.while_loop(lambda st: (st[0] < max_iters) & ~jnp.all(st[5]), body, state)
+    state = jax.lax.while_loop(lambda st: (st[0] < max_iters) & uniform_trips(~jnp.all(st[5])), body, state)
     _, r, t, _, rmse, _, iters = state
     return r, t, rmse, iters
 
@@ -582,7 +614,8 @@ def _bounded_rows(src, src_mask, tgt, tgt_mask, search=None, certify: bool = Fal
 WALK_SEEDS = 128
 
 
-def _walk_rows(src, src_mask, tgt, tgt_mask, graph, certify: bool = False, method: str = "auto"):
+def _walk_rows(src, src_mask, tgt, tgt_mask, graph, certify: bool = False, method: str = "auto",
+               ordered: bool = False):
     """The exhaustive engine's neighbour search by the target's Delaunay walk (``nn_walk``): ``rows``
     as ``_bounded_rows``. Each query walks from its previous neighbour; a first search walks from the
     nearest of ``WALK_SEEDS`` farthest-point samples of the target (found by a chunked brute force).
@@ -591,30 +624,32 @@ def _walk_rows(src, src_mask, tgt, tgt_mask, graph, certify: bool = False, metho
     (per start, in that order: where each point was last walked [B, n, 3] and its ``nn_walk.margin``
     [B, n]) lets a point that moved less than its margin keep its neighbour unwalked (the same
     neighbour: ``nn_walk.certified``); the points left are compacted, in order, to the front of the
-    launch, so a Pallas program holds only points to walk or none."""
+    launch, so a Pallas program holds only points to walk or none. ``ordered``: ``src`` is in that order
+    already (the engine sorted it once, ``WALK_PREORDER``), so the launches permute nothing."""
     from . import nn_bounded as NB
     from . import nn_walk as NW
 
     n = src.shape[0]
-    order = NB.spatial_order(src, src_mask)
-    inv = jnp.argsort(order)
+    order = None if ordered else NB.spatial_order(src, src_mask)
+    inv = None if ordered else jnp.argsort(order)
+    perm = (lambda x: x) if ordered else (lambda x: x[:, order])  # noqa: E731  [B, n, ...] into the walk's order
     k = graph.table.shape[-1]
     seeds = farthest_point_sampling(jax.lax.stop_gradient(tgt), tgt_mask, min(WALK_SEEDS, tgt.shape[0]),
                                     jnp.argmax(tgt_mask).astype(jnp.int32))
     rep = jax.lax.stop_gradient(tgt)[seeds].astype(jnp.float32)
     r2 = jnp.where(tgt_mask[seeds], jnp.sum(rep * rep, -1), jnp.inf)
-    w = src_mask[order].astype(jnp.float32)
+    w = (src_mask if ordered else src_mask[order]).astype(jnp.float32)
 
     def seed(q):  # [3] -> the nearest seed's target index
         return seeds[jnp.argmin(r2 - 2.0 * jnp.dot(rep, q, precision=HI))]
 
     def rows(moved, prev=None, memo=None, inactive=None):
         b = moved.shape[0]
-        q = jax.lax.stop_gradient(moved[:, order]).reshape(-1, 3).astype(jnp.float32)
+        q = jax.lax.stop_gradient(perm(moved)).reshape(-1, 3).astype(jnp.float32)
         if prev is None:
             p = jax.lax.map(seed, q, batch_size=min(8192, q.shape[0])).astype(jnp.int32)
         else:
-            p = prev[:, order].reshape(-1)
+            p = perm(prev).reshape(-1)
         skip = None if inactive is None else jnp.repeat(inactive, n)  # whole starts: whole programs
         if certify and memo is not None:
             cert = NW.certified(q, memo[0].reshape(-1, 3), memo[1].reshape(-1))
@@ -638,13 +673,24 @@ def _walk_rows(src, src_mask, tgt, tgt_mask, graph, certify: bool = False, metho
                 sk = skip.reshape(b, n)
                 at, keep = jnp.where(sk[..., None], memo[0], at), jnp.where(sk, memo[1], keep)
             new_memo = (at, keep)
-        return idx.reshape(b, n)[:, inv], evaluated, searched, new_memo
+        idx = idx.reshape(b, n)
+        return idx if ordered else idx[:, inv], evaluated, searched, new_memo
 
     return rows
 
 
 # the walk engine's certified re-use (nn_walk.certified): off until a GPU measures it
 WALK_CERTIFY = os.environ.get("JAXEVAL_WALK_CERTIFY", "0") == "1"
+# the walk engine sorts the source points into the walk's Morton order once per alignment (True), so no
+# launch permutes its queries and neighbours (three gathers of a block's [64, n] points each); the results
+# equal the per-launch order's up to the float32 rounding of the fit's sums over points (another order).
+# JAXEVAL_WALK_PREORDER=0: the per-launch permutation (session 21's engine, for A/B benchmarks)
+WALK_PREORDER = os.environ.get("JAXEVAL_WALK_PREORDER", "1") != "0"
+# the exhaustive device engine's fit and moves without dots (``kabsch``/``_move`` ``fused``): on an H100 the
+# dots' [B, n, 64 * 3] outputs were written out and transposed for the walk and the RMSE (session 22's
+# profile); JAXEVAL_FUSED_FIT=0: the dots (for A/B benchmarks). Only the walk engine (nn_method="walk")
+# fuses: the other searches keep the float32 step of the host engine's pykdtree path, bit for bit.
+FUSED_FIT = os.environ.get("JAXEVAL_FUSED_FIT", "1") != "0"
 
 
 # the device engine's search with nn_method="pallas": the bounded kernel (True) or the plain fused brute
@@ -690,10 +736,18 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
     if nn_method == "walk" and graph is None and any(isinstance(a, jax.core.Tracer) for a in (tgt, tgt_mask)):
         nn_method = single_method(nn_method)  # traced without the host's graph: the bounded kernel / brute force
     bounded = (nn_method == "pallas" and PALLAS_BOUNDED) or count_bounded
+    fused = FUSED_FIT and nn_method == "walk"  # the other searches keep the host tree path's float32 step
     if nn_method == "walk":
         bounded = True  # its candidates are counted
         certify = WALK_CERTIFY if certify is None else certify
-        nn_rows = _walk_rows(src, src_mask, tgt, tgt_mask, _walk_graph(tgt, tgt_mask, graph), certify)
+        if WALK_PREORDER:  # the points' order is the engine's own: nothing outside it sees point indices
+            from . import nn_bounded as NB
+
+            morton = NB.spatial_order(src, src_mask)
+            src, src_mask = src[morton], src_mask[morton]
+            w = src_mask.astype(jnp.float32)
+        nn_rows = _walk_rows(src, src_mask, tgt, tgt_mask, _walk_graph(tgt, tgt_mask, graph), certify,
+                             ordered=WALK_PREORDER)
     elif bounded:
         certify = PALLAS_CERTIFY if certify is None else certify
         other = None if nn_method == "pallas" and PALLAS_BOUNDED else device_searcher(tgt, tgt_mask, nn_method, tile)
@@ -707,7 +761,7 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
 
     def first(blk):  # initial correspondences of one block of starts
         rr, tt = blk
-        moved = _move(src, rr, tt)
+        moved = _move(src, rr, tt, fused)
         idx, ev, sr, memo = nn_rows(moved)
         return idx, _rmse(moved, tgt, idx, src_mask), ev, sr, memo
 
@@ -725,7 +779,7 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
         st, order, cnt, memo, n_blocks = carry
         k, r, t, idx, rmse, done, iters = st
         ids = jax.lax.dynamic_slice(order, (j * b,), (b,))
-        r_new, t_new, moved = _fit(src, src_mask, tgt, idx[ids])
+        r_new, t_new, moved = _fit(src, src_mask, tgt, idx[ids], fused)
         sub_memo = None if memo is None else jax.tree_util.tree_map(lambda x: x[ids], memo)
         # starts whose step _accept discards: converged ones, and under vmap (another object's longer loop)
         # every start of a block past this object's own count; the walk skips their points (the same results)
@@ -738,17 +792,19 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
                                                            _rmse(moved, tgt, idx_new, src_mask), rel_tol)
         st = (k, r.at[ids].set(r_s), t.at[ids].set(t_s), idx.at[ids].set(idx_s), rmse.at[ids].set(rmse_s),
               done.at[ids].set(done_s), iters.at[ids].set(it_s))
-        return st, order, cnt + jnp.stack([jnp.sum(w) * b, ev, sr]), memo, n_blocks
+        own = (j < n_blocks).astype(jnp.float32)  # 0: a trip past this object's own blocks (uniform_trips)
+        return st, order, cnt + own * jnp.stack([jnp.sum(w) * b, ev, sr]), memo, n_blocks
 
     def step(carry):
         st, cnt, memo = carry
         done = st[5]
         order = jnp.argsort(done, stable=True).astype(jnp.int32)  # live starts first
         n_blocks = (jnp.sum(~done) + b - 1) // b
-        st, _, cnt, memo, _ = jax.lax.fori_loop(0, n_blocks, one_block, (st, order, cnt, memo, n_blocks))
+        st, _, cnt, memo, _ = jax.lax.fori_loop(0, uniform_trips(n_blocks), one_block,
+                                                (st, order, cnt, memo, n_blocks))
         return (st[0] + 1,) + st[1:], cnt, memo
 
-    state, counts, _ = jax.lax.while_loop(lambda c: (c[0][0] < max_iters) & ~jnp.all(c[0][5]), step,
+    state, counts, _ = jax.lax.while_loop(lambda c: (c[0][0] < max_iters) & uniform_trips(~jnp.all(c[0][5])), step,
                                           (state, counts, memo))
     _, r, t, _, rmse, _, iters = state
     out = r[:s_], t[:s_], rmse[:s_], iters[:s_]
@@ -921,6 +977,6 @@ def align(rec, rec_mask, gt, gt_mask, rec_vertices=None, rec_vertex_mask=None, g
     args = (rec, rec_mask, gt, gt_mask, rec_vertices, rec_vertex_mask, gt_vertices, gt_vertex_mask)
     cfg = config.resolved(traced=isinstance(rec, jax.core.Tracer))
     if cfg.loop == "device":
-        return jax.vmap(lambda *a: align_single(*a, config=cfg))(*args)
+        return jax.vmap(lambda *a: align_single(*a, config=cfg), axis_name=OBJECTS)(*args)
     items = [align_single(*[None if a is None else a[b] for a in args], config=cfg) for b in range(rec.shape[0])]
     return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *items)

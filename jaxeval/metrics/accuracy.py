@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry.align import AlignConfig, align_single, pca_sigmas, scale_from_sigmas
+from ..geometry.align import OBJECTS, AlignConfig, align_single, pca_sigmas, scale_from_sigmas
 from ..geometry.chamfer import chamfer_single
 from ..geometry.sampling import farthest_point_sampling, sample_surface_single
 from ..config import field
@@ -117,7 +117,8 @@ def score_kernel(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_val
     (Chamfer family, alignment, ``sample_ok``). ``gt_graph``: the ground truths' ``nn_walk.Graph``
     ([B, ...] leaves) for the walk engine (``nn_method="walk"``), else None."""
     fn = lambda *a: _score_single(*a[:8], cfg=cfg, gt_graph=a[8])  # noqa: E731
-    return jax.vmap(fn)(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_sigmas, gt_graph)
+    return jax.vmap(fn, axis_name=OBJECTS)(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid,
+                                           gt_sigmas, gt_graph)
 
 
 def _shard_map(fn, mesh, spec):
@@ -138,7 +139,8 @@ def score_kernel_sharded(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals
     multiple of the device count. Items are independent, so the results equal the one-device run."""
     from jax.sharding import PartitionSpec as P
 
-    fn = lambda *a: jax.vmap(lambda *b: _score_single(*b[:8], cfg=cfg, gt_graph=b[8]))(*a)  # noqa: E731
+    one = lambda *b: _score_single(*b[:8], cfg=cfg, gt_graph=b[8])  # noqa: E731
+    fn = lambda *a: jax.vmap(one, axis_name=OBJECTS)(*a)  # noqa: E731
     return _shard_map(fn, mesh, P("batch"))(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid,
                                             gt_sigmas, gt_graph)
 
