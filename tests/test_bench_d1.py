@@ -270,3 +270,24 @@ def test_reference_part_scores_the_pipelines_own_draws(tmp_path, shared_data):
         assert r["reference"] in r["times"] and engine in r["reference"]
     np.testing.assert_allclose(runs["brute64"]["brute64_vs_jaxeval_cd_rel"], runs["scipy"]["scipy_vs_jaxeval_cd_rel"],
                                rtol=1e-4, atol=1e-12)
+
+
+def test_protocol_set_builds_only_the_items_read(shared_data):
+    """Item k of the protocol set is mesh k % 21 under probe (k // 21) % 6 with probe seed k // 126, built on
+    first access and only then (a slice of the 177 builds its own probes); it equals the probe built on its
+    own, and the meshes come back as copies (a caller's edit cannot reach the next load)."""
+    from jaxeval.datasets.base import ObjectRecord, Scene
+    from jaxeval.datasets.probes import make_probe
+
+    models = P.load_models(shared_data / "ycb_models")
+    names = sorted(models)
+    items = P.protocol_set(models, 177)
+    assert len(items) == 177 and items.object_ids() == names and not items._built
+    it = items[152]  # mesh 5 under probe 1 (noisy: seeded noise), seed 1
+    assert (it.object_id, it.probe, it.seed) == (names[152 % 21], P.PROBE_ORDER[(152 // 21) % 6], 1) == (names[5], "noisy", 1)
+    assert items[-25] is it and list(items._built) == [152]
+    alone = make_probe("noisy", seed=1).reconstruct(Scene("ycb", None, []), ObjectRecord(names[5]), models[names[5]])
+    np.testing.assert_array_equal(np.asarray(it.rec.vertices), np.asarray(alone.vertices))
+    models[names[0]].vertices[0] += 1.0
+    again = P.load_models(shared_data / "ycb_models")[names[0]]
+    assert not np.array_equal(again.vertices[0], models[names[0]].vertices[0])

@@ -403,7 +403,7 @@ def bench_d1(args) -> dict:
     if args.items:  # a slice of the set, e.g. 0:177:4, with the whole set's samples (winners comparable)
         if args.ref_objects or args.check_exhaustive or args.exhaustive_from or args.naive:
             raise SystemExit("--items compares winners only (no --ref-objects, --check-exhaustive, --exhaustive-from, --naive)")
-        gt_seeds = {g: i for i, g in enumerate(sorted({it.object_id for it in items}))}
+        gt_seeds = {g: i for i, g in enumerate(items.object_ids())}
         positions = P.parse_positions(args.items, len(items))
         items = [items[k] for k in positions]
     t_prep = time.perf_counter() - t0

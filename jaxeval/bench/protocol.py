@@ -9,6 +9,7 @@ bucket; ``host_draws``: the same procedure in numpy, the same numbers on every m
 """
 from __future__ import annotations
 
+import collections.abc
 import dataclasses
 import math
 import time
@@ -28,18 +29,27 @@ def default_models() -> Path:
     return Path(__file__).resolve().parents[2].parent / "shared" / "data" / "ycb_models"
 
 
+_LOADED: dict = {}  # load_models' parsed meshes by (folder or file, mtime), copied out on every call
+
+
 def load_models(path) -> dict:
     """{name: trimesh} from a ycb_models folder (``*/nontextured.ply``) or an .npz of
-    ``<name>/v`` float32 vertices and ``<name>/f`` int32 faces (the same meshes, smaller to carry)."""
+    ``<name>/v`` float32 vertices and ``<name>/f`` int32 faces (the same meshes, smaller to carry).
+    Parsed once per process (the 21 ASCII PLYs take ~1.5 s); each call gets its own copies."""
     import trimesh
 
     path = Path(path)
-    if path.suffix == ".npz":
-        z = np.load(path)
-        names = sorted({k.split("/")[0] for k in z.files})
-        return {n: trimesh.Trimesh(z[f"{n}/v"].astype(np.float64), z[f"{n}/f"].astype(np.int64), process=False)
-                for n in names}
-    return {p.parent.name: trimesh.load(p, process=False) for p in sorted(path.glob("*/nontextured.ply"))}
+    key = (str(path.resolve()), path.stat().st_mtime_ns if path.exists() else None)
+    if key not in _LOADED:
+        if path.suffix == ".npz":
+            z = np.load(path)
+            names = sorted({k.split("/")[0] for k in z.files})
+            _LOADED[key] = {n: trimesh.Trimesh(z[f"{n}/v"].astype(np.float64), z[f"{n}/f"].astype(np.int64),
+                                               process=False) for n in names}
+        else:
+            _LOADED[key] = {p.parent.name: trimesh.load(p, process=False)
+                            for p in sorted(path.glob("*/nontextured.ply"))}
+    return {n: m.copy() for n, m in _LOADED[key].items()}
 
 
 @dataclasses.dataclass
@@ -51,20 +61,44 @@ class Item:
     rec: object
 
 
-def protocol_set(models: dict, n: int = 177) -> list[Item]:
-    from ..datasets.base import ObjectRecord, Scene
-    from ..datasets.probes import make_probe
+class ProtocolSet(collections.abc.Sequence):
+    """The n protocol items, each built on first access: item k depends on k alone (its mesh, probe and
+    probe seed), so a slice of the 177 (``--items``, a reference row) builds only its own probes."""
 
-    names = sorted(models)
-    scene = Scene("ycb", None, [])
-    items = []
-    for k in range(n):
-        name = names[k % len(names)]
-        probe = PROBE_ORDER[(k // len(names)) % len(PROBE_ORDER)]
-        seed = k // (len(names) * len(PROBE_ORDER))
-        rec = make_probe(probe, seed=seed).reconstruct(scene, ObjectRecord(name), models[name])
-        items.append(Item(name, probe, seed, models[name], rec))
-    return items
+    def __init__(self, models: dict, n: int):
+        self.models, self.names, self.n, self._built = models, sorted(models), n, {}
+
+    def __len__(self) -> int:
+        return self.n
+
+    def spec(self, k: int) -> tuple[str, str, int]:
+        """Item k's (object_id, probe, probe seed)."""
+        m = len(self.names)
+        return self.names[k % m], PROBE_ORDER[(k // m) % len(PROBE_ORDER)], k // (m * len(PROBE_ORDER))
+
+    def object_ids(self) -> list[str]:
+        """The distinct ground truths of the set, sorted (no probe is built)."""
+        return sorted({self.spec(k)[0] for k in range(self.n)})
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [self[i] for i in range(self.n)[k]]
+        k = range(self.n)[k]  # negative positions; IndexError past the end
+        if k not in self._built:
+            from ..datasets.base import ObjectRecord, Scene
+            from ..datasets.probes import make_probe
+
+            name, probe, seed = self.spec(k)
+            rec = make_probe(probe, seed=seed).reconstruct(Scene("ycb", None, []), ObjectRecord(name),
+                                                            self.models[name])
+            self._built[k] = Item(name, probe, seed, self.models[name], rec)
+        return self._built[k]
+
+
+def protocol_set(models: dict, n: int = 177) -> ProtocolSet:
+    """Object k of n: YCB mesh ``k % 21`` under probe ``PROBE_ORDER[(k // 21) % 6]``, probe seed ``k // 126``
+    (module docstring), as a sequence of ``Item`` built on access."""
+    return ProtocolSet(models, n)
 
 
 def parse_positions(spec: str, n: int) -> list[int]:

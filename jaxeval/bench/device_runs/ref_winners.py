@@ -50,7 +50,7 @@ def setting(points: int, starts: int, max_iters: int, objects: int = 177):
     ``sample_drift.py``'s draws; None when unset: this backend's)."""
     models = _models(os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))
     items = P.protocol_set(models, objects)
-    gt_rank = {g: i for i, g in enumerate(sorted({it.object_id for it in items}))}
+    gt_rank = {g: i for i, g in enumerate(items.object_ids())}
     cfg = accuracy.D1Config(n_points=points, align=A.AlignConfig(n_starts=starts, stages=(A.Stage(0, 0, max_iters, 1),)))
     src = os.environ.get("JAXEVAL_REF_SAMPLES", "")
     drawn = "host" if src == "host" else (np.load(src) if src else None)
