@@ -10,6 +10,8 @@
 # and the best arm over all 177. The CPU model (walk_lanes.py, PERFORMANCE.md "Sessions 20-21", vmap of four objects)
 # puts certified re-use at 1.31-1.47x fewer program rounds of the walk kernel than the default and refill 4 / 8 at
 # 1.26x / 1.37x. Ten arms of ~50 s: near the call's 600 s; each arm's rows come back as it finishes.
+# Run in session 22 (one H100, results/2026-12-25-h100-s22/call1): no arm beat the default (unroll 1.01x, coords 1.02x,
+# refill 4 / 8 0.45x, certified re-use 0.48x, the bounded kernel 0.45x); PERFORMANCE.md "Session 22".
 cd "$(dirname "$0")/../../.."
 . jaxeval/bench/device_runs/env.sh
 nvidia-smi --query-gpu=name --format=csv,noheader | head -1
