@@ -127,7 +127,8 @@ def align(rec, gt, rec_vertices=None, gt_vertices=None,
           config: _align.AlignConfig = _align.AlignConfig()) -> _align.Alignment:
     """Similarity alignment y = s R x + t of reconstruction samples to ground-truth samples, batched [B]:
     PCA scale (from vertices when given, else from the samples), super-Fibonacci starts, ICP from all
-    starts (coarse-to-fine per ``config``), winner by lowest RMSE. Returns Alignment(scale [B],
+    starts (by default every start at full resolution to convergence, the paper's procedure;
+    ``AlignConfig.coarse_to_fine()`` for the pruned schedule), winner by lowest RMSE. Returns Alignment(scale [B],
     rotation [B, 3, 3], translation [B, 3], rmse [B], start [B], iters [B]).
 
     Traceable inside the caller's jit/vmap/grad (nearest neighbours then by brute force, the GPU

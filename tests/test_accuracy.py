@@ -24,7 +24,9 @@ def d1_of(gt, rec, cfg: accuracy.D1Config, seed: int = 0) -> dict:
     return accuracy.columns(out, 0, cfg)
 
 
-CFG = accuracy.D1Config(n_points=10_000, align=AlignConfig(n_starts=64))
+# the pruned schedule, named (the metric's scoring at the protocol's sampling is what these tests check; the
+# exhaustive procedure's winners: test_align_exact.py)
+CFG = accuracy.D1Config(n_points=10_000, align=AlignConfig.coarse_to_fine(n_starts=64))
 
 
 @pytest.mark.parametrize("name", ["006_mustard_bottle", pytest.param("025_mug", marks=pytest.mark.slow)])
@@ -58,7 +60,7 @@ def test_instantmesh_mustard_scores_plausibly(ycb, shared_data):
     rec = load_mesh(shared_data / "recon_samples" / "instantmesh_mustard" / "mustard.obj")
     assert mesh_problem(rec) is None
     assert any(f.startswith("rec_components_") for f in mesh_flags(rec, "rec"))  # 22 floating bits
-    row = d1_of(gt, rec, accuracy.D1Config(align=AlignConfig(n_starts=128)))
+    row = d1_of(gt, rec, accuracy.D1Config(align=AlignConfig.coarse_to_fine(n_starts=128)))
     # a real single-view reconstruction of a mustard bottle: a few millimetres, not centimetres
     assert 0.001 < row["cd"] < 0.012, row["cd"]
     assert 0.5 < row["align_scale"] * np.ptp(rec.vertices, 0).max() / np.ptp(gt.vertices, 0).max() < 2.0
@@ -69,7 +71,7 @@ def test_fps_sampling_agrees_with_area_sampling(ycb):
     """The paper's appendix: area-weighted and farthest-point sampling give similar Chamfer."""
     gt = ycb("025_mug")
     rec = make_probe("noisy", seed=0, sigma=0.002).reconstruct(SCENE, ObjectRecord("025"), gt)
-    small = accuracy.D1Config(n_points=3000, align=AlignConfig(n_starts=64))
+    small = accuracy.D1Config(n_points=3000, align=AlignConfig.coarse_to_fine(n_starts=64))
     area = d1_of(gt, rec, small)["cd"]
     fps = d1_of(gt, rec, dataclasses.replace(small, sampling="fps"))["cd"]
     assert abs(area - fps) / area < 0.25

@@ -154,9 +154,16 @@ def test_device_engines_equal_host_engine(ycb):
 
 
 def test_engine_choice_and_coarse_to_fine_is_named():
-    assert A.AlignConfig().engine_resolved() == "coarse_to_fine"
+    """The library's default is the exhaustive procedure, as the CLI's (conf/align/exhaustive.yaml builds
+    exactly ``AlignConfig()``); the pruned schedule only by name (``AlignConfig.coarse_to_fine()``, exactly
+    conf/align/coarse_to_fine.yaml)."""
+    from jaxeval.config import load
+
+    assert A.AlignConfig().engine_resolved() == "exhaustive"
+    assert A.AlignConfig.coarse_to_fine().engine_resolved() == "coarse_to_fine"
     full = A.AlignConfig(stages=(A.Stage(0, 0, 100, 1),))
     assert full.engine_resolved() == "exhaustive"  # one full-resolution stage is the exhaustive procedure
+    assert dataclasses.replace(full, stages=A.AlignConfig.coarse_to_fine().stages).engine_resolved() == "coarse_to_fine"
     assert dataclasses.replace(full, engine="coarse_to_fine").engine_resolved() == "coarse_to_fine"
     with pytest.raises(ValueError, match="engine"):
         dataclasses.replace(full, engine="fast").engine_resolved()
@@ -166,6 +173,11 @@ def test_engine_choice_and_coarse_to_fine_is_named():
     conf = Path(__file__).resolve().parents[1] / "conf"
     ex = yaml.safe_load((conf / "align" / "exhaustive.yaml").read_text())
     assert ex["engine"] == "exhaustive" and len(ex["stages"]) == 1 and ex["n_starts"] == 512
+    assert load(A.AlignConfig, ex, "align") == dataclasses.replace(A.AlignConfig(), engine="exhaustive")  # (auto: the same)
+    c2f = yaml.safe_load((conf / "align" / "coarse_to_fine.yaml").read_text())
+    assert load(A.AlignConfig, c2f, "align") == A.AlignConfig.coarse_to_fine()
+    # a schedule of several stages is the pruned one (engine auto), with coarse_to_fine's basin dedupe
+    assert A.AlignConfig(stages=A.AlignConfig.coarse_to_fine().stages).engine_resolved() == "coarse_to_fine"
     paper = (conf / "profile" / "paper.yaml").read_text()
     assert "override /align: exhaustive" in paper
 

@@ -10,7 +10,7 @@ from jaxeval.geometry.align import AlignConfig
 from jaxeval.metrics.accuracy import D1Config
 
 GB = 2 ** 30
-GPU = dataclasses.replace(D1Config(), align=AlignConfig(nn_method="pallas"))
+GPU = dataclasses.replace(D1Config(), align=AlignConfig.coarse_to_fine(nn_method="pallas"))  # the pruned schedule
 
 
 def card(total_gb: float, used_gb: float = 0.0) -> dict:

@@ -43,6 +43,14 @@ def test_occlusion_group_defaults_build_the_kernel_defaults():
 
     built, _ = OcclusionConfig().build()
     assert built == D4Config(), (built, D4Config())
+    # and with the D1 alignment the CLI hands it (conf/align/exhaustive.yaml: engine named, the same procedure)
+    from jaxeval.geometry.align import AlignConfig
+
+    cli_align = load(AlignConfig, yaml.safe_load((CONF / "align" / "exhaustive.yaml").read_text()), "align")
+    built, _ = OcclusionConfig().build(cli_align)
+    lib = D4Config()
+    assert built == dataclasses.replace(lib, masked=dataclasses.replace(
+        lib.masked, align=dataclasses.replace(lib.masked.align, engine="exhaustive"))), (built, lib)
 
 
 def test_top_level_defaults_equal_run_config():

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation as Rot
 from jaxeval.datasets import symmetry as S
 from jaxeval.geometry import masked_align as MA
 from jaxeval.geometry import visibility as V
-from jaxeval.geometry.align import align_single
+from jaxeval.geometry.align import AlignConfig, align_single
 from jaxeval.geometry.render import render_scenes
 from jaxeval.metrics import occlusion as O
 
@@ -98,12 +98,17 @@ def test_oracle_recovers_known_transform_and_meets_d4(mug_case) -> None:
     given, with D1's unmasked winner among the candidates as the runner passes it (``d1_candidate``).
     Its handle is hidden, so the visible part is nearly symmetric about the mug axis: masked ranking
     alone can miss the true basin of a complete reconstruction (similarity seeds 4 and 5: 3 and 8-25
-    deg off); the refined D1 candidate wins on the full-surface tie-break."""
+    deg off); the refined D1 candidate wins on the full-surface tie-break. D1 is the exhaustive procedure
+    from 64 starts (the library's default procedure, fewer starts for time; 0.23 deg here): the pruned
+    schedule (``AlignConfig.coarse_to_fine()``, 512 starts) ends 38.5 deg off on this input."""
     sc, m, P, code, depth, (g, gn), (r, rn) = mug_case
     s, R, t = _similarity()
     rec, recn = (r - t) @ R / s, rn @ R
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    d1 = align_single(f32(rec), jnp.ones(len(rec), bool), f32(g), jnp.ones(len(g), bool), scale=s)
+    d1 = align_single(f32(rec), jnp.ones(len(rec), bool), f32(g), jnp.ones(len(g), bool), scale=s,
+                      config=AlignConfig(n_starts=64))
+    d1_ang, _ = _errors(d1.rotation, d1.translation, d1.scale, rec, r, R)
+    assert d1_ang < 1.0, d1_ang  # D1's own winner is right: the candidate D4 should keep
     inp = O.OcclusionInput(object_id="025_mug", rec_points=rec, rec_normals=recn, gt_points=g, gt_normals=gn,
                            pose_cam=P, K=sc.K, gt_area=float(m.area), mask_code=code, scale=s, gt_depth=depth,
                            init_R=np.asarray(d1.rotation), init_t=np.asarray(d1.translation))

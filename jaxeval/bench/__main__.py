@@ -174,7 +174,7 @@ def bench_align(args) -> dict:
     names = args.object.split(",")
     probes = args.probe.split(",")
     exh = A.AlignConfig.exhaustive(args.starts, args.max_iters, 1e-5)
-    c2f = A.AlignConfig(n_starts=args.starts)
+    c2f = A.AlignConfig.coarse_to_fine(n_starts=args.starts)
     on_cpu = jax.default_backend() == "cpu"
     ref_key = "scipy float64 exhaustive (all cores)" + (" [extrapolated]" if 0 < args.ref_starts < args.starts else "")
     rows = {k: [] for k in ("jaxeval exhaustive", "jaxeval coarse-to-fine (pruned)", ref_key)
@@ -520,12 +520,15 @@ def _align_config(args):
 
     nn = {"nn_method": args.nn_method} if getattr(args, "nn_method", "auto") != "auto" else {}
     if not args.stages:
-        return A.AlignConfig(n_starts=args.starts, **nn)
+        return A.AlignConfig(n_starts=args.starts, **nn)  # the exhaustive procedure
     st = []
     for part in args.stages.split(","):
         ns, nt, it, keep = (int(x) for x in part.split(":"))
         st.append(A.Stage(ns, nt, it, keep))
-    return A.AlignConfig(n_starts=args.starts, stages=tuple(st), **nn)
+    cfg = A.AlignConfig(n_starts=args.starts, stages=tuple(st), **nn)
+    if cfg.engine_resolved() == "coarse_to_fine":  # a pruned schedule: coarse_to_fine's basin dedupe
+        cfg = A.AlignConfig.coarse_to_fine(n_starts=args.starts, stages=tuple(st), **nn)
+    return cfg
 
 
 def _report(result: dict) -> str:
@@ -583,7 +586,7 @@ def main(argv=None) -> None:
                          "x64 on this device: a GPU checks the 177 objects in minutes)")
     ap.add_argument("--naive", action="store_true", help="d1: also time the tiled XLA brute-force pipeline")
     ap.add_argument("--stages", default="", help="alignment schedule n_source:n_target:max_iters:keep,... "
-                    "(default: AlignConfig's)")
+                    "(default: AlignConfig's, the exhaustive procedure; several stages: the pruned schedule)")
     ap.add_argument("--exhaustive-from", default="", help="d1: reference per-start RMSEs from a schedule study "
                     "(same objects, samples and scales) instead of --check-exhaustive")
     ap.add_argument("--items", default="", help="d1: only these of the protocol set (a slice start:stop:step or a list 3,15,27)")

@@ -85,16 +85,14 @@ class Stage:
 
 @dataclasses.dataclass(frozen=True)
 class AlignConfig:
-    """Static alignment settings (hashable, so usable as a jit static argument)."""
+    """Static alignment settings (hashable, so usable as a jit static argument). The defaults are the
+    paper's exact procedure, as the CLI's (conf/align/exhaustive.yaml): 512 starts, each iterated at full
+    resolution to convergence; the pruned schedule only by name (``AlignConfig.coarse_to_fine()``)."""
 
     n_starts: int = 512
-    stages: tuple[Stage, ...] = (
-        Stage(n_source=64, n_target=512, max_iters=30, keep=32),
-        Stage(n_source=512, n_target=2048, max_iters=50, keep=8),
-        Stage(n_source=0, n_target=0, max_iters=100, keep=1),
-    )
+    stages: tuple[Stage, ...] = (Stage(n_source=0, n_target=0, max_iters=100, keep=1),)  # the exhaustive procedure
     rel_tol: float = 1e-5
-    dedupe_deg: float = 10.0  # candidates closer than this in rotation count as one basin
+    dedupe_deg: float = 0.0  # candidates closer than this in rotation count as one basin (coarse_to_fine: 10)
     scale_from: str = "vertices"  # "vertices" (the paper) or "samples"
     estimate_scale: bool = True
     tile: int = DEFAULT_TILE
@@ -124,6 +122,14 @@ class AlignConfig:
         if nn == "kdtree" and loop == "device":
             raise ValueError("nn_method='kdtree' needs loop='host' (see icp)")
         return dataclasses.replace(self, nn_method=nn, loop=loop)
+
+    @staticmethod
+    def coarse_to_fine(**kw) -> "AlignConfig":
+        """The pruned schedule (conf/align/coarse_to_fine.yaml): a named approximation, never a default."""
+        stages = (Stage(n_source=64, n_target=512, max_iters=30, keep=32),
+                  Stage(n_source=512, n_target=2048, max_iters=50, keep=8),
+                  Stage(n_source=0, n_target=0, max_iters=100, keep=1))
+        return AlignConfig(**{"stages": stages, "dedupe_deg": 10.0, "engine": "coarse_to_fine", **kw})
 
     @staticmethod
     def exhaustive(n_starts: int = 512, max_iters: int = 50, rel_tol: float = 1e-5, **kw) -> "AlignConfig":
