@@ -53,3 +53,17 @@ arm() {  # NAME ITEMS ENV... : one pass pair, its log kept, its winners compared
   grep "jaxeval (\|first_run_s" $O/d1_$name.log || tail -5 $O/d1_$name.log
   [ -f $O/d1_$name.json ] && python3 jaxeval/bench/device_runs/compare_winners.py $O/d1_$name.json $B64 | tail -1
 }
+# `profile_fusions SLICE` (run_s22.sh, run_s22b.sh): profile_d1.py of the default's warm pass on SLICE under an XLA
+# dump, its top lines shown, and the HLO of its ten busiest fusions in $O/fusions.txt (fusion_text.py).
+profile_fusions() {
+  log profile
+  XLA_FLAGS="--xla_dump_to=/tmp/dump --xla_dump_hlo_as_text" timeout 150 python3 jaxeval/bench/device_runs/profile_d1.py \
+    $O/profile_d1.json $1 > $O/profile_d1.log 2>&1
+  head -30 $O/profile_d1.log
+  local names=$(grep -oE "[0-9] x  [a-z_0-9]+fusion[a-z_0-9]*" $O/profile_d1.log | awk '{print $3}' | head -10)
+  python3 jaxeval/bench/device_runs/fusion_text.py /tmp/dump $names > $O/fusions.txt 2>&1; wc -c $O/fusions.txt
+}
+# `q4_logs`: the d1_q4_* arms' logs (winner lists left out) as one $O/q4_logs.txt (at most 8 files come back)
+q4_logs() {
+  mkdir -p /tmp/logs; mv $O/d1_q4_*.log /tmp/logs/ 2>/dev/null; cat /tmp/logs/*.log | grep -v "winners:" > $O/q4_logs.txt
+}
