@@ -264,14 +264,58 @@ def test_fused_fit_equals_the_dot_fit(ycb):
     np.testing.assert_allclose(np.asarray(A._move(src, rs, ts, True)), np.asarray(A._move(src, rs, ts)), atol=1e-7)
 
 
-def test_walk_engine_under_vmap_equals_one_object_at_a_time(ycb):
+def test_fit_from_moments_equals_the_fit_from_neighbours(ycb):
+    """The walk engine's step from kept sums (``A.moments`` -> ``A.fit_moments``, A.WALK_MOMENTS) equals the
+    fit from the gathered neighbours (``A._fit``) and ``A._rmse`` within float32 rounding, on a real YCB
+    source against its ground truth with some points masked out and a target far from the origin (the sums
+    are taken about the target's centroid), with either rotation solve; known answer: correspondences of
+    a rigidly moved copy give that transform back."""
+    g, r, _ = _case(ycb, "025_mug", "noisy", 400)
+    src = jnp.asarray(r - r.mean(0), jnp.float32)
+    mask = jnp.asarray(np.arange(400) % 7 != 0)
+    tgt = jnp.asarray(g + [0.4, -0.3, 1.2], jnp.float32)  # a camera-frame offset
+    rng = np.random.default_rng(0)
+    idx = jnp.asarray(rng.integers(0, 400, size=(6, 400)), jnp.int32)
+    basis = A.moment_basis(src, mask, tgt, jnp.ones(400, bool))
+    rs = A.quat_to_matrix(jnp.asarray(A.super_fibonacci(6), jnp.float32))
+    ts = jnp.asarray(rng.normal(scale=0.01, size=(6, 3)), jnp.float32)
+    moved = A._move(src, rs, ts, True)
+    rmse, mom = A.moments(basis, tgt, idx, moved)
+    np.testing.assert_allclose(np.asarray(rmse), np.asarray(A._rmse(moved, tgt, idx, mask)), rtol=1e-6)
+    for solver in ("svd", "horn"):
+        r_m, t_m = A.fit_moments(basis, mom, solver)
+        r_i, t_i, _ = A._fit(src, mask, tgt, idx, True, solver)
+        np.testing.assert_allclose(np.asarray(r_m), np.asarray(r_i), atol=2e-5)
+        np.testing.assert_allclose(np.asarray(t_m), np.asarray(t_i), atol=2e-6)
+    rot = A.quat_to_matrix(jnp.asarray([0.3, -0.5, 0.6, 0.55], jnp.float32) / np.linalg.norm([0.3, -0.5, 0.6, 0.55]))
+    copy = src @ rot.T + jnp.asarray([0.4, -0.3, 1.2], jnp.float32)
+    basis = A.moment_basis(src, mask, copy, jnp.ones(400, bool))
+    ident = jnp.arange(400, dtype=jnp.int32)[None]
+    rmse, mom = A.moments(basis, copy, ident, copy[None])
+    assert float(rmse[0]) == 0.0
+    r_m, t_m = A.fit_moments(basis, mom, "horn")
+    np.testing.assert_allclose(np.asarray(r_m[0]), np.asarray(rot), atol=2e-6)
+    np.testing.assert_allclose(np.asarray(t_m[0]), [0.4, -0.3, 1.2], atol=2e-6)
+
+
+@pytest.mark.parametrize("arithmetic", ["batch_stable", "default"])
+def test_walk_engine_under_vmap_equals_one_object_at_a_time(ycb, monkeypatch, arithmetic):
     """vmapped over objects (as ``accuracy.score_kernel`` batches them) the walk engine gives each object's
-    own results and search counts bitwise, though its loops then run to the longest object's count: the
-    walk skips the points of converged starts and of blocks past an object's own count (``inactive``);
-    known answer: such skips are counted, so fewer points are searched than point-iterations run. Under
-    the named axis (``A.OBJECTS``) the loops' trip counts are uniform (``A.uniform_trips``), so the
-    compiled program selects no [B, starts, n] neighbour indices between trips (an unnamed vmap does)."""
+    own results and search counts, though its loops then run to the longest object's count: the walk
+    skips the points of converged starts and of blocks past an object's own count (``inactive``); known
+    answer: such skips are counted, so fewer points are searched than point-iterations run. Under the
+    named axis (``A.OBJECTS``) the loops' trip counts are uniform (``A.uniform_trips``), so the compiled
+    program selects no [B, starts, n] neighbour indices between trips (an unnamed vmap does).
+    "batch_stable": the fit from the neighbours with the SVD (``JAXEVAL_WALK_MOMENTS=0``,
+    ``JAXEVAL_WALK_SOLVER=svd``), whose float32 arithmetic does not depend on the batch's shape on a CPU,
+    so everything is bitwise equal. "default" (moments and Horn's solve): XLA fuses their elementwise
+    chains and sums differently for another batch shape, so R, t and the RMSE may move by float32 rounding;
+    iterations and search counts stay exact here."""
     from jaxeval.geometry import nn_walk as NW
+
+    if arithmetic == "batch_stable":
+        monkeypatch.setattr(A, "WALK_MOMENTS", False)
+        monkeypatch.setattr(A, "WALK_SOLVER", "svd")
 
     cases = [_case(ycb, name, "noisy", 400) for name in ("011_banana", "025_mug")]
     src = jnp.asarray(np.stack([s * (r - r.mean(0)) for g, r, s in cases]))
@@ -290,7 +334,10 @@ def test_walk_engine_under_vmap_equals_one_object_at_a_time(ycb):
     for i in range(2):
         one = jax.jit(fn)(src[i], tgt[i], jax.tree_util.tree_map(lambda x: x[i], graphs))
         for k in range(7):
-            np.testing.assert_array_equal(np.asarray(both[k][i]), np.asarray(one[k]))
+            if arithmetic == "default" and k < 3:
+                np.testing.assert_allclose(np.asarray(both[k][i]), np.asarray(one[k]), rtol=1e-6, atol=1e-8)
+            else:
+                np.testing.assert_array_equal(np.asarray(both[k][i]), np.asarray(one[k]))
         assert float(one[6]) < float(one[4])  # converged starts inside live blocks were not walked
         iters.append(np.asarray(one[3]))
     assert not np.array_equal(np.sort(iters[0]), np.sort(iters[1]))  # the two loops differ in length

@@ -154,12 +154,59 @@ def test_pca_scale_matches_numpy(ycb, name):
     np.testing.assert_allclose(ours, 1 / s_true, rtol=1e-5)
 
 
-def test_kabsch_no_reflection():
+@pytest.mark.parametrize("solver", ["svd", "horn"])
+def test_kabsch_no_reflection(solver):
     rng = np.random.default_rng(0)
-    src = rng.normal(size=(100, 3))
+    src = rng.normal(size=(100, 3)) * [0.1, 0.05, 0.01]
     tgt = src * [1, 1, -1]  # a reflection: the best proper rotation must be returned
-    r, _ = A.kabsch(jnp.asarray(src), jnp.asarray(tgt), jnp.ones(100))
+    r, _ = A.kabsch(jnp.asarray(src), jnp.asarray(tgt), jnp.ones(100), solver=solver)
     assert np.linalg.det(np.asarray(r)) > 0.999
+    np.testing.assert_allclose(np.asarray(r), _kabsch64(src, tgt)[0], atol=1e-5)
+
+
+def _kabsch64(a, b):
+    """The float64 reference: the proper rotation maximising tr(R h), h = a_c^T b_c, by numpy's SVD."""
+    h = (a - a.mean(0)).T @ (b - b.mean(0))
+    u, _, vt = np.linalg.svd(h)
+    return vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))]) @ u.T, h
+
+
+def test_horn_rotation_matches_float64_svd_on_ycb_clouds(ycb):
+    """``rotations.best_rotation`` (Horn's quaternion by Jacobi sweeps, the walk engine's solve) against a
+    float64 SVD Kabsch on real YCB clouds matched to another sample of the same mesh moved by a known
+    transform (ICP-like correspondences), to a mirrored copy (the reflection case) and to a noisy copy:
+    the same rotation within float32 rounding, never a reflection, and as good an objective as the float32
+    SVD's. Known answers: an exact copy gives the transform back; h = 0 gives the identity; a planar
+    cloud (rank-2 h) still has its unique rotation; a collinear one reaches the optimal objective."""
+    rng = np.random.default_rng(4)
+    rot = Rotation.from_rotvec([0.4, -1.1, 2.0]).as_matrix()
+    hs, refs = [], []
+    for name in OBJECTS:
+        a, _ = samples(ycb(name), 2000, 0)
+        b, _ = samples(ycb(name), 2000, 1)
+        for tgt in (a @ rot.T, b @ rot.T, (a * [1, 1, -1]) @ rot.T, a @ rot.T + rng.normal(scale=0.01, size=a.shape)):
+            r64, h = _kabsch64(a.astype(np.float64), tgt.astype(np.float64))
+            hs.append(h), refs.append(r64)
+    hs, refs = np.stack(hs), np.stack(refs)
+    horn = np.asarray(jax.jit(ROT.best_rotation)(jnp.asarray(hs, jnp.float32)), np.float64)
+    svd32 = np.asarray(jax.jit(lambda h: A.rotation_from_covariance(h, "svd"))(jnp.asarray(hs, jnp.float32)), np.float64)
+    np.testing.assert_allclose(horn, refs, atol=2e-5)
+    np.testing.assert_allclose(horn[0::4], np.broadcast_to(rot, (len(OBJECTS), 3, 3)), atol=2e-6)  # exact copies
+    np.testing.assert_allclose(np.linalg.det(horn), 1.0, atol=1e-5)
+    obj = lambda r: np.einsum("sij,sji->s", r, hs)  # noqa: E731  tr(R h), the fit's objective
+    best = obj(refs)
+    assert np.all(best - obj(horn) <= 1e-6 * np.abs(best) + 1e-12)
+    assert np.max(np.abs(horn - refs)) <= 3 * np.max(np.abs(svd32 - refs)) + 1e-6
+    # degenerate inputs
+    np.testing.assert_array_equal(np.asarray(ROT.best_rotation(jnp.zeros((3, 3)))), np.eye(3))
+    plane = rng.normal(size=(200, 3)) * [0.05, 0.02, 0.0]
+    r64, h = _kabsch64(plane, plane @ rot.T)
+    np.testing.assert_allclose(np.asarray(ROT.best_rotation(jnp.asarray(h, jnp.float32))), rot, atol=1e-5)
+    line = np.outer(rng.normal(size=200), [0.3, -0.2, 0.5])
+    r64, h = _kabsch64(line, line @ rot.T)
+    r_line = np.asarray(ROT.best_rotation(jnp.asarray(h, jnp.float32)), np.float64)
+    np.testing.assert_allclose(np.trace(r_line @ h), np.trace(r64 @ h), rtol=1e-5)
+    np.testing.assert_allclose((line @ r_line.T), line @ rot.T, atol=1e-6)  # the line lands on its image
 
 
 def _case(ycb, name, probe, n_points):

@@ -430,7 +430,8 @@ def bench_d1(args) -> dict:
               "nn_blocks": os.environ.get("JAXEVAL_PALLAS_BLOCKS", "default"),
               "cull_blocks": [NB.BLOCK_Q, NB.BLOCK_R, NB.WARPS, NB.STAGES], "cull_plan": NB.PLAN,
               "nn_method": cfg.align.resolved().nn_method, "walk_blocks": [NW.K_DEFAULT, NW.BLOCK_Q, NW.WARPS],
-              "points": args.points, "starts": args.starts, "batch": batch,
+              "points": args.points, "starts": args.starts, "batch": batch, "start_block": cfg.align.block,
+              "walk_fit": {"moments": A.WALK_MOMENTS, "solver": A.WALK_SOLVER, "fused": A.FUSED_FIT},
               "unit": "seconds per object", "first_run_s_incl_compile": t_first, "probe_build_s": t_prep,
               "first_run_jax_seconds": jax_s,  # tracing, lowering, compiling (jax.monitoring) within it
               "cd_median": float(np.median(out["cd"])), "samples": args.samples,
@@ -519,6 +520,8 @@ def _align_config(args):
     from ..geometry import align as A
 
     nn = {"nn_method": args.nn_method} if getattr(args, "nn_method", "auto") != "auto" else {}
+    if getattr(args, "block", 0):
+        nn["block"] = args.block
     if not args.stages:
         return A.AlignConfig(n_starts=args.starts, **nn)  # the exhaustive procedure
     st = []
@@ -597,6 +600,8 @@ def main(argv=None) -> None:
     ap.add_argument("--nn-method", default="auto", choices=("auto", "brute", "kdtree", "pallas", "grid", "walk"),
                     help="d1: the alignment's nearest-neighbour search (auto: AlignConfig's; walk: the Delaunay walk "
                          "engine, geometry.nn_walk)")
+    ap.add_argument("--block", type=int, default=0, help="d1, align: starts per launch of the exhaustive device engine "
+                    "(0: AlignConfig's 64)")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--models", default=os.environ.get("JAXEVAL_YCB_MODELS", str(P.default_models())))
     ap.add_argument("--out", default=None, help="JSON output path (default bench_<workload>.json)")

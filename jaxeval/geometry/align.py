@@ -33,7 +33,7 @@ import numpy as np
 
 from .nn import (DEFAULT_TILE, HostKDTree, accelerator_default, nn_index, resolve_method, safe_sqrt, searcher,
                  single_method, traced_method)
-from .rotations import quat_to_matrix, rotation_angle, super_fibonacci
+from .rotations import best_rotation, quat_to_matrix, rotation_angle, super_fibonacci
 from .sampling import farthest_point_sampling
 from ..types import to_device
 
@@ -184,11 +184,12 @@ def scale_from_sigmas(sg, sr):
     return jnp.sort(ratio)[1]
 
 
-def kabsch(src, tgt, w, fused: bool = False):
+def kabsch(src, tgt, w, fused: bool = False, solver: str = "svd"):
     """Weighted rigid fit without scale or reflection: argmin sum w |R src + t - tgt|^2.
     src, tgt: [N, 3]; w: [N] -> (R [3, 3], t [3]). ``fused``: the cross-covariance as products and one
     sum over N instead of a dot (XLA then fuses ``tgt``'s gather into the sum instead of writing the
-    gathered points out for a matrix multiply; the same value up to float32 rounding)."""
+    gathered points out for a matrix multiply; the same value up to float32 rounding). ``solver``
+    (``rotation_from_covariance``): "svd" or "horn"."""
     wsum = jnp.maximum(jnp.sum(w), 1e-12)
     cs = jnp.sum(src * w[:, None], 0) / wsum
     ct = jnp.sum(tgt * w[:, None], 0) / wsum
@@ -196,11 +197,23 @@ def kabsch(src, tgt, w, fused: bool = False):
         h = jnp.sum(((src - cs) * w[:, None])[:, :, None] * (tgt - ct)[:, None, :], 0)
     else:
         h = jnp.einsum("ni,nj->ij", (src - cs) * w[:, None], tgt - ct, precision=HI)
+    r = rotation_from_covariance(h, solver)
+    return r, ct - jnp.matmul(r, cs, precision=HI)
+
+
+def rotation_from_covariance(h, solver: str = "svd"):
+    """The proper rotation maximising tr(R h) for h [..., 3, 3] = sum_n a_n b_n^T: "svd" (Kabsch: h's SVD
+    with the determinant's sign fixed; differentiable, a batched linear-algebra call on a GPU) or "horn"
+    (``rotations.best_rotation``: Horn's quaternion by Jacobi sweeps in elementwise ops, which XLA fuses;
+    the same rotation up to float32 rounding)."""
+    if solver == "horn":
+        return best_rotation(h)
+    if h.ndim > 2:
+        return jax.vmap(rotation_from_covariance)(h)
     u, _, vt = jnp.linalg.svd(h)
     d = jnp.sign(jnp.linalg.det(jnp.matmul(vt.T, u.T, precision=HI)))
     d = jnp.where(d == 0, 1.0, d)
-    r = jnp.matmul(vt.T * jnp.array([1.0, 1.0, 1.0], src.dtype).at[2].set(d)[None, :], u.T, precision=HI)
-    return r, ct - jnp.matmul(r, cs, precision=HI)
+    return jnp.matmul(vt.T * jnp.array([1.0, 1.0, 1.0], h.dtype).at[2].set(d)[None, :], u.T, precision=HI)
 
 
 def _correspond(src, src_mask, tgt, tgt_mask, r, t, tile, nn_method: str = "auto"):
@@ -226,11 +239,63 @@ def _rmse(moved, tgt, idx, src_mask):
     return safe_sqrt(jnp.sum(d2 * w, -1) / jnp.maximum(jnp.sum(w), 1.0))
 
 
-def _fit(src, src_mask, tgt, idx, fused: bool = False):
-    """Kabsch update of every start from its correspondences idx [S, N] (``fused``: ``kabsch``'s)."""
+def _fit(src, src_mask, tgt, idx, fused: bool = False, solver: str = "svd"):
+    """Kabsch update of every start from its correspondences idx [S, N] (``fused``, ``solver``: ``kabsch``'s)."""
     w = src_mask.astype(src.dtype)
-    r, t = jax.vmap(lambda i: kabsch(src, tgt[i], w, fused))(idx)
+    r, t = jax.vmap(lambda i: kabsch(src, tgt[i], w, fused, solver))(idx)
     return r, t, _move(src, r, t, fused)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class MomentBasis:
+    """What a fit from moments (``fit_moments``) needs of one source cloud and target, fixed for a whole
+    alignment: the source's weighted centroid ``cs`` [3], its weighted centred points ``sc`` [N, 3]
+    (w (src - cs)) and their sum ``sc_sum`` [3] (zero up to rounding), the weight ``wsum`` and a fixed
+    target point ``c0`` [3] (the target's masked centroid) that the moments are taken about, all metres,
+    and the source weights ``w`` [N] (its mask as float32)."""
+
+    cs: jax.Array
+    sc: jax.Array
+    sc_sum: jax.Array
+    wsum: jax.Array
+    c0: jax.Array
+    w: jax.Array
+
+
+def moment_basis(src, src_mask, tgt, tgt_mask) -> MomentBasis:
+    """``MomentBasis`` of src [N, 3] (mask [N]) and tgt [M, 3] (mask [M])."""
+    w = src_mask.astype(jnp.float32)
+    wsum = jnp.maximum(jnp.sum(w), 1e-12)
+    cs = jnp.sum(src * w[:, None], 0) / wsum
+    sc = (src - cs) * w[:, None]
+    return MomentBasis(cs, sc, jnp.sum(sc, 0), wsum, _masked_mean_point(tgt, tgt_mask), w)
+
+
+def moments(basis: MomentBasis, tgt, idx, moved):
+    """An ICP step's correspondence sums, from its moved source points moved [S, N, 3] and their nearest
+    target points idx [S, N]: -> (rmse [S] metres, as ``_rmse``; mom [S, 12]: the 9 entries of
+    sum_n sc_n (tgt[idx_n] - c0)^T, then sum_n w_n (tgt[idx_n] - c0)). The next step's fit
+    (``fit_moments``) needs nothing else, so the engine keeps these [S, 12] instead of gathering the
+    [S, N] neighbours' coordinates again. All 13 sums are one reduction over N, so the neighbours'
+    gather has a single consumer and XLA computes it inside the reduction instead of writing it out."""
+    nn = tgt[idx] - basis.c0  # [S, N, 3]
+    w = basis.w[None, :, None]
+    d2 = jnp.sum((moved - tgt[idx]) ** 2, -1, keepdims=True)
+    s_, n = idx.shape
+    per = jnp.concatenate([(basis.sc[None, :, :, None] * nn[:, :, None, :]).reshape(s_, n, 9), w * nn, w * d2], -1)
+    tot = jnp.sum(per, 1)  # [S, 13]
+    rmse = safe_sqrt(tot[:, 12] / jnp.maximum(jnp.sum(basis.w), 1.0))
+    return rmse, tot[:, :12]
+
+
+def fit_moments(basis: MomentBasis, mom, solver: str = "svd"):
+    """``kabsch`` of every start from its ``moments`` mom [S, 12] -> (r [S, 3, 3], t [S, 3]): with
+    ct = c0 + m / wsum, kabsch's h = sum_n sc_n (tgt_n - ct)^T = h0 - sc_sum (ct - c0)^T exactly."""
+    rel = mom[:, 9:] / basis.wsum
+    h = mom[:, :9].reshape(-1, 3, 3) - basis.sc_sum[None, :, None] * rel[:, None, :]
+    r = rotation_from_covariance(h, solver)
+    return r, basis.c0 + rel - jnp.sum(r * basis.cs[None, None, :], -1)
 
 
 def _accept(state, r_new, t_new, idx_new, rmse_new, rel_tol):
@@ -697,6 +762,15 @@ WALK_PREORDER = os.environ.get("JAXEVAL_WALK_PREORDER", "1") != "0"
 # profile); JAXEVAL_FUSED_FIT=0: the dots (for A/B benchmarks). Only the walk engine (nn_method="walk")
 # fuses: the other searches keep the float32 step of the host engine's pykdtree path, bit for bit.
 FUSED_FIT = os.environ.get("JAXEVAL_FUSED_FIT", "1") != "0"
+# the walk engine keeps each start's correspondence sums (``moments``, [S, 12]) and fits from them, and takes
+# the RMSE from the walk's own squared distances (True), instead of gathering the [B, n] neighbours'
+# coordinates again for the RMSE and the next fit (session 22's H100 profile: a transpose and three
+# reductions over them, 16% of device time); the same values up to the float32 rounding of the sums.
+# JAXEVAL_WALK_MOMENTS=0: the fit from the neighbours (session 22's engine, for A/B benchmarks)
+WALK_MOMENTS = os.environ.get("JAXEVAL_WALK_MOMENTS", "1") != "0"
+# the walk engine's rotation solve (``rotation_from_covariance``): "horn" (Jacobi sweeps in elementwise ops,
+# fused by XLA) or "svd" (cuSOLVER's batched 3 x 3 SVD on a GPU: 10% of session 22's H100 profile)
+WALK_SOLVER = os.environ.get("JAXEVAL_WALK_SOLVER", "horn")
 
 
 # the device engine's search with nn_method="pallas": the bounded kernel (True) or the plain fused brute
@@ -743,6 +817,7 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
         nn_method = single_method(nn_method)  # traced without the host's graph: the bounded kernel / brute force
     bounded = (nn_method == "pallas" and PALLAS_BOUNDED) or count_bounded
     fused = FUSED_FIT and nn_method == "walk"  # the other searches keep the host tree path's float32 step
+    solver = WALK_SOLVER if nn_method == "walk" else "svd"
     if nn_method == "walk":
         bounded = True  # its candidates are counted
         certify = WALK_CERTIFY if certify is None else certify
@@ -765,53 +840,68 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
             idx = search(moved.reshape(-1, 3)).reshape(moved.shape[:2])
             return idx, jnp.float32(-1.0), jnp.sum(w) * moved.shape[0], None
 
+    use_moments = nn_method == "walk" and WALK_MOMENTS
+    basis = moment_basis(src, src_mask, tgt, tgt_mask) if use_moments else None
+
+    def scored(moved, rows):  # a search's rows -> (idx, rmse, evaluated, searched, memo, moments or None)
+        idx, ev, sr, memo = rows
+        if use_moments:
+            rmse, mom = moments(basis, tgt, idx, moved)
+            return idx, rmse, ev, sr, memo, mom
+        return idx, _rmse(moved, tgt, idx, src_mask), ev, sr, memo, None
+
     def first(blk):  # initial correspondences of one block of starts
         rr, tt = blk
         moved = _move(src, rr, tt, fused)
-        idx, ev, sr, memo = nn_rows(moved)
-        return idx, _rmse(moved, tgt, idx, src_mask), ev, sr, memo
+        return scored(moved, nn_rows(moved))
 
     pad = nb_max * b - s_
     r_p = jnp.concatenate([r0, jnp.broadcast_to(jnp.eye(3, dtype=r0.dtype), (pad, 3, 3))]) if pad else r0
     t_p = jnp.concatenate([t0, jnp.zeros((pad, 3), t0.dtype)]) if pad else t0
-    idx0, rmse0, ev0, sr0, memo = jax.lax.map(first, (r_p.reshape(nb_max, b, 3, 3), t_p.reshape(nb_max, b, 3)))
-    if memo is not None:  # [nb_max, b, ...] -> [starts, ...]
-        memo = jax.tree_util.tree_map(lambda x: x.reshape((nb_max * b,) + x.shape[2:]), memo)
+    idx0, rmse0, ev0, sr0, memo, mom = jax.lax.map(first, (r_p.reshape(nb_max, b, 3, 3), t_p.reshape(nb_max, b, 3)))
+    flat = lambda x: x.reshape((nb_max * b,) + x.shape[2:])  # noqa: E731  [nb_max, b, ...] -> [starts, ...]
+    memo = jax.tree_util.tree_map(flat, memo)
+    mom = None if mom is None else flat(mom)
     counts = jnp.stack([jnp.sum(w) * nb_max * b, jnp.sum(ev0), jnp.sum(sr0)])
     state = (jnp.int32(0), r_p, t_p, idx0.reshape(-1, n), rmse0.reshape(-1),
              jnp.arange(nb_max * b) >= s_, jnp.zeros(nb_max * b, jnp.int32))
 
     def one_block(j, carry):
-        st, order, cnt, memo, n_blocks = carry
+        st, order, cnt, memo, mom, n_blocks = carry
         k, r, t, idx, rmse, done, iters = st
         ids = jax.lax.dynamic_slice(order, (j * b,), (b,))
-        r_new, t_new, moved = _fit(src, src_mask, tgt, idx[ids], fused)
+        if use_moments:
+            r_new, t_new = fit_moments(basis, mom[ids], solver)
+            moved = _move(src, r_new, t_new, fused)
+        else:
+            r_new, t_new, moved = _fit(src, src_mask, tgt, idx[ids], fused, solver)
         sub_memo = None if memo is None else jax.tree_util.tree_map(lambda x: x[ids], memo)
         # starts whose step _accept discards: converged ones, and under vmap (another object's longer loop)
         # every start of a block past this object's own count; the walk skips their points (the same results)
         inactive = done[ids] | (j >= n_blocks)
-        idx_new, ev, sr, sub_memo = nn_rows(moved, idx[ids], sub_memo, inactive)
+        idx_new, rmse_new, ev, sr, sub_memo, mom_new = scored(moved, nn_rows(moved, idx[ids], sub_memo, inactive))
         if memo is not None:  # a rejected step ends its start, so its memo is never read again
             memo = jax.tree_util.tree_map(lambda x, y: x.at[ids].set(y), memo, sub_memo)
         sub = (k, r[ids], t[ids], idx[ids], rmse[ids], done[ids], iters[ids])
-        _, r_s, t_s, idx_s, rmse_s, done_s, it_s = _accept(sub, r_new, t_new, idx_new,
-                                                           _rmse(moved, tgt, idx_new, src_mask), rel_tol)
+        _, r_s, t_s, idx_s, rmse_s, done_s, it_s = _accept(sub, r_new, t_new, idx_new, rmse_new, rel_tol)
+        if use_moments:  # an accepted step counts one more iteration; a rejected one keeps the old sums
+            mom = mom.at[ids].set(jnp.where((it_s > sub[6])[:, None], mom_new, mom[ids]))
         st = (k, r.at[ids].set(r_s), t.at[ids].set(t_s), idx.at[ids].set(idx_s), rmse.at[ids].set(rmse_s),
               done.at[ids].set(done_s), iters.at[ids].set(it_s))
         own = (j < n_blocks).astype(jnp.float32)  # 0: a trip past this object's own blocks (uniform_trips)
-        return st, order, cnt + own * jnp.stack([jnp.sum(w) * b, ev, sr]), memo, n_blocks
+        return st, order, cnt + own * jnp.stack([jnp.sum(w) * b, ev, sr]), memo, mom, n_blocks
 
     def step(carry):
-        st, cnt, memo = carry
+        st, cnt, memo, mom = carry
         done = st[5]
         order = jnp.argsort(done, stable=True).astype(jnp.int32)  # live starts first
         n_blocks = (jnp.sum(~done) + b - 1) // b
-        st, _, cnt, memo, _ = jax.lax.fori_loop(0, uniform_trips(n_blocks), one_block,
-                                                (st, order, cnt, memo, n_blocks))
-        return (st[0] + 1,) + st[1:], cnt, memo
+        st, _, cnt, memo, mom, _ = jax.lax.fori_loop(0, uniform_trips(n_blocks), one_block,
+                                                     (st, order, cnt, memo, mom, n_blocks))
+        return (st[0] + 1,) + st[1:], cnt, memo, mom
 
-    state, counts, _ = jax.lax.while_loop(lambda c: (c[0][0] < max_iters) & uniform_trips(~jnp.all(c[0][5])), step,
-                                          (state, counts, memo))
+    state, counts, _, _ = jax.lax.while_loop(lambda c: (c[0][0] < max_iters) & uniform_trips(~jnp.all(c[0][5])),
+                                             step, (state, counts, memo, mom))
     _, r, t, _, rmse, _, iters = state
     out = r[:s_], t[:s_], rmse[:s_], iters[:s_]
     if with_stats:

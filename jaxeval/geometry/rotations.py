@@ -38,3 +38,66 @@ def rotation_angle(ra, rb):
     """Geodesic angle in radians between rotation matrices ra, rb: [..., 3, 3] (broadcasting)."""
     tr = jnp.sum(ra * rb, axis=(-2, -1))  # trace(ra^T rb)
     return jnp.arccos(jnp.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+
+
+# cyclic Jacobi sweeps of ``best_rotation``'s 4 x 4 eigenproblem: on 4,000 random float32 fits (anisotropic,
+# noisy, mirrored) 4 sweeps reach the float32 SVD's accuracy and more change nothing, 3 leave errors of 2e-2
+# (tests/test_geometry.py fails at 3); the fifth and sixth are margin (a few hundred flops per fit)
+JACOBI_SWEEPS = 6
+
+
+def _horn_matrix(h):
+    """Horn's symmetric 4 x 4 matrix of h [..., 3, 3] (h_ij = sum_n a_ni b_nj) as its 10 upper entries
+    {(i, j): [...]}: q^T N q = tr(R(q) h) for a unit quaternion q (w, x, y, z)."""
+    s = [[h[..., i, j] for j in range(3)] for i in range(3)]
+    (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) = s
+    return {(0, 0): xx + yy + zz, (0, 1): yz - zy, (0, 2): zx - xz, (0, 3): xy - yx,
+            (1, 1): xx - yy - zz, (1, 2): xy + yx, (1, 3): zx + xz,
+            (2, 2): -xx + yy - zz, (2, 3): yz + zy, (3, 3): -xx - yy + zz}
+
+
+def best_rotation(h, sweeps: int = JACOBI_SWEEPS):
+    """The proper rotation R maximising tr(R h), i.e. argmin_R sum_n |R a_n - b_n|^2 for the
+    cross-covariance h [..., 3, 3] = sum_n a_n b_n^T (Kabsch without an SVD), -> [..., 3, 3].
+
+    Horn's closed form (J. Opt. Soc. Am. A 4(4), 1987): R is the rotation of the unit quaternion that is
+    the top eigenvector of a symmetric 4 x 4 matrix built from h. The eigenvector comes from ``sweeps``
+    cyclic Jacobi sweeps written as elementwise array ops on the batch (no linear-algebra call), so XLA
+    fuses the whole solve into its neighbours on a GPU instead of calling a batched 3 x 3 SVD. A reflection
+    never comes out (a quaternion's rotation is proper), so no determinant fix is needed; where the top
+    eigenvalue is repeated (a degenerate h, e.g. collinear points) any rotation of that eigenspace is
+    optimal, as for the SVD; h = 0 gives the identity."""
+    a = _horn_matrix(h)
+    one, zero = jnp.ones_like(a[0, 0]), jnp.zeros_like(a[0, 0])
+    v = [[one if i == j else zero for j in range(4)] for i in range(4)]  # v[r][c]: row r of eigenvector c
+
+    def at(i, j):
+        return a[(i, j) if i <= j else (j, i)]
+
+    for _ in range(sweeps):
+        for p in range(3):
+            for q in range(p + 1, 4):
+                apq, app, aqq = a[p, q], a[p, p], a[q, q]
+                d = aqq - app
+                # t = tan(theta) of the rotation zeroing a_pq, the smaller root (|theta| <= pi/4):
+                # sign(d) 2 a_pq / (|d| + hypot(d, 2 a_pq)), with t = 0 when a_pq = 0
+                den = jnp.abs(d) + jnp.sqrt(d * d + 4.0 * apq * apq)
+                t = jnp.where(den > 0, jnp.where(d < 0, -2.0, 2.0) * apq / jnp.where(den > 0, den, 1.0), 0.0)
+                c = 1.0 / jnp.sqrt(1.0 + t * t)
+                s = t * c
+                others = [r for r in range(4) if r not in (p, q)]
+                new = {(p, p): app - t * apq, (q, q): aqq + t * apq, (p, q): zero}
+                for r in others:
+                    arp, arq = at(r, p), at(r, q)
+                    new[(min(r, p), max(r, p))] = c * arp - s * arq
+                    new[(min(r, q), max(r, q))] = s * arp + c * arq
+                a.update(new)
+                for r in range(4):
+                    vrp, vrq = v[r][p], v[r][q]
+                    v[r][p], v[r][q] = c * vrp - s * vrq, s * vrp + c * vrq
+    best, col = a[0, 0], [v[r][0] for r in range(4)]
+    for j in range(1, 4):  # the largest eigenvalue's column; ties to the first
+        take = a[j, j] > best
+        best = jnp.where(take, a[j, j], best)
+        col = [jnp.where(take, v[r][j], col[r]) for r in range(4)]
+    return quat_to_matrix(jnp.stack(col, axis=-1))

@@ -44,12 +44,13 @@ slow_wait() {
   grep -E "PASSED|FAILED|ERROR|passed|failed" $S/log | tail -12
 }
 # `arm NAME ITEMS ENV...` (run_s20a.sh, run_s20b.sh): one exhaustive D1 pass pair (host draws, batch 32, warm pass)
-# under ENV, its log kept in $O, its winners compared with session 18's brute64 rows ($B64); T_ARM: its time limit.
+# under ENV, its log kept in $O, its winners compared with session 18's brute64 rows ($B64); T_ARM: its time limit;
+# ARGS: more bench arguments (e.g. --block 128).
 B64=jaxeval/bench/device_runs/results/2026-12-25-h100-s18/call2_b64_ref.jsonl
 arm() {  # NAME ITEMS ENV... : one pass pair, its log kept, its winners compared
   local name=$1 items=$2; shift 2
   log $name; env "$@" timeout ${T_ARM:-100} python3 -m jaxeval.bench d1 --objects 177 --items $items --repeat 1 --ref-objects 0 \
-    --samples host --stages 0:0:100:1 --batch 32 --out $O/d1_$name.json > $O/d1_$name.log 2>&1
+    --samples host --stages 0:0:100:1 --batch 32 ${ARGS:-} --out $O/d1_$name.json > $O/d1_$name.log 2>&1
   grep "jaxeval (\|first_run_s" $O/d1_$name.log || tail -5 $O/d1_$name.log
   [ -f $O/d1_$name.json ] && python3 jaxeval/bench/device_runs/compare_winners.py $O/d1_$name.json $B64 | tail -1
 }
