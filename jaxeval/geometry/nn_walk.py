@@ -53,16 +53,6 @@ from .nn_pallas import _compiler_params
 # its warps; JAXEVAL_WALK="K,BLOCK_Q,WARPS" overrides (device A/B runs). 16, 32, 1: the fastest of session
 # 19's sweep on an H100 (PERFORMANCE.md)
 K_DEFAULT, BLOCK_Q, WARPS = (int(x) for x in os.environ.get("JAXEVAL_WALK", "16,32,1").split(",")[:3])
-# the kernel's chunk scan as straight-line code (JAXEVAL_WALK_UNROLL=1; not measured on a GPU yet)
-UNROLL = os.environ.get("JAXEVAL_WALK_UNROLL", "0") == "1"
-# the chunks' coordinates stored beside their indices (JAXEVAL_WALK_COORDS=1: three [C * K] arrays; 2: one
-# [C * K, 4] array, an entry's x, y, z, 0 in one 16-byte load; 0: off; not measured on a GPU yet): a scan's
-# loads then all hang off the chunk index, not off the entry's index (one dependent load fewer)
-COORDS = int(os.environ.get("JAXEVAL_WALK_COORDS", "0"))
-# queries per lane (JAXEVAL_WALK_REFILL=R > 1: a lane walks R queries one after another, ``_kernel_refill``;
-# 1: one each; not measured on a GPU yet: session 20's CPU model, walk_lanes.py, puts the lanes' use at
-# 0.56-0.58 with one query each and 0.71 / 0.78 with 4 / 8)
-REFILL = int(os.environ.get("JAXEVAL_WALK_REFILL", "1"))
 FAR = 1e18  # the padding point's coordinates (its squared distance stays finite in float32)
 
 
@@ -293,25 +283,20 @@ def walk_xla(graph: Graph, ref, query, start, skip=None):
     return cur, rounds, dcur, sec
 
 
-def _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, t_refs, *, k: int, unroll: bool, coords: int):
-    """The kernels' walk as two closures over the graph's refs: ``dist(q, i)`` (q: three [L] coordinate
+def _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, *, k: int):
+    """The kernel's walk as two closures over the graph's refs: ``dist(q, i)`` (q: three [L] coordinate
     vectors, i [L] vertices -> [L] squared distances, direct differences) and ``step(q, st)``, one round
     of every lane: a live lane scans its current chunk, its entries loaded one at a time (session 19
     measured [block_q, k] tile loads slower on an H100: PERFORMANCE.md); the chunk's nearest entry wins,
-    ties to the first, and moves the lane when strictly nearer, as in ``walk_xla``. ``unroll``: the slots
-    as straight-line code instead of a loop; ``coords``: an entry's coordinates read from the chunk's own
-    copy instead of through its index (``t_refs``: tx, ty, tz [C * K] for 1, t4 [C * K, 4] for 2, whose
-    columns are taken out by exact one-hot sums); the same values either way. st: (cur, dcur, chunk,
-    act, rounds, sec) [L] each."""
-
-    def dist_to(q, px, py, pz):
-        dx = q[0] - px
-        dy = q[1] - py
-        dz = q[2] - pz
-        return dx * dx + dy * dy + dz * dz
+    ties to the first, and moves the lane when strictly nearer, as in ``walk_xla``. st: (cur, dcur,
+    chunk, act, rounds, sec) [L] each. (Session 22 timed an unrolled scan, a chunk's coordinates stored
+    beside its indices and lanes refilled with further queries on an H100: none faster, all removed.)"""
 
     def dist(q, i):
-        return dist_to(q, rx_ref[i], ry_ref[i], rz_ref[i])
+        dx = q[0] - rx_ref[i]
+        dy = q[1] - ry_ref[i]
+        dz = q[2] - rz_ref[i]
+        return dx * dx + dy * dy + dz * dz
 
     def step(q, st):
         cur, dcur, c, act, rounds, sec = st
@@ -321,25 +306,12 @@ def _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, t_refs, *, k: i
 
         def slot(s, carry):  # one entry of every lane's chunk; a later entry wins only when strictly nearer
             best, bid = carry
-            at = cc * k + s
-            u = tab_ref[at]
-            if coords == 2:
-                p4 = t_refs[0][at, :]  # [L, 4]
-                col = jax.lax.broadcasted_iota(jnp.int32, p4.shape, 1)
-                d = dist_to(q, *(jnp.sum(jnp.where(col == j, p4, 0.0), axis=1) for j in range(3)))
-            elif coords == 1:
-                d = dist_to(q, t_refs[0][at], t_refs[1][at], t_refs[2][at])
-            else:
-                d = dist(q, u)
+            u = tab_ref[cc * k + s]
+            d = dist(q, u)
             nearer = d < best
             return jnp.where(nearer, d, best), jnp.where(nearer, u, bid)
 
-        if unroll:  # the k slots traced one after another: their loads may be issued ahead of the compares
-            best, bid = inf, cur
-            for j in range(k):
-                best, bid = slot(j, (best, bid))
-        else:
-            best, bid = jax.lax.fori_loop(0, k, slot, (inf, cur))
+        best, bid = jax.lax.fori_loop(0, k, slot, (inf, cur))
         better = live & (best < dcur)
         cur2 = jnp.where(better, bid, cur)
         c2 = jnp.where(better, first_ref[cur2], jnp.where(live, nxt_ref[cc], c))
@@ -350,19 +322,11 @@ def _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, t_refs, *, k: i
     return dist, step
 
 
-def _split(rest, coords: int):
-    """A kernel's trailing refs -> (the coordinate copies, the four outputs)."""
-    n_t = {0: 0, 1: 3, 2: 1}[coords]
-    return rest[:n_t], rest[n_t:]
-
-
-def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, *rest,
-            k: int, unroll: bool, coords: int):
+def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref,
+            idx_ref, rnd_ref, d1_ref, d2_ref, *, k: int):
     """One program: block_q queries, each lane walking from s_ref's vertex until it stops (k_ref: 1 keeps
     the start unwalked); the program runs until its slowest lane stops (``_walker``)."""
-    t_refs, (idx_ref, rnd_ref, d1_ref, d2_ref) = _split(rest, coords)
-    dist, step = _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, t_refs, k=k, unroll=unroll,
-                         coords=coords)
+    dist, step = _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, k=k)
     q = (qx_ref[...], qy_ref[...], qz_ref[...])
     cur = s_ref[...]
     inf = jnp.full(cur.shape, jnp.inf, jnp.float32)
@@ -374,62 +338,13 @@ def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, r
     d2_ref[...] = sec
 
 
-def _kernel_refill(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref,
-                   *rest, k: int, unroll: bool, coords: int, refill: int):
-    """One program: [refill, block_q] queries, lane l walking those of column l one after another (a lane
-    whose walk stops records it and takes its next query in the same round), so the program runs until
-    its busiest lane's sum of rounds instead of each row's slowest lane: the same values as ``_kernel``.
-    Rows are picked by exact one-hot sums (one value plus zeros) and recorded in registers, stored once."""
-    t_refs, outs = _split(rest, coords)
-    dist, step = _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, t_refs, k=k, unroll=unroll,
-                         coords=coords)
-    qall = (qx_ref[...], qy_ref[...], qz_ref[...])  # [refill, block_q]
-    sall, kall = s_ref[...], k_ref[...]
-    rows = jax.lax.broadcasted_iota(jnp.int32, sall.shape, 0)
-    lanes = sall.shape[1]
-
-    def pick(a, ptr):  # [refill, L], [L] -> each lane's row ptr (0 past the last row)
-        return jnp.sum(jnp.where(rows == ptr[None, :], a, jnp.zeros_like(a)), axis=0)
-
-    def begin(ptr):  # the lanes' state for their query in row ptr (none past the last row)
-        q = tuple(pick(a, ptr) for a in qall)
-        cur = pick(sall, ptr)
-        act = jnp.where(ptr < refill, 1 - pick(kall, ptr), 0)
-        return q, (cur, dist(q, cur), first_ref[cur], act, jnp.zeros((lanes,), jnp.int32),
-                   jnp.full((lanes,), jnp.inf, jnp.float32))
-
-    def body(carry):
-        ptr, q, st, res = carry
-        st = step(q, st)
-        fin = (st[3] == 0) & (ptr < refill)  # these lanes' queries are done: record them, take the next
-        hit = (rows == ptr[None, :]) & fin[None, :]
-        res = tuple(jnp.where(hit, v[None, :], r) for v, r in zip((st[0], st[4], st[1], st[5]), res))
-        ptr = ptr + fin.astype(jnp.int32)
-        q2, st2 = begin(ptr)
-        q = tuple(jnp.where(fin, x, y) for x, y in zip(q2, q))
-        st = tuple(jnp.where(fin, x, y) for x, y in zip(st2, st))
-        return ptr, q, st, res
-
-    ptr = jnp.zeros((lanes,), jnp.int32)
-    q, st = begin(ptr)
-    res = (jnp.zeros_like(sall), jnp.zeros_like(sall), jnp.zeros(sall.shape, jnp.float32),
-           jnp.zeros(sall.shape, jnp.float32))
-    _, _, _, res = jax.lax.while_loop(lambda c: jnp.max(jnp.where(c[0] < refill, 1, 0)) > 0, body, (ptr, q, st, res))
-    for ref, v in zip(outs, res):
-        ref[...] = v
-
-
-@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "interpret", "unroll", "coords", "refill"))
+@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "interpret"))
 def walk(graph: Graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
-         interpret: bool = False, unroll: bool = UNROLL, coords: int = COORDS, refill: int = REFILL):
-    """The walk as one Pallas kernel (``walk_xla``'s arguments and returns, the same values). ``coords``
-    (``COORDS``): the chunks' coordinates, gathered here by XLA from ``ref``, go in beside their indices
-    (1: as three [C * K] float32 arrays, 2: as one [C * K, 4]). ``refill`` (``REFILL``) > 1: programs of
-    [refill, block_q] queries, a lane walking its column's one after another (``_kernel_refill``)."""
+         interpret: bool = False):
+    """The walk as one Pallas kernel (``walk_xla``'s arguments and returns, the same values)."""
     q = jax.lax.stop_gradient(query).astype(jnp.float32)
     n = q.shape[0]
-    per = block_q * max(refill, 1)
-    pad = (-n) % per
+    pad = (-n) % block_q
     q = jnp.pad(q, ((0, pad), (0, 0)))
     s = jnp.pad(start.astype(jnp.int32), (0, pad))
     kp = jnp.pad(jnp.zeros(n, jnp.int32) if skip is None else skip.astype(jnp.int32), (0, pad))
@@ -438,34 +353,19 @@ def walk(graph: Graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, 
     c, k = graph.table.shape
     full = lambda size: pl.BlockSpec((size,), lambda i: (0,))  # noqa: E731
     extra = {} if interpret else {"compiler_params": _compiler_params(num_warps, 1)}
-    flat = graph.table.reshape(-1)
-    if coords == 2:
-        extra_in = (jnp.concatenate([r[flat], jnp.zeros((flat.shape[0], 1), jnp.float32)], 1),)
-    else:
-        extra_in = tuple(r[flat, j] for j in range(3)) if coords else ()
-    per_query = [q[:, 0], q[:, 1], q[:, 2], s, kp]
-    if refill > 1:  # [rows, block_q] arrays, a program's block [refill, block_q]
-        per_query = [x.reshape(-1, block_q) for x in per_query]
-        qspec = pl.BlockSpec((refill, block_q), lambda i: (i, 0))
-        shape = ((n + pad) // block_q, block_q)
-        kernel = functools.partial(_kernel_refill, k=k, unroll=unroll, coords=coords, refill=refill)
-    else:
-        qspec = pl.BlockSpec((block_q,), lambda i: (i,))
-        shape = (n + pad,)
-        kernel = functools.partial(_kernel, k=k, unroll=unroll, coords=coords)
-    i32, f32 = (jax.ShapeDtypeStruct(shape, t) for t in (jnp.int32, jnp.float32))
+    qspec = pl.BlockSpec((block_q,), lambda i: (i,))
+    i32, f32 = (jax.ShapeDtypeStruct((n + pad,), t) for t in (jnp.int32, jnp.float32))
     out = pl.pallas_call(
-        kernel,
-        grid=((n + pad) // per,),
-        in_specs=[qspec] * 5 + [full(m1 - 1), full(c * k), full(c)] + [full(m1)] * 3
-        + ([pl.BlockSpec((c * k, 4), lambda i: (0, 0))] if coords == 2 else [full(c * k)] * len(extra_in)),
+        functools.partial(_kernel, k=k),
+        grid=((n + pad) // block_q,),
+        in_specs=[qspec] * 5 + [full(m1 - 1), full(c * k), full(c)] + [full(m1)] * 3,
         out_specs=(qspec,) * 4,
         out_shape=(i32, i32, f32, f32),
         interpret=interpret,
         name="delaunay_walk",
         **extra,
-    )(*per_query, graph.first, flat, graph.nxt, r[:, 0], r[:, 1], r[:, 2], *extra_in)
-    return tuple(x.reshape(-1)[:n] for x in out)
+    )(q[:, 0], q[:, 1], q[:, 2], s, kp, graph.first, graph.table.reshape(-1), graph.nxt, r[:, 0], r[:, 1], r[:, 2])
+    return tuple(x[:n] for x in out)
 
 
 def search(graph: Graph, ref, query, start, skip=None, method: str = "auto"):

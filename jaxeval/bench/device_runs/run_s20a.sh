@@ -1,4 +1,5 @@
 #!/usr/bin/env bash
+# (Session 23 removed these kernel options after session 22 timed them: none was faster. Rerun now, every arm times the default.)
 # Prepared in session 19 for the next device session, extended in session 20 (no device time then; ~7 min): the walk
 # engine's untried arms on every fourth of the 177 objects (host draws, batch 32, warm pass), back to back with the
 # default and the bounded kernel: certified re-use (JAXEVAL_WALK_CERTIFY=1; since session 20 its uncertified points
