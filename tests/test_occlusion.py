@@ -1,6 +1,7 @@
 """D4: masked ICP on a partially occluded real YCB-Video object, symmetry declarations, config."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax.numpy as jnp
@@ -100,7 +101,9 @@ def test_oracle_recovers_known_transform_and_meets_d4(mug_case) -> None:
     alone can miss the true basin of a complete reconstruction (similarity seeds 4 and 5: 3 and 8-25
     deg off); the refined D1 candidate wins on the full-surface tie-break. D1 is the exhaustive procedure
     from 64 starts (the library's default procedure, fewer starts for time; 0.23 deg here): the pruned
-    schedule (``AlignConfig.coarse_to_fine()``, 512 starts) ends 38.5 deg off on this input."""
+    schedule (``AlignConfig.coarse_to_fine()``, 512 starts) ends 38.5 deg off on this input. D4 ranks
+    and refines with test_scene_runner's light schedule (19 s -> a few s warm; the default schedule
+    keeps the same pose here, 0.37 deg, and is what the visible-only tests below run)."""
     sc, m, P, code, depth, (g, gn), (r, rn) = mug_case
     s, R, t = _similarity()
     rec, recn = (r - t) @ R / s, rn @ R
@@ -112,7 +115,9 @@ def test_oracle_recovers_known_transform_and_meets_d4(mug_case) -> None:
     inp = O.OcclusionInput(object_id="025_mug", rec_points=rec, rec_normals=recn, gt_points=g, gt_normals=gn,
                            pose_cam=P, K=sc.K, gt_area=float(m.area), mask_code=code, scale=s, gt_depth=depth,
                            init_R=np.asarray(d1.rotation), init_t=np.asarray(d1.translation))
-    row = O.evaluate_objects([inp])[0]
+    light = dataclasses.replace(MA.MaskedAlignConfig(), rank_source=128, rank_target=256, rank_iters=8, keep=2,
+                                keep_ranked=1, refine_iters=15)
+    row = O.evaluate_objects([inp], O.D4Config(masked=light))[0]
     assert row["status"] == "ok", row
     ang, err = _errors(row["align_R"], row["align_t"], row["align_scale"], rec, r, R)
     print(f"oracle: {ang:.2f} deg {err * 1000:.2f} mm; d4_ratio {row['d4_ratio']:.3f}")

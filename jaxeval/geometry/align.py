@@ -886,6 +886,9 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
         _, r_s, t_s, idx_s, rmse_s, done_s, it_s = _accept(sub, r_new, t_new, idx_new, rmse_new, rel_tol)
         if use_moments:  # an accepted step counts one more iteration; a rejected one keeps the old sums
             mom = mom.at[ids].set(jnp.where((it_s > sub[6])[:, None], mom_new, mom[ids]))
+            # a rejected step ends its start and a done start is not walked again (it keeps its start vertex),
+            # so the walk's neighbours go in as they are: no [b, n] select between old and new
+            idx_s = idx_new
         st = (k, r.at[ids].set(r_s), t.at[ids].set(t_s), idx.at[ids].set(idx_s), rmse.at[ids].set(rmse_s),
               done.at[ids].set(done_s), iters.at[ids].set(it_s))
         own = (j < n_blocks).astype(jnp.float32)  # 0: a trip past this object's own blocks (uniform_trips)
