@@ -210,10 +210,11 @@ def test_walk_engine_winners_through_d1_score_match_float64_reference(ycb):
         assert abs(all_rmse[start] - ref_rmse) / ref_rmse < 1e-3, msg
 
 
-def test_walk_engine_equals_the_brute_force_engine(ycb):
+def test_walk_engine_equals_the_brute_force_engine(ycb, monkeypatch):
     """Start by start the walk engine gives the tiled brute-force engine's results within float32 rounding
     (the same neighbours, ties aside), evaluating far fewer candidates; its certified re-use skips most
-    points and changes no result bit; traced without a graph it falls back to the brute force."""
+    points and changes no result bit; traced without a graph it falls back to the brute force. The staged
+    step (``JAXEVAL_WALK_MOMENTS=1``, ``JAXEVAL_WALK_SOLVER=horn``) gives the same results within rounding."""
     g, r, s = _case(ycb, "011_banana", "noisy", 400)
     src, tgt = jnp.asarray(s * (r - r.mean(0))), jnp.asarray(g - g.mean(0))
     m = jnp.ones(400, bool)
@@ -241,6 +242,13 @@ def test_walk_engine_equals_the_brute_force_engine(ycb):
     fallback = run("walk", with_graph=False)
     for k in range(4):
         np.testing.assert_array_equal(np.asarray(fallback[k]), np.asarray(brute[k]))
+    monkeypatch.setattr(A, "WALK_MOMENTS", True)
+    monkeypatch.setattr(A, "WALK_SOLVER", "horn")
+    staged = run("walk")
+    np.testing.assert_allclose(np.asarray(staged[2]), np.asarray(brute[2]), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(staged[0]), np.asarray(brute[0]), atol=2e-4)
+    assert np.max(np.abs(np.asarray(staged[3]) - np.asarray(brute[3]))) <= 1
+    assert float(staged[4]) == queries
 
 
 def test_fused_fit_equals_the_dot_fit(ycb):
@@ -298,7 +306,7 @@ def test_fit_from_moments_equals_the_fit_from_neighbours(ycb):
     np.testing.assert_allclose(np.asarray(t_m[0]), [0.4, -0.3, 1.2], atol=2e-6)
 
 
-@pytest.mark.parametrize("arithmetic", ["batch_stable", "default"])
+@pytest.mark.parametrize("arithmetic", ["batch_stable", "moments_horn"])
 def test_walk_engine_under_vmap_equals_one_object_at_a_time(ycb, monkeypatch, arithmetic):
     """vmapped over objects (as ``accuracy.score_kernel`` batches them) the walk engine gives each object's
     own results and search counts, though its loops then run to the longest object's count: the walk
@@ -306,16 +314,15 @@ def test_walk_engine_under_vmap_equals_one_object_at_a_time(ycb, monkeypatch, ar
     answer: such skips are counted, so fewer points are searched than point-iterations run. Under the
     named axis (``A.OBJECTS``) the loops' trip counts are uniform (``A.uniform_trips``), so the compiled
     program selects no [B, starts, n] neighbour indices between trips (an unnamed vmap does).
-    "batch_stable": the fit from the neighbours with the SVD (``JAXEVAL_WALK_MOMENTS=0``,
-    ``JAXEVAL_WALK_SOLVER=svd``), whose float32 arithmetic does not depend on the batch's shape on a CPU,
-    so everything is bitwise equal. "default" (moments and Horn's solve): XLA fuses their elementwise
-    chains and sums differently for another batch shape, so R, t and the RMSE may move by float32 rounding;
-    iterations and search counts stay exact here."""
+    "batch_stable" (the default: the fit from the neighbours with the SVD), whose float32 arithmetic does
+    not depend on the batch's shape on a CPU, so everything is bitwise equal. "moments_horn"
+    (``JAXEVAL_WALK_MOMENTS=1``, ``JAXEVAL_WALK_SOLVER=horn``): XLA fuses their elementwise chains and sums
+    differently for another batch shape, so R, t and the RMSE may move by float32 rounding; iterations and
+    search counts stay exact here."""
     from jaxeval.geometry import nn_walk as NW
 
-    if arithmetic == "batch_stable":
-        monkeypatch.setattr(A, "WALK_MOMENTS", False)
-        monkeypatch.setattr(A, "WALK_SOLVER", "svd")
+    monkeypatch.setattr(A, "WALK_MOMENTS", arithmetic == "moments_horn")
+    monkeypatch.setattr(A, "WALK_SOLVER", "horn" if arithmetic == "moments_horn" else "svd")
 
     cases = [_case(ycb, name, "noisy", 400) for name in ("011_banana", "025_mug")]
     src = jnp.asarray(np.stack([s * (r - r.mean(0)) for g, r, s in cases]))
@@ -334,7 +341,7 @@ def test_walk_engine_under_vmap_equals_one_object_at_a_time(ycb, monkeypatch, ar
     for i in range(2):
         one = jax.jit(fn)(src[i], tgt[i], jax.tree_util.tree_map(lambda x: x[i], graphs))
         for k in range(7):
-            if arithmetic == "default" and k < 3:
+            if arithmetic == "moments_horn" and k < 3:
                 np.testing.assert_allclose(np.asarray(both[k][i]), np.asarray(one[k]), rtol=1e-6, atol=1e-8)
             else:
                 np.testing.assert_array_equal(np.asarray(both[k][i]), np.asarray(one[k]))

@@ -279,12 +279,15 @@ def moments(basis: MomentBasis, tgt, idx, moved):
     (``fit_moments``) needs nothing else, so the engine keeps these [S, 12] instead of gathering the
     [S, N] neighbours' coordinates again. All 13 sums are one reduction over N, so the neighbours'
     gather has a single consumer and XLA computes it inside the reduction instead of writing it out."""
-    nn = tgt[idx] - basis.c0  # [S, N, 3]
-    w = basis.w[None, :, None]
-    d2 = jnp.sum((moved - tgt[idx]) ** 2, -1, keepdims=True)
-    s_, n = idx.shape
-    per = jnp.concatenate([(basis.sc[None, :, :, None] * nn[:, :, None, :]).reshape(s_, n, 9), w * nn, w * d2], -1)
-    tot = jnp.sum(per, 1)  # [S, 13]
+    p = tgt[idx]  # [S, N, 3]
+    nn = [p[..., j] - basis.c0[j] for j in range(3)]  # [S, N] each
+    w = basis.w[None, :]
+    d2 = jnp.sum((moved - p) ** 2, -1)
+    # the 13 terms stacked with the points minor, [S, 13, N]: a row reduction (a GPU's fast kind), not a
+    # column reduction over [S, N, 13]
+    per = jnp.stack([basis.sc[None, :, i] * nn[j] for i in range(3) for j in range(3)] + [w * x for x in nn]
+                    + [w * d2], 1)
+    tot = jnp.sum(per, -1)  # [S, 13]
     rmse = safe_sqrt(tot[:, 12] / jnp.maximum(jnp.sum(basis.w), 1.0))
     return rmse, tot[:, :12]
 
@@ -762,15 +765,18 @@ WALK_PREORDER = os.environ.get("JAXEVAL_WALK_PREORDER", "1") != "0"
 # profile); JAXEVAL_FUSED_FIT=0: the dots (for A/B benchmarks). Only the walk engine (nn_method="walk")
 # fuses: the other searches keep the float32 step of the host engine's pykdtree path, bit for bit.
 FUSED_FIT = os.environ.get("JAXEVAL_FUSED_FIT", "1") != "0"
-# the walk engine keeps each start's correspondence sums (``moments``, [S, 12]) and fits from them, and takes
-# the RMSE from the walk's own squared distances (True), instead of gathering the [B, n] neighbours'
-# coordinates again for the RMSE and the next fit (session 22's H100 profile: a transpose and three
-# reductions over them, 16% of device time); the same values up to the float32 rounding of the sums.
-# JAXEVAL_WALK_MOMENTS=0: the fit from the neighbours (session 22's engine, for A/B benchmarks)
-WALK_MOMENTS = os.environ.get("JAXEVAL_WALK_MOMENTS", "1") != "0"
-# the walk engine's rotation solve (``rotation_from_covariance``): "horn" (Jacobi sweeps in elementwise ops,
-# fused by XLA) or "svd" (cuSOLVER's batched 3 x 3 SVD on a GPU: 10% of session 22's H100 profile)
-WALK_SOLVER = os.environ.get("JAXEVAL_WALK_SOLVER", "horn")
+# JAXEVAL_WALK_MOMENTS=1: the walk engine keeps each start's correspondence sums (``moments``, [S, 12]) and
+# fits from them, the RMSE and the sums as one reduction over the points, instead of gathering the [B, n]
+# neighbours' coordinates for the next fit again (session 22's H100 profile: a transpose and three reductions
+# over them, 16% of device time); the same values up to the float32 rounding of the sums (tested). Off until
+# a GPU measures it (session 23 got no machine): whether XLA computes the gather inside that one reduction
+# on a GPU, as intended, or writes [B, n, 13] out is not known
+WALK_MOMENTS = os.environ.get("JAXEVAL_WALK_MOMENTS", "0") == "1"
+# the walk engine's rotation solve (``rotation_from_covariance``): "svd" (cuSOLVER's batched 3 x 3 SVD on a GPU:
+# 10% of session 22's H100 profile) or "horn" (Jacobi sweeps in elementwise ops for XLA to fuse; the same
+# rotation up to float32 rounding, tested; how many kernels XLA's GPU fusion makes of it is not measured: on a
+# CPU it is 180 fusions), JAXEVAL_WALK_SOLVER=horn; "svd" until a GPU measures it
+WALK_SOLVER = os.environ.get("JAXEVAL_WALK_SOLVER", "svd")
 
 
 # the device engine's search with nn_method="pallas": the bounded kernel (True) or the plain fused brute

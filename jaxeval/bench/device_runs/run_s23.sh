@@ -1,19 +1,22 @@
 #!/usr/bin/env bash
-# Session 23 (~6 min): the walk engine's step from kept sums (JAXEVAL_WALK_MOMENTS, now on) and Horn's rotation solve
-# (JAXEVAL_WALK_SOLVER=horn, now on) against session 22's default (the fit from the gathered neighbours with cuSOLVER's
-# 3 x 3 SVDs), Horn's solve alone, and the new default with 128 starts per launch or 64 objects per batch, on every
-# fourth object; then the new default over all 177 with its winners against session 18's brute64 rows; last, a
-# profile of the new default with its busiest fusions' HLO.
+# Session 23 prepared (~6 min; no machine came in session 23, so none of it has run yet): the walk engine's staged
+# step, from kept sums (JAXEVAL_WALK_MOMENTS=1) with Horn's rotation solve (JAXEVAL_WALK_SOLVER=horn), against the
+# default (session 22's: the fit from the gathered neighbours with cuSOLVER's 3 x 3 SVDs), Horn's solve alone, and
+# the staged step with 128 starts per launch or 64 objects per batch, on every fourth object; then the staged step
+# over all 177 with its winners against session 18's brute64 rows; last, a profile of the staged step with its
+# busiest fusions' HLO. If the staged step wins, turn its defaults on in align.py (WALK_MOMENTS, WALK_SOLVER).
 cd "$(dirname "$0")/../../.."
 . jaxeval/bench/device_runs/env.sh
 nvidia-smi --query-gpu=name --format=csv,noheader | head -1
-arm q4_s22 0:177:4 JAXEVAL_WALK_MOMENTS=0 JAXEVAL_WALK_SOLVER=svd
-arm q4_horn 0:177:4 JAXEVAL_WALK_MOMENTS=0
-arm q4_new 0:177:4
-ARGS="--block 128" arm q4_block128 0:177:4
-ARGS="--batch 64" arm q4_batch64 0:177:4
-T_ARM=170 arm all_new 0:177
+STAGED="JAXEVAL_WALK_MOMENTS=1 JAXEVAL_WALK_SOLVER=horn"
+arm q4_default 0:177:4
+arm q4_horn 0:177:4 JAXEVAL_WALK_SOLVER=horn
+arm q4_staged 0:177:4 $STAGED
+ARGS="--block 128" arm q4_block128 0:177:4 $STAGED
+ARGS="--batch 64" arm q4_batch64 0:177:4 $STAGED
+T_ARM=170 arm all_staged 0:177 $STAGED
+export $STAGED
 profile_fusions 0:177:4
 q4_logs
-rm -f $O/d1_q4_s22.json $O/d1_q4_horn.json $O/d1_q4_block128.json $O/d1_q4_batch64.json  # at most 8 files come back
+rm -f $O/d1_q4_default.json $O/d1_q4_horn.json $O/d1_q4_block128.json $O/d1_q4_batch64.json  # at most 8 files come back
 log done
