@@ -556,3 +556,21 @@ def test_auto_neighbour_search_per_backend(monkeypatch) -> None:
     assert NN.resolve_method("auto") == "grid"
     with pytest.raises(ValueError):
         NN.resolve_method("nope")
+
+
+def test_rotation_bench_table_and_json(tmp_path, capsys):
+    """``python -m jaxeval.bench rotation`` times both solves against each other and checks each against the
+    float64 SVD Kabsch in the same run: Horn's error is the float32 SVD's order, two sweeps are not enough
+    (known answer: the sweep study sees the unconverged solve), and both kernels' counts are recorded."""
+    import json
+
+    from jaxeval.bench import rotation
+
+    out = tmp_path / "rot.json"
+    rotation.main(["--batch", "64", "--accuracy", "500", "--repeat", "2", "--sweeps", "2,4", "--out", str(out)])
+    res = json.loads(out.read_text())
+    svd, horn = res["solvers"]["svd"], res["solvers"]["horn"]
+    assert horn["max_abs"] < 1e-4 and svd["max_abs"] < 1e-4 and horn["max_det_error"] < 1e-5
+    assert horn["custom_calls"] == 0 and svd["custom_calls"] >= 1 and horn["s_per_call"] > 0
+    assert res["horn_sweeps"]["2"]["max_abs"] > 1e-2 > res["horn_sweeps"]["4"]["max_abs"]
+    assert "x vs svd" in capsys.readouterr().out

@@ -4,11 +4,12 @@
 # default (session 22's: the fit from the gathered neighbours with cuSOLVER's 3 x 3 SVDs), Horn's solve alone, and
 # the staged step with 128 starts per launch or 64 objects per batch, on every fourth object; then the staged step
 # over all 177 with its winners against session 18's brute64 rows; last, a profile of the staged step with its
-# busiest fusions' HLO. If the staged step wins, turn its defaults on in align.py (WALK_MOMENTS, WALK_SOLVER).
+# busiest fusions' HLO; first, the two rotation solves alone (bench rotation). If the staged step wins, turn its defaults on in align.py (WALK_MOMENTS, WALK_SOLVER).
 cd "$(dirname "$0")/../../.."
 . jaxeval/bench/device_runs/env.sh
 nvidia-smi --query-gpu=name --format=csv,noheader | head -1
 STAGED="JAXEVAL_WALK_MOMENTS=1 JAXEVAL_WALK_SOLVER=horn"
+log rotation; python3 -m jaxeval.bench rotation --out $O/bench_rotation.json | head -4  # the two solves alone
 arm q4_default 0:177:4
 arm q4_horn 0:177:4 JAXEVAL_WALK_SOLVER=horn
 arm q4_staged 0:177:4 $STAGED
