@@ -4,7 +4,8 @@
 # default (session 22's: the fit from the gathered neighbours with cuSOLVER's 3 x 3 SVDs), Horn's solve alone, and
 # the staged step with 128 starts per launch or 64 objects per batch, on every fourth object; then the staged step
 # over all 177 with its winners against session 18's brute64 rows; last, a profile of the staged step with its
-# busiest fusions' HLO; first, the two rotation solves alone (bench rotation). If the staged step wins, turn its defaults on in align.py (WALK_MOMENTS, WALK_SOLVER).
+# busiest fusions' HLO; first, the two rotation solves alone (bench rotation). If the staged step wins, turn its
+# defaults on in align.py (WALK_MOMENTS, WALK_SOLVER).
 cd "$(dirname "$0")/../../.."
 . jaxeval/bench/device_runs/env.sh
 nvidia-smi --query-gpu=name --format=csv,noheader | head -1
