@@ -775,7 +775,7 @@ WALK_MOMENTS = os.environ.get("JAXEVAL_WALK_MOMENTS", "0") == "1"
 # the walk engine's rotation solve (``rotation_from_covariance``): "svd" (cuSOLVER's batched 3 x 3 SVD on a GPU:
 # 10% of session 22's H100 profile) or "horn" (Jacobi sweeps in elementwise ops for XLA to fuse; the same
 # rotation up to float32 rounding, tested; how many kernels XLA's GPU fusion makes of it is not measured: on a
-# CPU it is 180 fusions), JAXEVAL_WALK_SOLVER=horn; "svd" until a GPU measures it
+# CPU it is 182 fusions, `python -m jaxeval.bench rotation`), JAXEVAL_WALK_SOLVER=horn; "svd" until a GPU measures it
 WALK_SOLVER = os.environ.get("JAXEVAL_WALK_SOLVER", "svd")
 
 
@@ -814,7 +814,9 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
     (``graph``: an ``nn_walk.Graph`` of ``tgt``, built on the host; None: built here from concrete
     arrays, and under tracing the search falls back to ``nn.single_method("walk")``), candidates counted
     as chunk scans times the chunk size; ``certify`` (None: ``WALK_CERTIFY``) skips points whose
-    neighbour provably did not change (``_walk_rows``)."""
+    neighbour provably did not change (``_walk_rows``). With ``WALK_MOMENTS`` the walk engine keeps each
+    start's ``moments`` and fits from them (``fit_moments``) instead of from its neighbours' coordinates,
+    and ``WALK_SOLVER`` picks its rotation solve."""
     s_, n = r0.shape[0], src.shape[0]
     b = min(block, s_)
     nb_max = -(-s_ // b)

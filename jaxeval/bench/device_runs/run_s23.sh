@@ -21,4 +21,5 @@ export $STAGED
 profile_fusions 0:177:4
 q4_logs
 rm -f $O/d1_q4_default.json $O/d1_q4_horn.json $O/d1_q4_block128.json $O/d1_q4_batch64.json  # at most 8 files come back
+log tools; command -v ncu nsys; ls /usr/local/cuda*/bin 2>/dev/null | grep -xE "ncu|nsys"  # a kernel profiler next time?
 log done
