@@ -67,7 +67,8 @@ def _errors(r, ref, hs) -> dict:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="python -m jaxeval.bench rotation")
-    ap.add_argument("--batch", type=int, default=2048, help="cross-covariances per call (32 objects x 64 starts)")
+    ap.add_argument("--batch", type=int, default=2048, help="cross-covariances per call (32 objects x 64 starts; "
+                    "= --accuracy: the timed calls are the accuracy set's)")
     ap.add_argument("--accuracy", type=int, default=4000, help="fits in the accuracy study")
     ap.add_argument("--repeat", type=int, default=20)
     ap.add_argument("--sweeps", default="2,3,4,5,6", help="Horn's sweep counts in the accuracy study")
@@ -75,7 +76,7 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     hs, ref = covariances(args.accuracy)
     h32 = jnp.asarray(hs, jnp.float32)
-    hb = jnp.asarray(covariances(args.batch, seed=1)[0], jnp.float32)
+    hb = h32 if args.batch == args.accuracy else jnp.asarray(covariances(args.batch, seed=1)[0], jnp.float32)
     res = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "jax": jax.__version__,
            "batch": args.batch, "accuracy_fits": args.accuracy, "sweeps": R.JACOBI_SWEEPS, "solvers": {}}
     lines = [f"rotation solve on {res['device']} ({res['backend']}), {args.batch} fits per call; errors vs float64 "
@@ -86,7 +87,7 @@ def main(argv=None) -> None:
         fn = jax.jit(lambda h, s=solver: A.rotation_from_covariance(h, s))
         compiled = fn.lower(hb).compile()
         t = statistics.median(timeit(lambda: compiled(hb), args.repeat))
-        row = {"s_per_call": t, **_kernels(compiled), **_errors(fn(h32), ref, hs)}
+        row = {"s_per_call": t, **_kernels(compiled), **_errors(compiled(h32) if hb is h32 else fn(h32), ref, hs)}
         res["solvers"][solver] = row
     base = res["solvers"]["svd"]["s_per_call"]
     for solver, row in res["solvers"].items():
