@@ -558,6 +558,24 @@ def test_auto_neighbour_search_per_backend(monkeypatch) -> None:
         NN.resolve_method("nope")
 
 
+def test_horn_kernel_matches_float64_and_lowers_to_triton():
+    """``rotation_pallas.best_rotation_pallas`` (the GPU's "horn" solve, one kernel) through the Pallas
+    interpreter: the float64 SVD Kabsch's rotations within float32 rounding on fits of every kind (the
+    bench's mirrored and noisy ones included; the XLA solve's errors there reach 5e-5), leading batch
+    dimensions kept and padding lanes harmless; and it passes Pallas's Triton lowering for CUDA here."""
+    from jaxeval.bench.rotation import covariances
+    from jaxeval.geometry import rotation_pallas as RP
+
+    hs, ref = covariances(200, seed=3)
+    h = jnp.asarray(hs, jnp.float32).reshape(2, 100, 3, 3)  # 200 fits: two programs, 56 padding lanes
+    kern = np.asarray(RP.best_rotation_pallas(h, interpret=True), np.float64)
+    assert kern.shape == (2, 100, 3, 3)
+    np.testing.assert_allclose(kern.reshape(200, 3, 3), ref, atol=1e-4)
+    np.testing.assert_allclose(np.linalg.det(kern), 1.0, atol=1e-5)
+    text = jax.jit(RP.best_rotation_pallas).trace(h).lower(lowering_platforms=("cuda",)).as_text()
+    assert "triton" in text and "horn_rotation" in text
+
+
 def test_rotation_bench_table_and_json(tmp_path, capsys):
     """``python -m jaxeval.bench rotation`` times both solves against each other and checks each against the
     float64 SVD Kabsch in the same run: Horn's error is the float32 SVD's order, two sweeps are not enough

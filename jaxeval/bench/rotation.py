@@ -4,13 +4,14 @@
 
 One launch of the walk engine fits a block of 64 starts for each of 32 objects: 2,048 cross-covariances
 h [3, 3]. This times ``align.rotation_from_covariance`` on such a batch with each solver ("svd": the
-SVD with the determinant fix, a cuSOLVER call on a GPU; "horn": ``rotations.best_rotation``, elementwise
-ops), counts the kernels XLA compiled for each (fusions and custom calls in the optimised HLO: the
-question for a GPU is whether Horn's 180 elementwise ops become one kernel or many), and measures each
+SVD with the determinant fix, a cuSOLVER call on a GPU; "horn": Horn's quaternion by Jacobi sweeps, on a
+GPU one Pallas kernel (``rotation_pallas``), elsewhere ``rotations.best_rotation``'s elementwise ops;
+"horn_xla", on a GPU: those ops there too), counts the kernels XLA compiled for each (fusions and custom
+calls in the optimised HLO: whether the elementwise sweeps become one kernel or many), and measures each
 solver's error against a float64 numpy SVD Kabsch on the same h, over five kinds of fit (exact copies,
 1e-3 / 5% / 50% noise, mirrored copies: the reflection case) of anisotropic random clouds, plus Horn's
-error after 2-6 sweeps (``--sweeps``). Prints a table and writes JSON; the reference (float64 numpy, host) is in the
-same run.
+error after 2-6 sweeps (``--sweeps``). Prints a table and writes JSON; the reference (float64 numpy,
+host) is in the same run.
 """
 from __future__ import annotations
 
@@ -83,7 +84,7 @@ def main(argv=None) -> None:
              f"SVD Kabsch over {args.accuracy} fits",
              f"{'solver':10s} {'ms/call':>9s} {'x vs svd':>9s} {'fusions':>8s} {'custom':>7s} {'max err':>9s} "
              f"{'p99 err':>9s} {'obj gap':>9s}"]
-    for solver in ("svd", "horn"):
+    for solver in ("svd", "horn", "horn_xla") if jax.default_backend() == "gpu" else ("svd", "horn"):
         fn = jax.jit(lambda h, s=solver: A.rotation_from_covariance(h, s))
         compiled = fn.lower(hb).compile()
         t = statistics.median(timeit(lambda: compiled(hb), args.repeat))

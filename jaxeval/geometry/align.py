@@ -203,10 +203,15 @@ def kabsch(src, tgt, w, fused: bool = False, solver: str = "svd"):
 
 def rotation_from_covariance(h, solver: str = "svd"):
     """The proper rotation maximising tr(R h) for h [..., 3, 3] = sum_n a_n b_n^T: "svd" (Kabsch: h's SVD
-    with the determinant's sign fixed; differentiable, a batched linear-algebra call on a GPU) or "horn"
-    (``rotations.best_rotation``: Horn's quaternion by Jacobi sweeps in elementwise ops, which XLA fuses;
-    the same rotation up to float32 rounding)."""
-    if solver == "horn":
+    with the determinant's sign fixed; differentiable, a batched linear-algebra call on a GPU), "horn"
+    (Horn's quaternion by Jacobi sweeps: on a GPU one Pallas kernel, ``rotation_pallas``; elsewhere
+    ``rotations.best_rotation``'s elementwise XLA ops) or "horn_xla" (those XLA ops on every backend); the
+    same rotation up to float32 rounding."""
+    if solver == "horn" and jax.default_backend() == "gpu":
+        from .rotation_pallas import best_rotation_pallas
+
+        return best_rotation_pallas(h)
+    if solver in ("horn", "horn_xla"):
         return best_rotation(h)
     if h.ndim > 2:
         return jax.vmap(rotation_from_covariance)(h)
@@ -773,9 +778,10 @@ FUSED_FIT = os.environ.get("JAXEVAL_FUSED_FIT", "1") != "0"
 # on a GPU, as intended, or writes [B, n, 13] out is not known
 WALK_MOMENTS = os.environ.get("JAXEVAL_WALK_MOMENTS", "0") == "1"
 # the walk engine's rotation solve (``rotation_from_covariance``): "svd" (cuSOLVER's batched 3 x 3 SVD on a GPU:
-# 10% of session 22's H100 profile) or "horn" (Jacobi sweeps in elementwise ops for XLA to fuse; the same
-# rotation up to float32 rounding, tested; how many kernels XLA's GPU fusion makes of it is not measured: on a
-# CPU it is 182 fusions, `python -m jaxeval.bench rotation`), JAXEVAL_WALK_SOLVER=horn; "svd" until a GPU measures it
+# 10% of session 22's H100 profile), "horn" (Horn's quaternion by Jacobi sweeps, on a GPU as one Pallas kernel)
+# or "horn_xla" (the sweeps as XLA elementwise ops: 182 fusions on a CPU, `python -m jaxeval.bench rotation`; how
+# many kernels on a GPU is not measured); the same rotation up to float32 rounding, tested.
+# JAXEVAL_WALK_SOLVER=horn|horn_xla; "svd" until a GPU measures them
 WALK_SOLVER = os.environ.get("JAXEVAL_WALK_SOLVER", "svd")
 
 

@@ -46,28 +46,21 @@ def rotation_angle(ra, rb):
 JACOBI_SWEEPS = 6
 
 
-def _horn_matrix(h):
-    """Horn's symmetric 4 x 4 matrix of h [..., 3, 3] (h_ij = sum_n a_ni b_nj) as its 10 upper entries
-    {(i, j): [...]}: q^T N q = tr(R(q) h) for a unit quaternion q (w, x, y, z)."""
-    s = [[h[..., i, j] for j in range(3)] for i in range(3)]
+def _horn_matrix(s):
+    """Horn's symmetric 4 x 4 matrix of h (h_ij = sum_n a_ni b_nj, given as its entries s[i][j], arrays of
+    one shape) as its 10 upper entries {(i, j): array}: q^T N q = tr(R(q) h) for a unit quaternion
+    q (w, x, y, z)."""
     (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) = s
     return {(0, 0): xx + yy + zz, (0, 1): yz - zy, (0, 2): zx - xz, (0, 3): xy - yx,
             (1, 1): xx - yy - zz, (1, 2): xy + yx, (1, 3): zx + xz,
             (2, 2): -xx + yy - zz, (2, 3): yz + zy, (3, 3): -xx - yy + zz}
 
 
-def best_rotation(h, sweeps: int = JACOBI_SWEEPS):
-    """The proper rotation R maximising tr(R h), i.e. argmin_R sum_n |R a_n - b_n|^2 for the
-    cross-covariance h [..., 3, 3] = sum_n a_n b_n^T (Kabsch without an SVD), -> [..., 3, 3].
-
-    Horn's closed form (J. Opt. Soc. Am. A 4(4), 1987): R is the rotation of the unit quaternion that is
-    the top eigenvector of a symmetric 4 x 4 matrix built from h. The eigenvector comes from ``sweeps``
-    cyclic Jacobi sweeps written as elementwise array ops on the batch (no linear-algebra call), so XLA
-    fuses the whole solve into its neighbours on a GPU instead of calling a batched 3 x 3 SVD. A reflection
-    never comes out (a quaternion's rotation is proper), so no determinant fix is needed; where the top
-    eigenvalue is repeated (a degenerate h, e.g. collinear points) any rotation of that eigenspace is
-    optimal, as for the SVD; h = 0 gives the identity."""
-    a = _horn_matrix(h)
+def rotation_entries(s, sweeps: int = JACOBI_SWEEPS):
+    """``best_rotation`` on entries: s[i][j] (arrays of one shape) -> R's entries, a 3 x 3 nested list of
+    arrays of that shape. Only elementwise ops (no stacking, no reductions), so the same code runs as XLA
+    ops on a batch and inside a Pallas kernel on a block of lanes (``rotation_pallas``)."""
+    a = _horn_matrix(s)
     one, zero = jnp.ones_like(a[0, 0]), jnp.zeros_like(a[0, 0])
     v = [[one if i == j else zero for j in range(4)] for i in range(4)]  # v[r][c]: row r of eigenvector c
 
@@ -84,20 +77,37 @@ def best_rotation(h, sweeps: int = JACOBI_SWEEPS):
                 den = jnp.abs(d) + jnp.sqrt(d * d + 4.0 * apq * apq)
                 t = jnp.where(den > 0, jnp.where(d < 0, -2.0, 2.0) * apq / jnp.where(den > 0, den, 1.0), 0.0)
                 c = 1.0 / jnp.sqrt(1.0 + t * t)
-                s = t * c
-                others = [r for r in range(4) if r not in (p, q)]
+                sn = t * c
                 new = {(p, p): app - t * apq, (q, q): aqq + t * apq, (p, q): zero}
-                for r in others:
+                for r in (r for r in range(4) if r not in (p, q)):
                     arp, arq = at(r, p), at(r, q)
-                    new[(min(r, p), max(r, p))] = c * arp - s * arq
-                    new[(min(r, q), max(r, q))] = s * arp + c * arq
+                    new[(min(r, p), max(r, p))] = c * arp - sn * arq
+                    new[(min(r, q), max(r, q))] = sn * arp + c * arq
                 a.update(new)
                 for r in range(4):
                     vrp, vrq = v[r][p], v[r][q]
-                    v[r][p], v[r][q] = c * vrp - s * vrq, s * vrp + c * vrq
-    best, col = a[0, 0], [v[r][0] for r in range(4)]
+                    v[r][p], v[r][q] = c * vrp - sn * vrq, sn * vrp + c * vrq
+    best, (w, x, y, z) = a[0, 0], [v[r][0] for r in range(4)]
     for j in range(1, 4):  # the largest eigenvalue's column; ties to the first
         take = a[j, j] > best
         best = jnp.where(take, a[j, j], best)
-        col = [jnp.where(take, v[r][j], col[r]) for r in range(4)]
-    return quat_to_matrix(jnp.stack(col, axis=-1))
+        w, x, y, z = (jnp.where(take, v[r][j], old) for r, old in zip(range(4), (w, x, y, z)))
+    inv = 1.0 / jnp.sqrt(w * w + x * x + y * y + z * z)  # Jacobi's columns are unit up to rounding
+    w, x, y, z = w * inv, x * inv, y * inv, z * inv
+    return [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+
+
+def best_rotation(h, sweeps: int = JACOBI_SWEEPS):
+    """The proper rotation R maximising tr(R h), i.e. argmin_R sum_n |R a_n - b_n|^2 for the
+    cross-covariance h [..., 3, 3] = sum_n a_n b_n^T (Kabsch without an SVD), -> [..., 3, 3].
+
+    Horn's closed form (J. Opt. Soc. Am. A 4(4), 1987): R is the rotation of the unit quaternion that is
+    the top eigenvector of a symmetric 4 x 4 matrix built from h. The eigenvector comes from ``sweeps``
+    cyclic Jacobi sweeps written as elementwise array ops on the batch (``rotation_entries``; no
+    linear-algebra call). A reflection never comes out (a quaternion's rotation is proper), so no
+    determinant fix is needed; where the top eigenvalue is repeated (a degenerate h, e.g. collinear
+    points) any rotation of that eigenspace is optimal, as for the SVD; h = 0 gives the identity."""
+    r = rotation_entries([[h[..., i, j] for j in range(3)] for i in range(3)], sweeps)
+    return jnp.stack([jnp.stack(row, axis=-1) for row in r], axis=-2)
