@@ -779,8 +779,9 @@ FUSED_FIT = os.environ.get("JAXEVAL_FUSED_FIT", "1") != "0"
 WALK_MOMENTS = os.environ.get("JAXEVAL_WALK_MOMENTS", "0") == "1"
 # the walk engine's rotation solve (``rotation_from_covariance``): "svd" (cuSOLVER's batched 3 x 3 SVD on a GPU:
 # 10% of session 22's H100 profile), "horn" (Horn's quaternion by Jacobi sweeps, on a GPU as one Pallas kernel)
-# or "horn_xla" (the sweeps as XLA elementwise ops: 182 fusions on a CPU, `python -m jaxeval.bench rotation`; how
-# many kernels on a GPU is not measured); the same rotation up to float32 rounding, tested.
+# or "horn_xla" (the sweeps as XLA elementwise ops in a loop over sweeps: 70 fusions on a CPU, `python -m
+# jaxeval.bench rotation`; how many kernels on a GPU is not measured); the same rotation up to float32 rounding,
+# tested.
 # JAXEVAL_WALK_SOLVER=horn|horn_xla; "svd" until a GPU measures them
 WALK_SOLVER = os.environ.get("JAXEVAL_WALK_SOLVER", "svd")
 

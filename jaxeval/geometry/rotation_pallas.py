@@ -1,7 +1,8 @@
 """Horn's rotation solve (``rotations.best_rotation``) as one Pallas kernel, for GPUs.
 
-As XLA ops the Jacobi sweeps are ~900 elementwise ops on [B] arrays, which XLA may compile into many small
-kernels (182 fusions on a CPU, ``python -m jaxeval.bench rotation``). Here one program takes a block of
+As XLA ops the Jacobi sweeps are ~150 elementwise ops per sweep on [B] arrays, which XLA may compile into
+many small kernels (unrolled: 182 fusions on a CPU; in a loop over sweeps, ``best_rotation``: 70 and six
+trips, ``python -m jaxeval.bench rotation``). Here one program takes a block of
 ``block`` fits, lane by lane, runs ``rotations.rotation_entries`` on the lanes' 9 cross-covariance entries
 in registers and stores the 9 rotation entries: one launch per solve, whatever the batch. The same
 values as ``best_rotation`` up to float32 rounding (the compiler may contract multiply-adds differently).

@@ -1,6 +1,7 @@
 """Rotations. Quaternions are (w, x, y, z), unit norm, active rotations of column vectors."""
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -56,37 +57,62 @@ def _horn_matrix(s):
             (2, 2): -xx + yy - zz, (2, 3): yz + zy, (3, 3): -xx - yy + zz}
 
 
-def rotation_entries(s, sweeps: int = JACOBI_SWEEPS):
+_UPPER = tuple((i, j) for i in range(4) for j in range(i, 4))
+
+
+def rotation_entries(s, sweeps: int = JACOBI_SWEEPS, unroll: bool = True):
     """``best_rotation`` on entries: s[i][j] (arrays of one shape) -> R's entries, a 3 x 3 nested list of
     arrays of that shape. Only elementwise ops (no stacking, no reductions), so the same code runs as XLA
-    ops on a batch and inside a Pallas kernel on a block of lanes (``rotation_pallas``)."""
+    ops on a batch and inside a Pallas kernel on a block of lanes (``rotation_pallas``). ``unroll``: the
+    sweeps as straight-line code (the kernel's registers) or one sweep in a ``fori_loop`` (a sixth of the
+    program for XLA to compile)."""
     a = _horn_matrix(s)
     one, zero = jnp.ones_like(a[0, 0]), jnp.zeros_like(a[0, 0])
     v = [[one if i == j else zero for j in range(4)] for i in range(4)]  # v[r][c]: row r of eigenvector c
+    if unroll:
+        for _ in range(sweeps):
+            _sweep(a, v, zero)
+    else:
+        def body(_, carry):
+            aa, vv = dict(zip(_UPPER, carry[0])), [list(row) for row in carry[1]]
+            _sweep(aa, vv, zero)
+            return tuple(aa[k] for k in _UPPER), tuple(tuple(row) for row in vv)
+
+        flat_a, flat_v = jax.lax.fori_loop(0, sweeps, body, (tuple(a[k] for k in _UPPER), tuple(tuple(r) for r in v)))
+        a, v = dict(zip(_UPPER, flat_a)), [list(row) for row in flat_v]
+    return _rotation_of_top(a, v)
+
+
+def _sweep(a, v, zero):
+    """One cyclic Jacobi sweep over the 6 pairs, updating ``a`` (the 10 upper entries) and ``v`` (the
+    eigenvector columns) in place."""
 
     def at(i, j):
         return a[(i, j) if i <= j else (j, i)]
 
-    for _ in range(sweeps):
-        for p in range(3):
-            for q in range(p + 1, 4):
-                apq, app, aqq = a[p, q], a[p, p], a[q, q]
-                d = aqq - app
-                # t = tan(theta) of the rotation zeroing a_pq, the smaller root (|theta| <= pi/4):
-                # sign(d) 2 a_pq / (|d| + hypot(d, 2 a_pq)), with t = 0 when a_pq = 0
-                den = jnp.abs(d) + jnp.sqrt(d * d + 4.0 * apq * apq)
-                t = jnp.where(den > 0, jnp.where(d < 0, -2.0, 2.0) * apq / jnp.where(den > 0, den, 1.0), 0.0)
-                c = 1.0 / jnp.sqrt(1.0 + t * t)
-                sn = t * c
-                new = {(p, p): app - t * apq, (q, q): aqq + t * apq, (p, q): zero}
-                for r in (r for r in range(4) if r not in (p, q)):
-                    arp, arq = at(r, p), at(r, q)
-                    new[(min(r, p), max(r, p))] = c * arp - sn * arq
-                    new[(min(r, q), max(r, q))] = sn * arp + c * arq
-                a.update(new)
-                for r in range(4):
-                    vrp, vrq = v[r][p], v[r][q]
-                    v[r][p], v[r][q] = c * vrp - sn * vrq, sn * vrp + c * vrq
+    for p in range(3):
+        for q in range(p + 1, 4):
+            apq, app, aqq = a[p, q], a[p, p], a[q, q]
+            d = aqq - app
+            # t = tan(theta) of the rotation zeroing a_pq, the smaller root (|theta| <= pi/4):
+            # sign(d) 2 a_pq / (|d| + hypot(d, 2 a_pq)), with t = 0 when a_pq = 0
+            den = jnp.abs(d) + jnp.sqrt(d * d + 4.0 * apq * apq)
+            t = jnp.where(den > 0, jnp.where(d < 0, -2.0, 2.0) * apq / jnp.where(den > 0, den, 1.0), 0.0)
+            c = 1.0 / jnp.sqrt(1.0 + t * t)
+            sn = t * c
+            new = {(p, p): app - t * apq, (q, q): aqq + t * apq, (p, q): zero}
+            for r in (r for r in range(4) if r not in (p, q)):
+                arp, arq = at(r, p), at(r, q)
+                new[(min(r, p), max(r, p))] = c * arp - sn * arq
+                new[(min(r, q), max(r, q))] = sn * arp + c * arq
+            a.update(new)
+            for r in range(4):
+                vrp, vrq = v[r][p], v[r][q]
+                v[r][p], v[r][q] = c * vrp - sn * vrq, sn * vrp + c * vrq
+
+
+def _rotation_of_top(a, v):
+    """The rotation entries of the unit quaternion in the eigenvector column of the largest diagonal entry."""
     best, (w, x, y, z) = a[0, 0], [v[r][0] for r in range(4)]
     for j in range(1, 4):  # the largest eigenvalue's column; ties to the first
         take = a[j, j] > best
@@ -109,5 +135,5 @@ def best_rotation(h, sweeps: int = JACOBI_SWEEPS):
     linear-algebra call). A reflection never comes out (a quaternion's rotation is proper), so no
     determinant fix is needed; where the top eigenvalue is repeated (a degenerate h, e.g. collinear
     points) any rotation of that eigenspace is optimal, as for the SVD; h = 0 gives the identity."""
-    r = rotation_entries([[h[..., i, j] for j in range(3)] for i in range(3)], sweeps)
+    r = rotation_entries([[h[..., i, j] for j in range(3)] for i in range(3)], sweeps, unroll=False)
     return jnp.stack([jnp.stack(row, axis=-1) for row in r], axis=-2)
