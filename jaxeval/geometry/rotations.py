@@ -26,13 +26,16 @@ def quat_to_matrix(q):
     """q: [..., 4] (w, x, y, z) -> [..., 3, 3] rotation matrices (normalises q; works on numpy or jax)."""
     xp = jnp if not isinstance(q, np.ndarray) else np
     q = q / xp.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    rows = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
+    rows = _quat_entries(q[..., 0], q[..., 1], q[..., 2], q[..., 3])
     return xp.stack([xp.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def _quat_entries(w, x, y, z):
+    """The rotation matrix of the unit quaternion (w, x, y, z) as a 3 x 3 nested list of its entries
+    (elementwise arithmetic only: numpy, jax or inside a Pallas kernel)."""
+    return [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
 
 
 def rotation_angle(ra, rb):
@@ -119,10 +122,7 @@ def _rotation_of_top(a, v):
         best = jnp.where(take, a[j, j], best)
         w, x, y, z = (jnp.where(take, v[r][j], old) for r, old in zip(range(4), (w, x, y, z)))
     inv = 1.0 / jnp.sqrt(w * w + x * x + y * y + z * z)  # Jacobi's columns are unit up to rounding
-    w, x, y, z = w * inv, x * inv, y * inv, z * inv
-    return [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+    return _quat_entries(w * inv, x * inv, y * inv, z * inv)
 
 
 def best_rotation(h, sweeps: int = JACOBI_SWEEPS):
