@@ -17,7 +17,7 @@ from jaxeval.geometry import chamfer as C
 from jaxeval.geometry import nn as NN
 from jaxeval.geometry import rotations as ROT
 from jaxeval.geometry import sampling as S
-from reference import (align_exhaustive_batched_ref, chamfer_ref, pca_scale_ref, quat_wxyz_to_matrix,
+from reference import (align_exhaustive_batched_ref, chamfer_ref, kabsch_ref, pca_scale_ref, quat_wxyz_to_matrix,
                        super_fibonacci_ref)
 
 OBJECTS = ["003_cracker_box", "006_mustard_bottle", "025_mug", "011_banana", "024_bowl"]
@@ -165,10 +165,9 @@ def test_kabsch_no_reflection(solver):
 
 
 def _kabsch64(a, b):
-    """The float64 reference: the proper rotation maximising tr(R h), h = a_c^T b_c, by numpy's SVD."""
-    h = (a - a.mean(0)).T @ (b - b.mean(0))
-    u, _, vt = np.linalg.svd(h)
-    return vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))]) @ u.T, h
+    """The float64 reference rotation (``reference.kabsch_ref``) and the cross-covariance h = a_c^T b_c it
+    maximises tr(R h) for."""
+    return kabsch_ref(a, b)[0], (a - a.mean(0)).T @ (b - b.mean(0))
 
 
 def test_horn_rotation_matches_float64_svd_on_ycb_clouds(ycb):

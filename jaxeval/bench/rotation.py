@@ -26,6 +26,7 @@ import numpy as np
 
 from ..geometry import align as A
 from ..geometry import rotations as R
+from .protocol import _kabsch64
 from .timing import timeit
 
 KINDS = ("exact", "noise 1e-3", "noise 5%", "noise 50%", "mirrored + 1%")
@@ -36,7 +37,7 @@ def covariances(n: int, seed: int = 0, points: int = 50):
     float64 SVD-Kabsch rotations [n, 3, 3]."""
     rng = np.random.default_rng(seed)
     noise = (0.0, 1e-3, 0.05, 0.5, 0.01)
-    hs = np.empty((n, 3, 3))
+    src, tgt = np.empty((n, points, 3)), np.empty((n, points, 3))
     for k in range(n):
         kind = k % len(KINDS)
         a = rng.normal(size=(points, 3)) * rng.uniform(0.001, 0.1, size=3)
@@ -44,12 +45,9 @@ def covariances(n: int, seed: int = 0, points: int = 50):
         rot = np.asarray(R.quat_to_matrix(q / np.linalg.norm(q)))
         if kind == 4:
             rot = rot @ np.diag([1.0, 1.0, -1.0])
-        b = a @ rot.T + rng.normal(size=a.shape) * noise[kind] * a.std()
-        hs[k] = (a - a.mean(0)).T @ (b - b.mean(0))
-    u, _, vt = np.linalg.svd(hs)
-    d = np.sign(np.linalg.det(np.swapaxes(vt, 1, 2) @ np.swapaxes(u, 1, 2)))
-    fix = np.stack([np.ones(n), np.ones(n), d], 1)[:, None, :]
-    return hs, (np.swapaxes(vt, 1, 2) * fix) @ np.swapaxes(u, 1, 2)
+        src[k], tgt[k] = a, a @ rot.T + rng.normal(size=a.shape) * noise[kind] * a.std()
+    hs = np.einsum("sni,snj->sij", src - src.mean(1, keepdims=True), tgt - tgt.mean(1, keepdims=True))
+    return hs, _kabsch64(src, tgt)[0]  # the float64 reference of bench d1's references
 
 
 def _kernels(compiled) -> dict:
