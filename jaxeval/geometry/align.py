@@ -899,10 +899,11 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
             memo = jax.tree_util.tree_map(lambda x, y: x.at[ids].set(y), memo, sub_memo)
         sub = (k, r[ids], t[ids], idx[ids], rmse[ids], done[ids], iters[ids])
         _, r_s, t_s, idx_s, rmse_s, done_s, it_s = _accept(sub, r_new, t_new, idx_new, rmse_new, rel_tol)
-        if use_moments:  # an accepted step counts one more iteration; a rejected one keeps the old sums
-            mom = mom.at[ids].set(jnp.where((it_s > sub[6])[:, None], mom_new, mom[ids]))
-            # a rejected step ends its start and a done start is not walked again (it keeps its start vertex),
-            # so the walk's neighbours go in as they are: no [b, n] select between old and new
+        if use_moments:
+            # a rejected step ends its start, and a done start's neighbours and sums are never read again (it is
+            # not walked, and the fit of its block is discarded): both go in as they are, no select between
+            # old and new
+            mom = mom.at[ids].set(mom_new)
             idx_s = idx_new
         st = (k, r.at[ids].set(r_s), t.at[ids].set(t_s), idx.at[ids].set(idx_s), rmse.at[ids].set(rmse_s),
               done.at[ids].set(done_s), iters.at[ids].set(it_s))
