@@ -87,6 +87,56 @@ def test_walk_is_the_nearest_point_on_a_ycb_cloud(mug):
     assert np.all(np.asarray(a[1])[sk] == 0) and np.all(np.isinf(np.asarray(a[3])[sk]))
 
 
+def test_walk_sums_kernel_against_xla_and_a_float64_reference(mug):
+    """``walk_sums`` (the walk with its correspondence sums in one kernel; its interpreter here) gives
+    ``walk_sums_xla``'s neighbours and sums, and both are the float64 tree's nearest points and float64 sums
+    of the 14 terms (``NW.SUMS``) on a real YCB cloud: start 0 moved by 4 degrees and 3 mm. Known answers:
+    start 1 is skipped (its points keep their start vertices, no rounds), start 2 is the identity on the
+    target's own points (each its own nearest, sum of squared distances exactly 0), and points of weight 0
+    (masked, padding) are never walked."""
+    from scipy.spatial.transform import Rotation
+
+    g, _ = mug
+    n = 320
+    src = g[:n].astype(np.float32)
+    w = (np.arange(n) % 7 != 0).astype(np.float32)
+    w[-20:] = 0.0  # padding lanes of the last block
+    cs = (src * w[:, None]).sum(0) / w.sum()
+    sc = ((src - cs) * w[:, None]).astype(np.float32)
+    rot = Rotation.from_rotvec(np.deg2rad(4.0) * np.array([0.6, -0.64, 0.48])).as_matrix()
+    xf = np.zeros((3, NW.XFORM), np.float32)
+    xf[:, :9] = np.stack([rot, np.eye(3), np.eye(3)]).reshape(3, 9)
+    xf[0, 9:12] = [0.003, -0.001, 0.002]
+    xf[:, 12:15] = g.mean(0)
+    xf[1, 15] = 1.0
+    rng = np.random.default_rng(3)
+    start = np.stack([cKDTree(g).query(src)[1]] * 2 + [rng.integers(0, len(g), n)]).astype(np.int32)
+    args = (_dev(NW.build(g)), jnp.asarray(g), jnp.asarray(src), jnp.asarray(sc), jnp.asarray(w), jnp.asarray(xf),
+            jnp.asarray(start))
+    idx, sums = NW.walk_sums(*args, interpret=True)
+    idx_x, sums_x = NW.walk_sums_xla(*args)
+    np.testing.assert_array_equal(np.asarray(idx), np.asarray(idx_x))
+    np.testing.assert_allclose(np.asarray(sums), np.asarray(sums_x), rtol=1e-6, atol=1e-9)
+    idx, sums = np.asarray(idx), np.asarray(sums, np.float64)
+    live = w > 0
+    np.testing.assert_array_equal(idx[:, ~live], start[:, ~live])  # weight 0: never walked
+    np.testing.assert_array_equal(idx[1], start[1])  # a skipped start
+    assert sums[1, 13] == 0.0 and sums[0, 13] > 0.0 and sums[2, 13] > 0.0
+    np.testing.assert_array_equal(idx[2, live], np.arange(n)[live])  # the target's own points
+    assert sums[2, 12] == 0.0
+    m = np.ones(len(g), bool)
+    for s_ in (0, 2):  # float64: the tree's neighbours of R src + t and the 14 sums over them
+        q = src.astype(np.float64) @ xf[s_, :9].reshape(3, 3).T.astype(np.float64) + xf[s_, 9:12]
+        _check(g, m, q[live], idx[s_, live])
+        nn_ = cKDTree(g.astype(np.float64)).query(q)[1]
+        p = g.astype(np.float64)[nn_] - xf[s_, 12:15].astype(np.float64)
+        d2 = np.sum((q - g.astype(np.float64)[nn_]) ** 2, -1)
+        terms = np.stack([sc[:, i] * p[:, j] for i in range(3) for j in range(3)]
+                         + [w * p[:, j] for j in range(3)] + [w * d2])
+        # float32 sums of terms of both signs: within 1e-5 of the terms' absolute sum (sums cancel to ~1e-3)
+        err = np.abs(sums[s_, :13] - terms.sum(1))
+        assert np.all(err <= 1e-5 * np.abs(terms).sum(1) + 1e-12), (s_, err, np.abs(terms).sum(1))
+
 def test_certificates_never_change_the_answer(mug):
     """A query moved by less than its margin has the same nearest point (the float64 tree's), and the
     margin is not vacuous: most small moves are certified."""
@@ -188,3 +238,11 @@ def test_walk_kernel_lowers_to_triton_for_cuda():
     fn = jax.jit(lambda gr, r, q, s: NW.walk(gr, r, q, s))
     text = fn.trace(graph, jnp.asarray(g), q, s).lower(lowering_platforms=("cuda",)).as_text()
     assert "triton" in text and "delaunay_walk" in text
+    # the walk with its sums, vmapped over objects as the engine batches it
+    b2 = lambda x: jnp.stack([jnp.asarray(x)] * 2)  # noqa: E731
+    src = rng.normal(size=(64, 3)).astype(np.float32)
+    xf = np.tile(np.r_[np.eye(3).reshape(9), np.zeros(7)].astype(np.float32), (3, 1))
+    fn = jax.jit(jax.vmap(lambda gr, r, *a: NW.walk_sums(gr, r, *a)))
+    text = fn.trace(jax.tree_util.tree_map(b2, graph), b2(g), b2(src), b2(src), b2(np.ones(64, np.float32)), b2(xf),
+                    b2(np.zeros((3, 64), np.int32))).lower(lowering_platforms=("cuda",)).as_text()
+    assert "triton" in text and "delaunay_walk_sums" in text

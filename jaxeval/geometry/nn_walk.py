@@ -368,6 +368,119 @@ def walk(graph: Graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, 
     return tuple(x[:n] for x in out)
 
 
+
+# ------------------------------------------------------------------------------- the walk with its sums
+# One ICP step's search and correspondence sums in one kernel (the walk engine's JAXEVAL_WALK_SUMS=1): a program
+# moves block_q source points of one start by that start's transform, walks each to its nearest target point,
+# and sums the step's 14 correspondence terms over its lanes. XLA then sums the programs' rows per start
+# ([S, n / block_q, 14] -> [S, 14]): no neighbour coordinates are gathered again outside, and no moved points
+# or per-query skip flags are written out (session 24's H200 profile of the XLA sums: 19% of device time in
+# one reduction re-reading the gathered [S, n, 3] neighbours per term).
+SUMS = 14  # per start: sum sc_i (p_j - c0_j) (9, i-major), sum w (p_j - c0_j) (3), sum w d^2, sum w rounds
+XFORM = 16  # a start's row: R (9, row-major), t (3), c0 (3), skip (1: the start is not walked)
+
+
+def sums_terms(sc, w, p, d2, rounds):
+    """The 14 per-point terms (``SUMS``' order): sc [..., 3] (weighted centred source points), w [...],
+    p [..., 3] (nearest target points minus c0), d2 [...] (their squared distances), rounds [...] -> a list
+    of 14 arrays [...]. Shared by the kernel and ``walk_sums_xla``."""
+    return ([sc[i] * p[j] for i in range(3) for j in range(3)] + [w * p[j] for j in range(3)]
+            + [w * d2, w * rounds])
+
+
+def _sums_kernel(s_ref, xf_ref, sx_ref, sy_ref, sz_ref, cx_ref, cy_ref, cz_ref, w_ref, first_ref, tab_ref, nxt_ref,
+                 rx_ref, ry_ref, rz_ref, idx_ref, out_ref, *, k: int):
+    """One program: block_q points of one start (its ``XFORM`` row in xf_ref), moved, walked from s_ref's
+    vertices, their sums' partial row in the first 14 lanes of out_ref. Lanes with weight 0 (masked or
+    padding points) and every lane of a skipped start keep their start vertex unwalked."""
+    dist, step = _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, k=k)
+    x = [xf_ref[pl.ds(j, 1)] for j in range(XFORM)]  # [1] each, broadcast against the [block_q] lanes
+    s = (sx_ref[...], sy_ref[...], sz_ref[...])
+    q = tuple(x[3 * i] * s[0] + x[3 * i + 1] * s[1] + x[3 * i + 2] * s[2] + x[9 + i] for i in range(3))
+    w = w_ref[...]
+    cur = s_ref[...]
+    inf = jnp.full(cur.shape, jnp.inf, jnp.float32)
+    act = jnp.where((x[15] < 0.5) & (w > 0.0), 1, 0).astype(jnp.int32)
+    state = (cur, dist(q, cur), first_ref[cur], act, jnp.zeros(cur.shape, jnp.int32), inf)
+    cur, dcur, _, _, rounds, _ = jax.lax.while_loop(lambda st: jnp.max(st[3]) > 0, lambda st: step(q, st), state)
+    idx_ref[...] = cur
+    p = (rx_ref[cur] - x[12], ry_ref[cur] - x[13], rz_ref[cur] - x[14])
+    terms = sums_terms((cx_ref[...], cy_ref[...], cz_ref[...]), w, p, dcur, rounds.astype(jnp.float32))
+    lane = jax.lax.broadcasted_iota(jnp.int32, cur.shape, 0)
+    row = jnp.zeros(cur.shape, jnp.float32)
+    for j, term in enumerate(terms):
+        row = jnp.where(lane == j, jnp.sum(term), row)
+    out_ref[...] = row
+
+
+def _sums_rows(out, s: int, block_q: int):
+    """The programs' rows [S, n] (block_q lanes each, 14 used) -> [S, 14] per-start sums."""
+    return jnp.sum(out.reshape(s, -1, block_q)[:, :, :SUMS], 1)
+
+
+@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "interpret"))
+def walk_sums(graph: Graph, ref, src, sc, w, xform, start, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
+              interpret: bool = False):
+    """The walk with its sums, one Pallas kernel: ref [M, 3] target metres; src [n, 3] source metres, sc
+    [n, 3] its weighted centred points w (src - cs), w [n] its weights (0: masked or padding), n a multiple
+    of block_q; xform [S, 16] each start's ``XFORM`` row; start [S, n] int32 each point's start vertex ->
+    (idx [S, n] int32 nearest target points of R src + t, sums [S, 14] float32 in ``SUMS``' order)."""
+    s_, n = start.shape
+    if n % block_q or block_q < SUMS:
+        raise ValueError(f"walk_sums: n = {n} must be a multiple of block_q = {block_q} (>= {SUMS})")
+    nblk = n // block_q
+    r = _padded(ref)
+    m1 = r.shape[0]
+    c, k = graph.table.shape
+    full = lambda size: pl.BlockSpec((size,), lambda i: (0,))  # noqa: E731
+    per_start = pl.BlockSpec((None, block_q), lambda i: (i // nblk, i % nblk))
+    per_point = pl.BlockSpec((block_q,), lambda i: (i % nblk,))
+    extra = {} if interpret else {"compiler_params": _compiler_params(num_warps, 1)}
+    src = jax.lax.stop_gradient(src).astype(jnp.float32)
+    sc = jax.lax.stop_gradient(sc).astype(jnp.float32)
+    idx, out = pl.pallas_call(
+        functools.partial(_sums_kernel, k=k),
+        grid=(s_ * nblk,),
+        in_specs=[per_start, pl.BlockSpec((None, XFORM), lambda i: (i // nblk, 0))] + [per_point] * 7
+        + [full(m1 - 1), full(c * k), full(c)] + [full(m1)] * 3,
+        out_specs=(per_start, per_start),
+        out_shape=(jax.ShapeDtypeStruct((s_, n), jnp.int32), jax.ShapeDtypeStruct((s_, n), jnp.float32)),
+        interpret=interpret,
+        name="delaunay_walk_sums",
+        **extra,
+    )(start.astype(jnp.int32), jax.lax.stop_gradient(xform).astype(jnp.float32), src[:, 0], src[:, 1], src[:, 2],
+      sc[:, 0], sc[:, 1], sc[:, 2], w.astype(jnp.float32), graph.first, graph.table.reshape(-1), graph.nxt,
+      r[:, 0], r[:, 1], r[:, 2])
+    return idx, _sums_rows(out, s_, block_q)
+
+
+@functools.partial(jax.jit, static_argnames=("block_q",))
+def walk_sums_xla(graph: Graph, ref, src, sc, w, xform, start, *, block_q: int = BLOCK_Q):
+    """``walk_sums`` as XLA array ops (``walk_xla`` on every start's moved points; CPUs, tests): the same
+    arguments and values (its sums are taken in the same blocks of block_q points, then per start)."""
+    s_, n = start.shape
+    x = [xform[:, j][:, None] for j in range(XFORM)]  # [S, 1] each
+    s = [src[None, :, j].astype(jnp.float32) for j in range(3)]
+    q = jnp.stack([x[3 * i] * s[0] + x[3 * i + 1] * s[1] + x[3 * i + 2] * s[2] + x[9 + i] for i in range(3)], -1)
+    skip = (x[15] >= 0.5) | (w[None, :] <= 0.0)
+    idx, rounds, d1, _ = walk_xla(graph, ref, q.reshape(-1, 3), start.reshape(-1), skip.reshape(-1))
+    idx, rounds, d1 = idx.reshape(s_, n), rounds.reshape(s_, n), d1.reshape(s_, n)  # skipped: the start's d1
+    r = _padded(ref)[idx]
+    p = tuple(r[..., j] - x[12 + j] for j in range(3))
+    cw = tuple(sc[None, :, j].astype(jnp.float32) for j in range(3))
+    terms = sums_terms(cw, w[None, :].astype(jnp.float32), p, d1, rounds.astype(jnp.float32))
+    rows = jnp.stack([t.reshape(s_, -1, block_q).sum(-1) for t in terms], -1)  # [S, n / block_q, 14]
+    return idx, jnp.sum(rows, 1)
+
+
+def search_sums(graph: Graph, ref, src, sc, w, xform, start, method: str = "auto"):
+    """``walk_sums`` on a GPU ("auto"), ``walk_sums_xla`` elsewhere (or as ``method`` says: "pallas" | "xla")."""
+    if method == "auto":
+        method = "pallas" if jax.default_backend() == "gpu" else "xla"
+    if method == "pallas":
+        return walk_sums(graph, ref, src, sc, w, xform, start, interpret=jax.default_backend() == "cpu")
+    return walk_sums_xla(graph, ref, src, sc, w, xform, start)
+
 def search(graph: Graph, ref, query, start, skip=None, method: str = "auto"):
     """``walk`` on a GPU ("auto"), ``walk_xla`` elsewhere (or as ``method`` says: "pallas" | "xla")."""
     if method == "auto":
