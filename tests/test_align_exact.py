@@ -249,6 +249,12 @@ def test_walk_engine_equals_the_brute_force_engine(ycb, monkeypatch):
     np.testing.assert_allclose(np.asarray(staged[0]), np.asarray(brute[0]), atol=2e-4)
     assert np.max(np.abs(np.asarray(staged[3]) - np.asarray(brute[3]))) <= 1
     assert float(staged[4]) == queries
+    monkeypatch.setattr(A, "WALK_SUMS", True)  # the sums inside the search (nn_walk.walk_sums; XLA's form here)
+    sums = run("walk")
+    np.testing.assert_allclose(np.asarray(sums[2]), np.asarray(staged[2]), rtol=2e-6)
+    np.testing.assert_allclose(np.asarray(sums[0]), np.asarray(staged[0]), atol=2e-5)
+    np.testing.assert_array_equal(np.asarray(sums[3]), np.asarray(staged[3]))
+    assert float(sums[4]) == queries and float(sums[6]) == float(staged[6]) and float(sums[5]) <= float(staged[5])
 
 
 def test_fused_fit_equals_the_dot_fit(ycb):
@@ -306,7 +312,24 @@ def test_fit_from_moments_equals_the_fit_from_neighbours(ycb):
     np.testing.assert_allclose(np.asarray(t_m[0]), [0.4, -0.3, 1.2], atol=2e-6)
 
 
-@pytest.mark.parametrize("arithmetic", ["batch_stable", "moments_horn"])
+def test_walk_fit_resolves_per_backend(monkeypatch):
+    """``A.walk_fit`` (the walk engine's step): "auto" gives the staged step (kept sums, Horn) on a GPU and the
+    batch-stable fit (neighbours, SVD) elsewhere; the environment's switches override either way, and the
+    sums in the kernel imply kept sums."""
+    monkeypatch.setattr(A, "WALK_MOMENTS", None)
+    monkeypatch.setattr(A, "WALK_SOLVER", "auto")
+    monkeypatch.setattr(A, "WALK_SUMS", False)
+    assert jax.default_backend() == "cpu"
+    assert A.walk_fit() == {"moments": False, "sums": False, "solver": "svd"}
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert A.walk_fit() == {"moments": True, "sums": False, "solver": "horn"}
+    monkeypatch.setattr(A, "WALK_MOMENTS", False)
+    monkeypatch.setattr(A, "WALK_SOLVER", "horn_xla")
+    assert A.walk_fit() == {"moments": False, "sums": False, "solver": "horn_xla"}
+    monkeypatch.setattr(A, "WALK_SUMS", True)
+    assert A.walk_fit()["moments"] is True
+
+@pytest.mark.parametrize("arithmetic", ["batch_stable", "moments_horn", "sums_horn"])
 def test_walk_engine_under_vmap_equals_one_object_at_a_time(ycb, monkeypatch, arithmetic):
     """vmapped over objects (as ``accuracy.score_kernel`` batches them) the walk engine gives each object's
     own results and search counts, though its loops then run to the longest object's count: the walk
@@ -318,11 +341,14 @@ def test_walk_engine_under_vmap_equals_one_object_at_a_time(ycb, monkeypatch, ar
     not depend on the batch's shape on a CPU, so everything is bitwise equal. "moments_horn"
     (``JAXEVAL_WALK_MOMENTS=1``, ``JAXEVAL_WALK_SOLVER=horn``): XLA fuses their elementwise chains and sums
     differently for another batch shape, so R, t and the RMSE may move by float32 rounding; iterations and
-    search counts stay exact here."""
+    search counts stay exact here. "sums_horn": the same with the sums taken in the search
+    (``JAXEVAL_WALK_SUMS=1``; ``nn_walk.walk_sums_xla`` here)."""
     from jaxeval.geometry import nn_walk as NW
 
-    monkeypatch.setattr(A, "WALK_MOMENTS", arithmetic == "moments_horn")
-    monkeypatch.setattr(A, "WALK_SOLVER", "horn" if arithmetic == "moments_horn" else "svd")
+    staged = arithmetic != "batch_stable"
+    monkeypatch.setattr(A, "WALK_MOMENTS", staged)
+    monkeypatch.setattr(A, "WALK_SUMS", arithmetic == "sums_horn")
+    monkeypatch.setattr(A, "WALK_SOLVER", "horn" if staged else "svd")
 
     cases = [_case(ycb, name, "noisy", 400) for name in ("011_banana", "025_mug")]
     src = jnp.asarray(np.stack([s * (r - r.mean(0)) for g, r, s in cases]))
@@ -341,8 +367,9 @@ def test_walk_engine_under_vmap_equals_one_object_at_a_time(ycb, monkeypatch, ar
     for i in range(2):
         one = jax.jit(fn)(src[i], tgt[i], jax.tree_util.tree_map(lambda x: x[i], graphs))
         for k in range(7):
-            if arithmetic == "moments_horn" and k < 3:
-                np.testing.assert_allclose(np.asarray(both[k][i]), np.asarray(one[k]), rtol=1e-6, atol=1e-8)
+            if staged and k < 3:  # R, t (metres), RMSE: float32 rounding, carried over up to 60 iterations
+                tol = dict(rtol=1e-5, atol=1e-9) if k == 2 else dict(rtol=1e-6, atol=2e-6)
+                np.testing.assert_allclose(np.asarray(both[k][i]), np.asarray(one[k]), **tol)
             else:
                 np.testing.assert_array_equal(np.asarray(both[k][i]), np.asarray(one[k]))
         assert float(one[6]) < float(one[4])  # converged starts inside live blocks were not walked

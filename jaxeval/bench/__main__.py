@@ -431,7 +431,7 @@ def bench_d1(args) -> dict:
               "cull_blocks": [NB.BLOCK_Q, NB.BLOCK_R, NB.WARPS, NB.STAGES], "cull_plan": NB.PLAN,
               "nn_method": cfg.align.resolved().nn_method, "walk_blocks": [NW.K_DEFAULT, NW.BLOCK_Q, NW.WARPS],
               "points": args.points, "starts": args.starts, "batch": batch, "start_block": cfg.align.block,
-              "walk_fit": {"moments": A.WALK_MOMENTS, "solver": A.WALK_SOLVER, "fused": A.FUSED_FIT},
+              "walk_fit": {**A.walk_fit(), "fused": A.FUSED_FIT},
               "unit": "seconds per object", "first_run_s_incl_compile": t_first, "probe_build_s": t_prep,
               "first_run_jax_seconds": jax_s,  # tracing, lowering, compiling (jax.monitoring) within it
               "cd_median": float(np.median(out["cd"])), "samples": args.samples,

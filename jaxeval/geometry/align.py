@@ -693,6 +693,56 @@ def _bounded_rows(src, src_mask, tgt, tgt_mask, search=None, certify: bool = Fal
 WALK_SEEDS = 128
 
 
+def _walk_seeder(tgt, tgt_mask):
+    """A first search's start vertices: -> seed(q [3]) -> the target index of the nearest of ``WALK_SEEDS``
+    farthest-point samples of tgt [M, 3] (mask [M])."""
+    seeds = farthest_point_sampling(jax.lax.stop_gradient(tgt), tgt_mask, min(WALK_SEEDS, tgt.shape[0]),
+                                    jnp.argmax(tgt_mask).astype(jnp.int32))
+    rep = jax.lax.stop_gradient(tgt)[seeds].astype(jnp.float32)
+    r2 = jnp.where(tgt_mask[seeds], jnp.sum(rep * rep, -1), jnp.inf)
+
+    def seed(q):
+        return seeds[jnp.argmin(r2 - 2.0 * jnp.dot(rep, q, precision=HI))]
+
+    return seed
+
+
+def _seed_all(seed, moved):
+    """[B, n, 3] moved points -> [B, n] int32 start vertices of a first search (``_walk_seeder``)."""
+    q = jax.lax.stop_gradient(moved).reshape(-1, 3).astype(jnp.float32)
+    return jax.lax.map(seed, q, batch_size=min(8192, q.shape[0])).astype(jnp.int32).reshape(moved.shape[:2])
+
+
+def _walk_sums_step(src, tgt, tgt_mask, graph, basis: "MomentBasis", method: str = "auto"):
+    """The walk engine's step with its sums in the search kernel (``nn_walk.walk_sums``, ``WALK_SUMS``):
+    src [n, 3] in the walk's (Morton) order, ``basis`` its ``moment_basis``. -> step(r [B, 3, 3], t [B, 3],
+    prev [B, n_pad] int32 or None (a first search: seeded), inactive [B] bool or None) -> (idx [B, n_pad]
+    int32, rmse [B], mom [B, 12] as ``moments``, evaluated, searched), n_pad: n rounded up to the kernel's
+    block (padding points weigh 0)."""
+    from . import nn_walk as NW
+
+    n = src.shape[0]
+    pad = (-n) % NW.BLOCK_Q
+    src_p = jnp.pad(src.astype(jnp.float32), ((0, pad), (0, 0)))
+    sc_p = jnp.pad(basis.sc, ((0, pad), (0, 0)))
+    w_p = jnp.pad(basis.w, (0, pad))
+    k = graph.table.shape[-1]
+    seed = _walk_seeder(tgt, tgt_mask)
+
+    def step(r, t, prev=None, inactive=None):
+        b = r.shape[0]
+        off = jnp.zeros(b, jnp.float32) if inactive is None else inactive.astype(jnp.float32)
+        xform = jnp.concatenate([r.reshape(b, 9), t, jnp.broadcast_to(basis.c0, (b, 3)), off[:, None]], 1)
+        if prev is None:
+            prev = jnp.pad(_seed_all(seed, _move(src, r, t, True)), ((0, 0), (0, pad)))
+        idx, sums = NW.search_sums(graph, tgt, src_p, sc_p, w_p, xform, prev, method)
+        rmse = safe_sqrt(sums[:, 12] / jnp.maximum(jnp.sum(basis.w), 1.0))
+        searched = jnp.sum(basis.w) * jnp.sum(1.0 - off)
+        return idx, rmse, sums[:, :12], jnp.sum(sums[:, 13]) * k, searched
+
+    return step
+
+
 def _walk_rows(src, src_mask, tgt, tgt_mask, graph, certify: bool = False, method: str = "auto",
                ordered: bool = False):
     """The exhaustive engine's neighbour search by the target's Delaunay walk (``nn_walk``): ``rows``
@@ -713,20 +763,14 @@ def _walk_rows(src, src_mask, tgt, tgt_mask, graph, certify: bool = False, metho
     inv = None if ordered else jnp.argsort(order)
     perm = (lambda x: x) if ordered else (lambda x: x[:, order])  # noqa: E731  [B, n, ...] into the walk's order
     k = graph.table.shape[-1]
-    seeds = farthest_point_sampling(jax.lax.stop_gradient(tgt), tgt_mask, min(WALK_SEEDS, tgt.shape[0]),
-                                    jnp.argmax(tgt_mask).astype(jnp.int32))
-    rep = jax.lax.stop_gradient(tgt)[seeds].astype(jnp.float32)
-    r2 = jnp.where(tgt_mask[seeds], jnp.sum(rep * rep, -1), jnp.inf)
+    seed = _walk_seeder(tgt, tgt_mask)
     w = (src_mask if ordered else src_mask[order]).astype(jnp.float32)
-
-    def seed(q):  # [3] -> the nearest seed's target index
-        return seeds[jnp.argmin(r2 - 2.0 * jnp.dot(rep, q, precision=HI))]
 
     def rows(moved, prev=None, memo=None, inactive=None):
         b = moved.shape[0]
         q = jax.lax.stop_gradient(perm(moved)).reshape(-1, 3).astype(jnp.float32)
         if prev is None:
-            p = jax.lax.map(seed, q, batch_size=min(8192, q.shape[0])).astype(jnp.int32)
+            p = _seed_all(seed, perm(moved)).reshape(-1)
         else:
             p = perm(prev).reshape(-1)
         skip = None if inactive is None else jnp.repeat(inactive, n)  # whole starts: whole programs
@@ -770,20 +814,36 @@ WALK_PREORDER = os.environ.get("JAXEVAL_WALK_PREORDER", "1") != "0"
 # profile); JAXEVAL_FUSED_FIT=0: the dots (for A/B benchmarks). Only the walk engine (nn_method="walk")
 # fuses: the other searches keep the float32 step of the host engine's pykdtree path, bit for bit.
 FUSED_FIT = os.environ.get("JAXEVAL_FUSED_FIT", "1") != "0"
-# JAXEVAL_WALK_MOMENTS=1: the walk engine keeps each start's correspondence sums (``moments``, [S, 12]) and
-# fits from them, the RMSE and the sums as one reduction over the points, instead of gathering the [B, n]
-# neighbours' coordinates for the next fit again (session 22's H100 profile: a transpose and three reductions
-# over them, 16% of device time); the same values up to the float32 rounding of the sums (tested). Off until
-# a GPU measures it (session 23 got no machine): whether XLA computes the gather inside that one reduction
-# on a GPU, as intended, or writes [B, n, 13] out is not known
-WALK_MOMENTS = os.environ.get("JAXEVAL_WALK_MOMENTS", "0") == "1"
-# the walk engine's rotation solve (``rotation_from_covariance``): "svd" (cuSOLVER's batched 3 x 3 SVD on a GPU:
-# 10% of session 22's H100 profile), "horn" (Horn's quaternion by Jacobi sweeps, on a GPU as one Pallas kernel)
-# or "horn_xla" (the sweeps as XLA elementwise ops in a loop over sweeps: 70 fusions on a CPU, `python -m
-# jaxeval.bench rotation`; how many kernels on a GPU is not measured); the same rotation up to float32 rounding,
-# tested.
-# JAXEVAL_WALK_SOLVER=horn|horn_xla; "svd" until a GPU measures them
-WALK_SOLVER = os.environ.get("JAXEVAL_WALK_SOLVER", "svd")
+# The walk engine's step (``walk_fit``: resolved when an engine is traced). "auto" (the default): on a GPU the
+# staged step, kept sums with Horn's rotation solve, 1.20x the fit from the gathered neighbours with the SVD on
+# session 24's H200 (45 objects, the same call; winners alike against brute64: PERFORMANCE.md "Session 24");
+# elsewhere the fit from the neighbours with the SVD (its float32 arithmetic does not depend on the batch's shape
+# on a CPU: tested bitwise under vmap; the staged step is not, by float32 rounding).
+# - JAXEVAL_WALK_MOMENTS=1|0: each start keeps its correspondence sums (``moments``, [S, 12]) and fits from them,
+#   the RMSE and the sums as one reduction over the points, instead of gathering the [B, n] neighbours'
+#   coordinates for the next fit again; the same values up to the float32 rounding of the sums (tested).
+WALK_MOMENTS = {"1": True, "0": False}.get(os.environ.get("JAXEVAL_WALK_MOMENTS", "auto"))  # None: "auto"
+# - JAXEVAL_WALK_SOLVER=svd|horn|horn_xla: the rotation solve (``rotation_from_covariance``): cuSOLVER's batched
+#   3 x 3 SVD on a GPU (10% of session 22's H100 profile), Horn's quaternion by Jacobi sweeps (on a GPU one Pallas
+#   kernel, 0.43 ms per 2,048 fits against the SVD's 0.91 ms on an H200), or the sweeps as XLA ops (1.06 ms
+#   there: `python -m jaxeval.bench rotation`); the same rotation up to float32 rounding, tested.
+WALK_SOLVER = os.environ.get("JAXEVAL_WALK_SOLVER", "auto")
+# - JAXEVAL_WALK_SUMS=1: the kept sums taken inside the walk kernel (``nn_walk.walk_sums``: each program moves its
+#   points by its start's transform, walks them and sums their 14 terms), so neither the moved points nor the
+#   neighbours' coordinates pass through device memory. Session 24's H200 profile of the staged step: XLA wrote
+#   the gathered [B, n, 3] neighbours out and its one reduction of the 13 sums over them took 0.55 ms a launch,
+#   19% of device time. Implies the kept sums; not with certified re-use. The same values up to the float32
+#   rounding of the sums (tested). Off until a GPU measures it (run_s24b.sh)
+WALK_SUMS = os.environ.get("JAXEVAL_WALK_SUMS", "0") == "1"
+
+
+def walk_fit() -> dict:
+    """The walk engine's step as the switches above resolve on this backend: {"moments": bool, "sums": bool,
+    "solver": "svd" | "horn" | "horn_xla"}."""
+    gpu = jax.default_backend() == "gpu"
+    moments = gpu if WALK_MOMENTS is None else WALK_MOMENTS
+    solver = ("horn" if gpu else "svd") if WALK_SOLVER == "auto" else WALK_SOLVER
+    return {"moments": bool(moments or WALK_SUMS), "sums": WALK_SUMS, "solver": solver}
 
 
 # the device engine's search with nn_method="pallas": the bounded kernel (True) or the plain fused brute
@@ -821,9 +881,10 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
     (``graph``: an ``nn_walk.Graph`` of ``tgt``, built on the host; None: built here from concrete
     arrays, and under tracing the search falls back to ``nn.single_method("walk")``), candidates counted
     as chunk scans times the chunk size; ``certify`` (None: ``WALK_CERTIFY``) skips points whose
-    neighbour provably did not change (``_walk_rows``). With ``WALK_MOMENTS`` the walk engine keeps each
-    start's ``moments`` and fits from them (``fit_moments``) instead of from its neighbours' coordinates,
-    and ``WALK_SOLVER`` picks its rotation solve."""
+    neighbour provably did not change (``_walk_rows``). ``walk_fit()`` says whether the walk engine keeps
+    each start's ``moments`` and fits from them (``fit_moments``) instead of from its neighbours' coordinates
+    (on a GPU by default), whether the walk kernel takes those sums itself (``_walk_sums_step``), and which
+    rotation solve it uses."""
     s_, n = r0.shape[0], src.shape[0]
     b = min(block, s_)
     nb_max = -(-s_ // b)
@@ -832,18 +893,21 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
         nn_method = single_method(nn_method)  # traced without the host's graph: the bounded kernel / brute force
     bounded = (nn_method == "pallas" and PALLAS_BOUNDED) or count_bounded
     fused = FUSED_FIT and nn_method == "walk"  # the other searches keep the host tree path's float32 step
-    solver = WALK_SOLVER if nn_method == "walk" else "svd"
+    fit = walk_fit()
+    solver = fit["solver"] if nn_method == "walk" else "svd"
+    sums_in_kernel = False
     if nn_method == "walk":
         bounded = True  # its candidates are counted
         certify = WALK_CERTIFY if certify is None else certify
-        if WALK_PREORDER:  # the points' order is the engine's own: nothing outside it sees point indices
+        sums_in_kernel = fit["sums"] and not certify
+        if WALK_PREORDER or sums_in_kernel:  # the points' order is the engine's own: nothing outside it sees them
             from . import nn_bounded as NB
 
             morton = NB.spatial_order(src, src_mask)
             src, src_mask = src[morton], src_mask[morton]
             w = src_mask.astype(jnp.float32)
-        nn_rows = _walk_rows(src, src_mask, tgt, tgt_mask, _walk_graph(tgt, tgt_mask, graph), certify,
-                             ordered=WALK_PREORDER)
+        graph = _walk_graph(tgt, tgt_mask, graph)
+        nn_rows = _walk_rows(src, src_mask, tgt, tgt_mask, graph, certify, ordered=WALK_PREORDER or sums_in_kernel)
     elif bounded:
         certify = PALLAS_CERTIFY if certify is None else certify
         other = None if nn_method == "pallas" and PALLAS_BOUNDED else device_searcher(tgt, tgt_mask, nn_method, tile)
@@ -855,8 +919,10 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
             idx = search(moved.reshape(-1, 3)).reshape(moved.shape[:2])
             return idx, jnp.float32(-1.0), jnp.sum(w) * moved.shape[0], None
 
-    use_moments = nn_method == "walk" and WALK_MOMENTS
+    use_moments = nn_method == "walk" and fit["moments"]
     basis = moment_basis(src, src_mask, tgt, tgt_mask) if use_moments else None
+    if sums_in_kernel:
+        sums_step = _walk_sums_step(src, tgt, tgt_mask, graph, basis)
 
     def scored(moved, rows):  # a search's rows -> (idx, rmse, evaluated, searched, memo, moments or None)
         idx, ev, sr, memo = rows
@@ -867,6 +933,9 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
 
     def first(blk):  # initial correspondences of one block of starts
         rr, tt = blk
+        if sums_in_kernel:
+            idx, rmse, mom, ev, sr = sums_step(rr, tt)
+            return idx, rmse, ev, sr, None, mom
         moved = _move(src, rr, tt, fused)
         return scored(moved, nn_rows(moved))
 
@@ -878,23 +947,27 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
     memo = jax.tree_util.tree_map(flat, memo)
     mom = None if mom is None else flat(mom)
     counts = jnp.stack([jnp.sum(w) * nb_max * b, jnp.sum(ev0), jnp.sum(sr0)])
-    state = (jnp.int32(0), r_p, t_p, idx0.reshape(-1, n), rmse0.reshape(-1),
+    state = (jnp.int32(0), r_p, t_p, idx0.reshape(nb_max * b, -1), rmse0.reshape(-1),  # idx: [starts, n (n_pad)]
              jnp.arange(nb_max * b) >= s_, jnp.zeros(nb_max * b, jnp.int32))
 
     def one_block(j, carry):
         st, order, cnt, memo, mom, n_blocks = carry
         k, r, t, idx, rmse, done, iters = st
         ids = jax.lax.dynamic_slice(order, (j * b,), (b,))
-        if use_moments:
-            r_new, t_new = fit_moments(basis, mom[ids], solver)
-            moved = _move(src, r_new, t_new, fused)
-        else:
-            r_new, t_new, moved = _fit(src, src_mask, tgt, idx[ids], fused, solver)
-        sub_memo = None if memo is None else jax.tree_util.tree_map(lambda x: x[ids], memo)
         # starts whose step _accept discards: converged ones, and under vmap (another object's longer loop)
         # every start of a block past this object's own count; the walk skips their points (the same results)
         inactive = done[ids] | (j >= n_blocks)
-        idx_new, rmse_new, ev, sr, sub_memo, mom_new = scored(moved, nn_rows(moved, idx[ids], sub_memo, inactive))
+        sub_memo = None if memo is None else jax.tree_util.tree_map(lambda x: x[ids], memo)
+        if sums_in_kernel:
+            r_new, t_new = fit_moments(basis, mom[ids], solver)
+            idx_new, rmse_new, mom_new, ev, sr = sums_step(r_new, t_new, idx[ids], inactive)
+        else:
+            if use_moments:
+                r_new, t_new = fit_moments(basis, mom[ids], solver)
+                moved = _move(src, r_new, t_new, fused)
+            else:
+                r_new, t_new, moved = _fit(src, src_mask, tgt, idx[ids], fused, solver)
+            idx_new, rmse_new, ev, sr, sub_memo, mom_new = scored(moved, nn_rows(moved, idx[ids], sub_memo, inactive))
         if memo is not None:  # a rejected step ends its start, so its memo is never read again
             memo = jax.tree_util.tree_map(lambda x, y: x.at[ids].set(y), memo, sub_memo)
         sub = (k, r[ids], t[ids], idx[ids], rmse[ids], done[ids], iters[ids])
