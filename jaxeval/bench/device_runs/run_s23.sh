@@ -5,7 +5,8 @@
 # with cuSOLVER's 3 x 3 SVDs), Horn's solve alone, and the staged step with 128 starts per launch or 64 objects per
 # batch, on every fourth object; then the staged step over all 177 with its winners against session 18's brute64
 # rows; last, a profile of the staged step with its busiest fusions' HLO; first, the rotation solves alone (bench
-# rotation). If the staged step wins, turn its defaults on in align.py (WALK_MOMENTS, WALK_SOLVER).
+# rotation). Session 24 ran it on an H200 (results/2026-12-25-h200-s24) and made the staged step the GPU default
+# (align.walk_fit), so rerun now its default arm times the staged step.
 cd "$(dirname "$0")/../../.."
 . jaxeval/bench/device_runs/env.sh
 nvidia-smi --query-gpu=name --format=csv,noheader | head -1
