@@ -140,21 +140,18 @@ class Preparer:
             results[i].rec_samples = smp
             results[i].gt_samples = self._gt_samples[gt_key(items[i])]
         stack = lambda smp: [np.stack([s[f] for s in smp]) for f in range(4)]  # noqa: E731
-        for b0 in range(0, len(loaded), self.batch_size):
-            part = loaded[b0:b0 + self.batch_size]
-            padded = part + [part[0]] * (self.batch_size - len(part))
-            out = accuracy.score(*stack([results[i].rec_samples for i in padded]),
-                                 *stack([results[i].gt_samples for i in padded]), cfg=self.d1)
-            for j, i in enumerate(part):
-                o = results[i]
-                if not bool(out["sample_ok"][j]):
-                    o.row.update(status="zero_area", reason="surface sampling found no area")
-                    continue
-                o.d1 = {k: np.asarray(v[j]) for k, v in out.items()}
-                R = np.asarray(o.d1["align_R"], np.float64).reshape(3, 3)
-                s, t = float(o.d1["align_scale"]), np.asarray(o.d1["align_t"], np.float64)
-                if np.isfinite(R).all() and np.isfinite(t).all() and np.isfinite(s):
-                    o.similarity = np.eye(4)
-                    o.similarity[:3, :3] = s * R
-                    o.similarity[:3, 3] = t
+        out = accuracy.score_batches(stack([results[i].rec_samples for i in loaded]),
+                                     stack([results[i].gt_samples for i in loaded]), self.d1, self.batch_size)
+        for j, i in enumerate(loaded):
+            o = results[i]
+            if not bool(out["sample_ok"][j]):
+                o.row.update(status="zero_area", reason="surface sampling found no area")
+                continue
+            o.d1 = {k: np.asarray(v[j]) for k, v in out.items()}
+            R = np.asarray(o.d1["align_R"], np.float64).reshape(3, 3)
+            s, t = float(o.d1["align_scale"]), np.asarray(o.d1["align_t"], np.float64)
+            if np.isfinite(R).all() and np.isfinite(t).all() and np.isfinite(s):
+                o.similarity = np.eye(4)
+                o.similarity[:3, :3] = s * R
+                o.similarity[:3, 3] = t
         return results

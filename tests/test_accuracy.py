@@ -75,3 +75,28 @@ def test_fps_sampling_agrees_with_area_sampling(ycb):
     area = d1_of(gt, rec, small)["cd"]
     fps = d1_of(gt, rec, dataclasses.replace(small, sampling="fps"))["cd"]
     assert abs(area - fps) / area < 0.25
+
+
+def test_score_batches_fills_with_invalid_copies(ycb):
+    """``accuracy.score_batches`` scores n items in launches of ``batch``; the last launch's filler are copies
+    marked invalid, which the exhaustive walk engine does not walk. Known answer: an item's columns are
+    bitwise those of the same item in a full launch of real items (the filler changes no other object's
+    arithmetic), and a filler slot scored on its own reports sample_ok False and a winner that stopped at
+    its first step."""
+    cfg = accuracy.D1Config(n_points=300, align=AlignConfig.exhaustive(n_starts=8, max_iters=30, nn_method="walk"))
+    names = ["011_banana", "025_mug", "006_mustard_bottle"]
+    smp = accuracy.sample_meshes([ycb(n) for n in names] * 2, list(range(6)), cfg)
+    stack = lambda rows: [np.stack([s[f] for s in rows]) for f in range(4)]  # noqa: E731
+    rec, gt = stack(smp[:3]), stack(smp[3:])
+    out = accuracy.score_batches(rec, gt, cfg, 2)  # launches [0, 1] and [2, filler]
+    full = accuracy.score_batches([a[[2, 0]] for a in rec], [a[[2, 0]] for a in gt], cfg, 2)  # item 2 among real ones
+    assert all(len(v) == 3 for v in out.values())
+    for k in out:
+        np.testing.assert_array_equal(out[k][2], full[k][0], err_msg=k)
+    r = [a[[2, 2]] for a in rec]
+    r[2] = np.array([True, False])
+    one = accuracy.score(*r, *[a[[2, 2]] for a in gt], cfg=cfg)
+    assert bool(one["sample_ok"][0]) and not bool(one["sample_ok"][1])
+    assert int(one["align_iters"][1]) <= 1
+    for k in ("align_R", "align_t", "align_rmse", "align_start"):
+        np.testing.assert_array_equal(np.asarray(one[k])[0], full[k][0], err_msg=k)

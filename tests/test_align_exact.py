@@ -312,6 +312,43 @@ def test_fit_from_moments_equals_the_fit_from_neighbours(ycb):
     np.testing.assert_allclose(np.asarray(t_m[0]), [0.4, -0.3, 1.2], atol=2e-6)
 
 
+@pytest.mark.parametrize("sums", [False, True])
+def test_walk_engine_walks_no_weightless_point(ycb, monkeypatch, sums):
+    """Masked source points (weight 0) are not walked, with the neighbours' fit and with the sums in the
+    walk (``JAXEVAL_WALK_SUMS``): known answers, an item whose source is all masked (invalid, or a launch's
+    filler: ``accuracy.score_batches``) evaluates no candidate and searches no point, and every start stops
+    at its first step; with every seventh point masked the winner is the brute-force engine's on the same
+    masks, its RMSE within float32 rounding (a slowly creeping start may stop a few iterations apart: the
+    convergence test sees the two engines' rounding)."""
+    monkeypatch.setattr(A, "WALK_SUMS", sums)
+    monkeypatch.setattr(A, "WALK_MOMENTS", sums)
+    monkeypatch.setattr(A, "WALK_SOLVER", "horn" if sums else "svd")
+    from jaxeval.geometry import nn_walk as NW
+
+    g, r, s = _case(ycb, "025_mug", "noisy", 400)
+    src, tgt = jnp.asarray(s * (r - r.mean(0))), jnp.asarray(g - g.mean(0))
+    m = jnp.ones(400, bool)
+    r0 = A.quat_to_matrix(jnp.asarray(A.super_fibonacci(12), jnp.float32))
+    t0 = jnp.zeros((12, 3))
+    graph = jax.tree_util.tree_map(jnp.asarray, NW.build(np.asarray(tgt), np.ones(400, bool)))
+
+    def run(nn, sm):
+        fn = lambda a, b_, gr: A.icp_exhaustive_device(a, sm, b_, m, r0, t0, 60, REL_TOL, nn, block=5,  # noqa: E731
+                                                       with_stats=True, graph=gr)
+        return jax.jit(fn)(src, tgt, graph)
+
+    none = run("walk", jnp.zeros(400, bool))
+    assert float(none[5]) == 0.0 and float(none[6]) == 0.0
+    assert np.all(np.asarray(none[3]) <= 1)
+    some = jnp.asarray(np.arange(400) % 7 != 0)
+    walk, brute = run("walk", some), run("brute", some)
+    win = int(np.argmin(np.asarray(brute[2])))
+    assert int(np.argmin(np.asarray(walk[2]))) == win
+    np.testing.assert_allclose(float(walk[2][win]), float(brute[2][win]), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(walk[0][win]), np.asarray(brute[0][win]), atol=2e-4)
+    np.testing.assert_allclose(np.asarray(walk[2]), np.asarray(brute[2]), rtol=5e-4)
+    assert float(walk[6]) <= float(walk[4]) == float(brute[4])
+
 def test_walk_fit_resolves_per_backend(monkeypatch):
     """``A.walk_fit`` (the walk engine's step): "auto" gives the staged step (kept sums, Horn) on a GPU and the
     batch-stable fit (neighbours, SVD) elsewhere; the environment's switches override either way, and the

@@ -203,15 +203,9 @@ def item_digests(rec: list, gt: list) -> list[str]:
 
 
 def score_set(rec: list[np.ndarray], gt: list[np.ndarray], cfg: accuracy.D1Config, batch: int) -> dict:
-    """Score every item (rec/gt from ``sample_set``) in launches of ``batch``; -> dict of [n] columns."""
-    n = rec[0].shape[0]
-    outs = []
-    for b0 in range(0, n, batch):
-        part = np.arange(b0, min(b0 + batch, n))
-        padded = np.concatenate([part, np.full(batch - len(part), part[0])])
-        o = accuracy.score(*[a[padded] for a in rec], *[a[padded] for a in gt], cfg=cfg)
-        outs.append({k: np.asarray(v)[: len(part)] for k, v in o.items()})
-    return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+    """Score every item (rec/gt from ``sample_set``) in launches of ``batch`` (``accuracy.score_batches``);
+    -> dict of [n] columns."""
+    return accuracy.score_batches(rec, gt, cfg, batch)
 
 
 def d1_pipeline(items: list[Item], cfg: accuracy.D1Config, batch: int, positions=None, gt_seeds=None,

@@ -773,11 +773,13 @@ def _walk_rows(src, src_mask, tgt, tgt_mask, graph, certify: bool = False, metho
             p = _seed_all(seed, perm(moved)).reshape(-1)
         else:
             p = perm(prev).reshape(-1)
-        skip = None if inactive is None else jnp.repeat(inactive, n)  # whole starts: whole programs
+        # weight-0 points (masked, or every point of an invalid item or a batch's filler) are not walked: their
+        # neighbours enter no fit, RMSE or count, so results are unchanged
+        skip = jnp.tile(w == 0.0, b) if inactive is None else jnp.repeat(inactive, n) | jnp.tile(w == 0.0, b)
         if certify and memo is not None:
             cert = NW.certified(q, memo[0].reshape(-1, 3), memo[1].reshape(-1))
-            skip = cert if skip is None else skip | cert
-        if skip is None or not certify:
+            skip = skip | cert
+        if not certify:
             idx, rounds, d1, d2 = NW.search(graph, tgt, q, p, skip, method)
         else:  # the points to walk, compacted in order to the front: a program past them has no lane to walk
             use, total = ~skip, q.shape[0]
@@ -788,11 +790,11 @@ def _walk_rows(src, src_mask, tgt, tgt_mask, graph, certify: bool = False, metho
             back = jnp.minimum(dest, total - 1)
             idx, rounds, d1, d2 = (jnp.where(use, x[back], other) for x, other in zip(out, (p, 0, jnp.inf, jnp.inf)))
         evaluated = jnp.sum(rounds.reshape(b, n).astype(jnp.float32) * w) * k
-        searched = jnp.sum(w) * b if skip is None else jnp.sum(jnp.where(skip.reshape(b, n), 0.0, w))
+        searched = jnp.sum(jnp.where(skip.reshape(b, n), 0.0, w))
         new_memo = None
         if certify:
             at, keep = q.reshape(b, n, 3), NW.margin(d1, d2).reshape(b, n)
-            if skip is not None:
+            if memo is not None:  # skipped points keep where they were last walked (a first search has no memo)
                 sk = skip.reshape(b, n)
                 at, keep = jnp.where(sk[..., None], memo[0], at), jnp.where(sk, memo[1], keep)
             new_memo = (at, keep)

@@ -173,6 +173,26 @@ def score(rec, rec_normals, rec_valid, rec_sigmas, gt, gt_normals, gt_valid, gt_
     return {k: np.stack([it[k] for it in items]) for k in items[0]}
 
 
+def score_batches(rec, gt, cfg: D1Config, batch: int) -> dict:
+    """Host launcher of ``score`` over many items: rec, gt: the four stacked ``sample_kernel`` fields
+    (points [n, N, 3], normals [n, N, 3], valid [n], sigmas [n, 3]) of n items, scored ``batch`` at a
+    time (one compile). The last launch is filled up with copies of its first item marked invalid
+    (``rec`` valid False): their source points weigh nothing, so the exhaustive walk engine walks none of
+    them and every start stops at its first step. -> dict of [n] numpy columns."""
+    n = rec[0].shape[0]
+    outs = []
+    for b0 in range(0, n, batch):
+        part = np.arange(b0, min(b0 + batch, n))
+        fill = batch - len(part)
+        idx = np.concatenate([part, np.full(fill, part[0])])
+        r = [np.asarray(a)[idx] for a in rec]
+        if fill:
+            r[2] = r[2].copy()
+            r[2][len(part):] = False
+        o = score(*r, *[np.asarray(a)[idx] for a in gt], cfg=cfg)
+        outs.append({k: np.asarray(v)[: len(part)] for k, v in o.items()})
+    return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+
 def d1(gt_keys, rec_keys, gt: MeshBatch, rec: MeshBatch, cfg: D1Config):
     """The whole D1 pipeline on one batch of mesh pairs (sampling, scale, ICP, Chamfer)."""
     g = sample_kernel(gt_keys, gt, cfg)
