@@ -214,7 +214,13 @@ def test_walk_engine_equals_the_brute_force_engine(ycb, monkeypatch):
     """Start by start the walk engine gives the tiled brute-force engine's results within float32 rounding
     (the same neighbours, ties aside), evaluating far fewer candidates; its certified re-use skips most
     points and changes no result bit; traced without a graph it falls back to the brute force. The staged
-    step (``JAXEVAL_WALK_MOMENTS=1``, ``JAXEVAL_WALK_SOLVER=horn``) gives the same results within rounding."""
+    step (``JAXEVAL_WALK_MOMENTS=1``, ``JAXEVAL_WALK_SOLVER=horn``) and the sums in the walk
+    (``JAXEVAL_WALK_SUMS=1``) give the same results within rounding. Masked source points (weight 0) are
+    not walked, in the default and the sums step: known answers, a source all masked (an invalid item, or
+    a launch's filler: ``accuracy.score_batches``) evaluates no candidate and searches no point, and every
+    start stops at its first step; with every seventh point masked the winner is the brute force's on the
+    same mask, its RMSE within float32 rounding (a slowly creeping start may stop a few iterations apart:
+    the convergence test sees the two engines' rounding)."""
     g, r, s = _case(ycb, "011_banana", "noisy", 400)
     src, tgt = jnp.asarray(s * (r - r.mean(0))), jnp.asarray(g - g.mean(0))
     m = jnp.ones(400, bool)
@@ -224,13 +230,31 @@ def test_walk_engine_equals_the_brute_force_engine(ycb, monkeypatch):
 
     graph = jax.tree_util.tree_map(jnp.asarray, NW.build(np.asarray(tgt), np.ones(400, bool)))
 
-    def run(nn, certify=None, with_graph=True):
-        fn = lambda a, b_, gr: A.icp_exhaustive_device(a, m, b_, m, r0, t0, 60, REL_TOL, nn, block=5,  # noqa: E731
-                                                       with_stats=True, certify=certify,
-                                                       graph=gr if with_graph else None)
-        return jax.jit(fn)(src, tgt, graph)
+    def program(nn, certify=None, with_graph=True):  # one compile, any source mask
+        fn = lambda a, am, b_, gr: A.icp_exhaustive_device(a, am, b_, m, r0, t0, 60, REL_TOL, nn,  # noqa: E731
+                                                           block=5, with_stats=True, certify=certify,
+                                                           graph=gr if with_graph else None)
+        jf = jax.jit(fn)
+        return lambda am=m: jf(src, am, tgt, graph)  # noqa: E731
 
-    brute, walk, cert = run("brute"), run("walk", False), run("walk", True)
+    def run(nn, certify=None, with_graph=True):
+        return program(nn, certify, with_graph)()
+
+    def weightless(walk_program, brute_program):  # the masked-source known answers (docstring)
+        none = walk_program(jnp.zeros(400, bool))
+        assert float(none[5]) == 0.0 and float(none[6]) == 0.0 and np.all(np.asarray(none[3]) <= 1)
+        some = jnp.asarray(np.arange(400) % 7 != 0)
+        w, b_ = walk_program(some), brute_program(some)
+        win = int(np.argmin(np.asarray(b_[2])))
+        assert int(np.argmin(np.asarray(w[2]))) == win
+        np.testing.assert_allclose(float(w[2][win]), float(b_[2][win]), rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(w[0][win]), np.asarray(b_[0][win]), atol=2e-4)
+        np.testing.assert_allclose(np.asarray(w[2]), np.asarray(b_[2]), rtol=5e-4)
+        assert float(w[6]) <= float(w[4]) == float(b_[4])
+
+    brute_p, walk_p = program("brute"), program("walk", False)
+    brute, walk, cert = brute_p(), walk_p(), run("walk", True)
+    weightless(walk_p, brute_p)
     np.testing.assert_allclose(np.asarray(walk[2]), np.asarray(brute[2]), rtol=1e-5)
     np.testing.assert_allclose(np.asarray(walk[0]), np.asarray(brute[0]), atol=2e-4)
     assert np.max(np.abs(np.asarray(walk[3]) - np.asarray(brute[3]))) <= 1
@@ -250,7 +274,9 @@ def test_walk_engine_equals_the_brute_force_engine(ycb, monkeypatch):
     assert np.max(np.abs(np.asarray(staged[3]) - np.asarray(brute[3]))) <= 1
     assert float(staged[4]) == queries
     monkeypatch.setattr(A, "WALK_SUMS", True)  # the sums inside the search (nn_walk.walk_sums; XLA's form here)
-    sums = run("walk")
+    sums_p = program("walk")
+    sums = sums_p()
+    weightless(sums_p, brute_p)
     np.testing.assert_allclose(np.asarray(sums[2]), np.asarray(staged[2]), rtol=2e-6)
     np.testing.assert_allclose(np.asarray(sums[0]), np.asarray(staged[0]), atol=2e-5)
     np.testing.assert_array_equal(np.asarray(sums[3]), np.asarray(staged[3]))
@@ -288,66 +314,32 @@ def test_fit_from_moments_equals_the_fit_from_neighbours(ycb):
     src = jnp.asarray(r - r.mean(0), jnp.float32)
     mask = jnp.asarray(np.arange(400) % 7 != 0)
     tgt = jnp.asarray(g + [0.4, -0.3, 1.2], jnp.float32)  # a camera-frame offset
+    # jitted as the engine runs them (eager, each primitive would compile on its own: ~4x the compile time)
+    fit_moments, fit = jax.jit(A.fit_moments, static_argnums=2), jax.jit(A._fit, static_argnums=(4, 5))
+    moments, moment_basis = jax.jit(A.moments), jax.jit(A.moment_basis)
     rng = np.random.default_rng(0)
     idx = jnp.asarray(rng.integers(0, 400, size=(6, 400)), jnp.int32)
-    basis = A.moment_basis(src, mask, tgt, jnp.ones(400, bool))
+    basis = moment_basis(src, mask, tgt, jnp.ones(400, bool))
     rs = A.quat_to_matrix(jnp.asarray(A.super_fibonacci(6), jnp.float32))
     ts = jnp.asarray(rng.normal(scale=0.01, size=(6, 3)), jnp.float32)
     moved = A._move(src, rs, ts, True)
-    rmse, mom = A.moments(basis, tgt, idx, moved)
+    rmse, mom = moments(basis, tgt, idx, moved)
     np.testing.assert_allclose(np.asarray(rmse), np.asarray(A._rmse(moved, tgt, idx, mask)), rtol=1e-6)
     for solver in ("svd", "horn"):
-        r_m, t_m = A.fit_moments(basis, mom, solver)
-        r_i, t_i, _ = A._fit(src, mask, tgt, idx, True, solver)
+        r_m, t_m = fit_moments(basis, mom, solver)
+        r_i, t_i, _ = fit(src, mask, tgt, idx, True, solver)
         np.testing.assert_allclose(np.asarray(r_m), np.asarray(r_i), atol=2e-5)
         np.testing.assert_allclose(np.asarray(t_m), np.asarray(t_i), atol=2e-6)
     rot = A.quat_to_matrix(jnp.asarray([0.3, -0.5, 0.6, 0.55], jnp.float32) / np.linalg.norm([0.3, -0.5, 0.6, 0.55]))
     copy = src @ rot.T + jnp.asarray([0.4, -0.3, 1.2], jnp.float32)
-    basis = A.moment_basis(src, mask, copy, jnp.ones(400, bool))
+    basis = moment_basis(src, mask, copy, jnp.ones(400, bool))
     ident = jnp.arange(400, dtype=jnp.int32)[None]
-    rmse, mom = A.moments(basis, copy, ident, copy[None])
+    rmse, mom = moments(basis, copy, ident, copy[None])
     assert float(rmse[0]) == 0.0
-    r_m, t_m = A.fit_moments(basis, mom, "horn")
+    r_m, t_m = fit_moments(basis, mom, "horn")
     np.testing.assert_allclose(np.asarray(r_m[0]), np.asarray(rot), atol=2e-6)
     np.testing.assert_allclose(np.asarray(t_m[0]), [0.4, -0.3, 1.2], atol=2e-6)
 
-
-@pytest.mark.parametrize("sums", [False, True])
-def test_walk_engine_walks_no_weightless_point(ycb, monkeypatch, sums):
-    """Masked source points (weight 0) are not walked, with the neighbours' fit and with the sums in the
-    walk (``JAXEVAL_WALK_SUMS``): known answers, an item whose source is all masked (invalid, or a launch's
-    filler: ``accuracy.score_batches``) evaluates no candidate and searches no point, and every start stops
-    at its first step; with every seventh point masked the winner is the brute-force engine's on the same
-    masks, its RMSE within float32 rounding (a slowly creeping start may stop a few iterations apart: the
-    convergence test sees the two engines' rounding)."""
-    monkeypatch.setattr(A, "WALK_SUMS", sums)
-    monkeypatch.setattr(A, "WALK_MOMENTS", sums)
-    monkeypatch.setattr(A, "WALK_SOLVER", "horn" if sums else "svd")
-    from jaxeval.geometry import nn_walk as NW
-
-    g, r, s = _case(ycb, "025_mug", "noisy", 400)
-    src, tgt = jnp.asarray(s * (r - r.mean(0))), jnp.asarray(g - g.mean(0))
-    m = jnp.ones(400, bool)
-    r0 = A.quat_to_matrix(jnp.asarray(A.super_fibonacci(12), jnp.float32))
-    t0 = jnp.zeros((12, 3))
-    graph = jax.tree_util.tree_map(jnp.asarray, NW.build(np.asarray(tgt), np.ones(400, bool)))
-
-    def run(nn, sm):
-        fn = lambda a, b_, gr: A.icp_exhaustive_device(a, sm, b_, m, r0, t0, 60, REL_TOL, nn, block=5,  # noqa: E731
-                                                       with_stats=True, graph=gr)
-        return jax.jit(fn)(src, tgt, graph)
-
-    none = run("walk", jnp.zeros(400, bool))
-    assert float(none[5]) == 0.0 and float(none[6]) == 0.0
-    assert np.all(np.asarray(none[3]) <= 1)
-    some = jnp.asarray(np.arange(400) % 7 != 0)
-    walk, brute = run("walk", some), run("brute", some)
-    win = int(np.argmin(np.asarray(brute[2])))
-    assert int(np.argmin(np.asarray(walk[2]))) == win
-    np.testing.assert_allclose(float(walk[2][win]), float(brute[2][win]), rtol=1e-5)
-    np.testing.assert_allclose(np.asarray(walk[0][win]), np.asarray(brute[0][win]), atol=2e-4)
-    np.testing.assert_allclose(np.asarray(walk[2]), np.asarray(brute[2]), rtol=5e-4)
-    assert float(walk[6]) <= float(walk[4]) == float(brute[4])
 
 def test_walk_fit_resolves_per_backend(monkeypatch):
     """``A.walk_fit`` (the walk engine's step): "auto" gives the staged step (kept sums, Horn) on a GPU and the
