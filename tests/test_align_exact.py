@@ -358,7 +358,8 @@ def test_walk_fit_resolves_per_backend(monkeypatch):
     monkeypatch.setattr(A, "WALK_SUMS", True)
     assert A.walk_fit()["moments"] is True
 
-@pytest.mark.parametrize("arithmetic", ["batch_stable", "moments_horn", "sums_horn"])
+@pytest.mark.parametrize("arithmetic", ["batch_stable", "moments_horn",
+                                        pytest.param("sums_horn", marks=pytest.mark.slow)])  # sums: off, staged
 def test_walk_engine_under_vmap_equals_one_object_at_a_time(ycb, monkeypatch, arithmetic):
     """vmapped over objects (as ``accuracy.score_kernel`` batches them) the walk engine gives each object's
     own results and search counts, though its loops then run to the longest object's count: the walk

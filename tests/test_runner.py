@@ -435,7 +435,12 @@ def test_missing_dataset_root_is_a_dataset_error(tmp_path):
 
 
 @pytest.mark.parametrize("args, message, via", [
-    (["sampling=bogus"], "sampling='bogus' must be one of ['area', 'fps']", "console"),
+    # the console script in a new process (~13 s of imports): the slow tier. The fast tier runs the console
+    # script in test_console_script_killed_and_resumed and test_multirun_sweep (exit 0, a kill); its exit 2
+    # comes from app.main, tested here in this process
+    pytest.param(["sampling=bogus"], "sampling='bogus' must be one of ['area', 'fps']", "console",
+                 marks=pytest.mark.slow),
+    (["sampling=bogus"], "sampling='bogus' must be one of ['area', 'fps']", "main"),
     (["+collision.threadz=2"], "unknown config key collision.threadz", "main"),
     (["dataset=folder", "dataset.root=/nonexistent/dir"], "dataset root /nonexistent/dir is not a directory", "main"),
     (["n_points=many"], "n_points='many' is not an integer", "main"),
