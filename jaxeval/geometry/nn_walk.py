@@ -368,7 +368,6 @@ def walk(graph: Graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, 
     return tuple(x[:n] for x in out)
 
 
-
 # ------------------------------------------------------------------------------- the walk with its sums
 # One ICP step's search and correspondence sums in one kernel (the walk engine's JAXEVAL_WALK_SUMS=1): a program
 # moves block_q source points of one start by that start's transform, walks each to its nearest target point,
@@ -388,6 +387,12 @@ def sums_terms(sc, w, p, d2, rounds):
             + [w * d2, w * rounds])
 
 
+def _moved(x, s):
+    """R s + t from a start's ``XFORM`` entries x (16 arrays that broadcast against s) and the source
+    coordinates s (3 arrays) -> 3 arrays. Shared by the kernel and ``walk_sums_xla``."""
+    return tuple(x[3 * i] * s[0] + x[3 * i + 1] * s[1] + x[3 * i + 2] * s[2] + x[9 + i] for i in range(3))
+
+
 def _sums_kernel(s_ref, xf_ref, sx_ref, sy_ref, sz_ref, cx_ref, cy_ref, cz_ref, w_ref, first_ref, tab_ref, nxt_ref,
                  rx_ref, ry_ref, rz_ref, idx_ref, out_ref, *, k: int):
     """One program: block_q points of one start (its ``XFORM`` row in xf_ref), moved, walked from s_ref's
@@ -395,8 +400,7 @@ def _sums_kernel(s_ref, xf_ref, sx_ref, sy_ref, sz_ref, cx_ref, cy_ref, cz_ref, 
     padding points) and every lane of a skipped start keep their start vertex unwalked."""
     dist, step = _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, k=k)
     x = [xf_ref[pl.ds(j, 1)] for j in range(XFORM)]  # [1] each, broadcast against the [block_q] lanes
-    s = (sx_ref[...], sy_ref[...], sz_ref[...])
-    q = tuple(x[3 * i] * s[0] + x[3 * i + 1] * s[1] + x[3 * i + 2] * s[2] + x[9 + i] for i in range(3))
+    q = _moved(x, (sx_ref[...], sy_ref[...], sz_ref[...]))
     w = w_ref[...]
     cur = s_ref[...]
     inf = jnp.full(cur.shape, jnp.inf, jnp.float32)
@@ -461,7 +465,7 @@ def walk_sums_xla(graph: Graph, ref, src, sc, w, xform, start, *, block_q: int =
     s_, n = start.shape
     x = [xform[:, j][:, None] for j in range(XFORM)]  # [S, 1] each
     s = [src[None, :, j].astype(jnp.float32) for j in range(3)]
-    q = jnp.stack([x[3 * i] * s[0] + x[3 * i + 1] * s[1] + x[3 * i + 2] * s[2] + x[9 + i] for i in range(3)], -1)
+    q = jnp.stack(_moved(x, s), -1)
     skip = (x[15] >= 0.5) | (w[None, :] <= 0.0)
     idx, rounds, d1, _ = walk_xla(graph, ref, q.reshape(-1, 3), start.reshape(-1), skip.reshape(-1))
     idx, rounds, d1 = idx.reshape(s_, n), rounds.reshape(s_, n), d1.reshape(s_, n)  # skipped: the start's d1
@@ -473,21 +477,24 @@ def walk_sums_xla(graph: Graph, ref, src, sc, w, xform, start, *, block_q: int =
     return idx, jnp.sum(rows, 1)
 
 
-def search_sums(graph: Graph, ref, src, sc, w, xform, start, method: str = "auto"):
-    """``walk_sums`` on a GPU ("auto"), ``walk_sums_xla`` elsewhere (or as ``method`` says: "pallas" | "xla")."""
+def _dispatch(kernel, xla, method: str, *args):
+    """``kernel`` on a GPU ("auto"; through Pallas's interpreter on a CPU when asked for by "pallas"),
+    ``xla`` elsewhere or for "xla"."""
     if method == "auto":
         method = "pallas" if jax.default_backend() == "gpu" else "xla"
     if method == "pallas":
-        return walk_sums(graph, ref, src, sc, w, xform, start, interpret=jax.default_backend() == "cpu")
-    return walk_sums_xla(graph, ref, src, sc, w, xform, start)
+        return kernel(*args, interpret=jax.default_backend() == "cpu")
+    return xla(*args)
+
 
 def search(graph: Graph, ref, query, start, skip=None, method: str = "auto"):
     """``walk`` on a GPU ("auto"), ``walk_xla`` elsewhere (or as ``method`` says: "pallas" | "xla")."""
-    if method == "auto":
-        method = "pallas" if jax.default_backend() == "gpu" else "xla"
-    if method == "pallas":
-        return walk(graph, ref, query, start, skip, interpret=jax.default_backend() == "cpu")
-    return walk_xla(graph, ref, query, start, skip)
+    return _dispatch(walk, walk_xla, method, graph, ref, query, start, skip)
+
+
+def search_sums(graph: Graph, ref, src, sc, w, xform, start, method: str = "auto"):
+    """``walk_sums`` on a GPU ("auto"), ``walk_sums_xla`` elsewhere (or as ``method`` says: "pallas" | "xla")."""
+    return _dispatch(walk_sums, walk_sums_xla, method, graph, ref, src, sc, w, xform, start)
 
 
 # A certificate (``certified``): a query whose nearest point is v at squared distance d1, the second
