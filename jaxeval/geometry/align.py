@@ -283,7 +283,8 @@ def moments(basis: MomentBasis, tgt, idx, moved):
     sum_n sc_n (tgt[idx_n] - c0)^T, then sum_n w_n (tgt[idx_n] - c0)). The next step's fit
     (``fit_moments``) needs nothing else, so the engine keeps these [S, 12] instead of gathering the
     [S, N] neighbours' coordinates again. All 13 sums are one reduction over N, so the neighbours'
-    gather has a single consumer and XLA computes it inside the reduction instead of writing it out."""
+    gather has a single consumer (on session 24's H200 XLA still wrote the gather out before that
+    reduction: ``nn_walk.walk_sums`` takes the sums inside the search instead)."""
     p = tgt[idx]  # [S, N, 3]
     nn = [p[..., j] - basis.c0[j] for j in range(3)]  # [S, N] each
     w = basis.w[None, :]
@@ -707,10 +708,10 @@ def _walk_seeder(tgt, tgt_mask):
     return seed
 
 
-def _seed_all(seed, moved):
-    """[B, n, 3] moved points -> [B, n] int32 start vertices of a first search (``_walk_seeder``)."""
-    q = jax.lax.stop_gradient(moved).reshape(-1, 3).astype(jnp.float32)
-    return jax.lax.map(seed, q, batch_size=min(8192, q.shape[0])).astype(jnp.int32).reshape(moved.shape[:2])
+def _seed_all(seed, points):
+    """Moved points [..., 3] -> [...] int32 start vertices of a first search (``_walk_seeder``)."""
+    q = jax.lax.stop_gradient(points).reshape(-1, 3).astype(jnp.float32)
+    return jax.lax.map(seed, q, batch_size=min(8192, q.shape[0])).astype(jnp.int32).reshape(points.shape[:-1])
 
 
 def _walk_sums_step(src, tgt, tgt_mask, graph, basis: "MomentBasis", method: str = "auto"):
@@ -770,12 +771,14 @@ def _walk_rows(src, src_mask, tgt, tgt_mask, graph, certify: bool = False, metho
         b = moved.shape[0]
         q = jax.lax.stop_gradient(perm(moved)).reshape(-1, 3).astype(jnp.float32)
         if prev is None:
-            p = _seed_all(seed, perm(moved)).reshape(-1)
+            p = _seed_all(seed, q)
         else:
             p = perm(prev).reshape(-1)
         # weight-0 points (masked, or every point of an invalid item or a batch's filler) are not walked: their
         # neighbours enter no fit, RMSE or count, so results are unchanged
-        skip = jnp.tile(w == 0.0, b) if inactive is None else jnp.repeat(inactive, n) | jnp.tile(w == 0.0, b)
+        skip = jnp.tile(w == 0.0, b)
+        if inactive is not None:  # whole starts: whole programs
+            skip = skip | jnp.repeat(inactive, n)
         if certify and memo is not None:
             cert = NW.certified(q, memo[0].reshape(-1, 3), memo[1].reshape(-1))
             skip = skip | cert
@@ -909,7 +912,9 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
             src, src_mask = src[morton], src_mask[morton]
             w = src_mask.astype(jnp.float32)
         graph = _walk_graph(tgt, tgt_mask, graph)
-        nn_rows = _walk_rows(src, src_mask, tgt, tgt_mask, graph, certify, ordered=WALK_PREORDER or sums_in_kernel)
+        # with the sums in the kernel every search is ``_walk_sums_step``'s
+        nn_rows = None if sums_in_kernel else _walk_rows(src, src_mask, tgt, tgt_mask, graph, certify,
+                                                         ordered=WALK_PREORDER)
     elif bounded:
         certify = PALLAS_CERTIFY if certify is None else certify
         other = None if nn_method == "pallas" and PALLAS_BOUNDED else device_searcher(tgt, tgt_mask, nn_method, tile)
