@@ -59,7 +59,10 @@ def test_walk_is_the_nearest_point_on_a_ycb_cloud(mug):
     m[::11] = False  # masked points are never an answer
     graph = NW.build(g, m)
     assert graph.table.shape[1] == NW.K_DEFAULT and graph.first.shape == (len(g),)
-    assert np.all(graph.first[~m] == 0) and not np.isin(np.flatnonzero(~m), graph.table).any()
+    np.testing.assert_array_equal(graph.order[graph.rank], np.arange(len(g)))
+    masked = graph.rank[~m]  # masked vertices' slots: empty lists, in no list, after every valid slot
+    assert np.all(graph.first[masked] == 0) and not np.isin(masked, graph.table).any()
+    assert masked.min() == m.sum()
     rng = np.random.default_rng(0)
     sets = {"near": q0 + rng.normal(0, 1e-3, q0.shape), "mid": q0 + rng.normal(0, 5e-3, q0.shape),
             "far": q0 * 3.0 + np.array([0.5, -0.2, 1.0]), "on": g[m]}
@@ -85,6 +88,19 @@ def test_walk_is_the_nearest_point_on_a_ycb_cloud(mug):
     sk = np.asarray(skip)
     np.testing.assert_array_equal(np.asarray(a[0])[sk], start[sk])  # a skipped lane keeps its start
     assert np.all(np.asarray(a[1])[sk] == 0) and np.all(np.isinf(np.asarray(a[3])[sk]))
+    # the slots are a pure layout: in input order the walk visits the same vertices, bit for bit
+    plain = NW.build(g, m, sort=False)
+    np.testing.assert_array_equal(plain.order, np.arange(len(g)))
+    for x, y in zip(NW.walk_xla(_dev(plain), gd, jnp.asarray(q), jnp.asarray(start), skip), b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # ... and a real layout: a slot's list is its input vertex's list in the same order, and consecutive slots
+    # lie closer in space than consecutive input points (the sampler's order is random)
+    ptr, nbr = NW.neighbours(g, m)
+    for v in valid[::97]:
+        row, want = graph.table[graph.first[graph.rank[v]]], nbr[ptr[v]:ptr[v + 1]]
+        np.testing.assert_array_equal(graph.order[row[:min(len(want), NW.K_DEFAULT)]], want[:NW.K_DEFAULT])
+    gap = lambda o: np.median(np.linalg.norm(np.diff(g[o[:m.sum()]], axis=0), axis=1))  # noqa: E731
+    assert gap(graph.order) < 0.25 * gap(plain.order)
 
 
 def test_walk_sums_kernel_against_xla_and_a_float64_reference(mug):

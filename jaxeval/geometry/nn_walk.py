@@ -56,17 +56,27 @@ K_DEFAULT, BLOCK_Q, WARPS = (int(x) for x in os.environ.get("JAXEVAL_WALK", "16,
 FAR = 1e18  # the padding point's coordinates (its squared distance stays finite in float32)
 
 
+# the graph's vertices renumbered along a Morton curve of the target (``slot_order``), so one program's lanes,
+# whose queries are neighbours in space, read neighbouring table rows and coordinates (the sampler's points come
+# in random order). Pure layout: the walk visits the same vertices in the same order, its answers are the same
+# bit for bit, input indices in and out. JAXEVAL_WALK_SORT=0: input order (sessions 19-24's layout, A/B runs)
+SORT = os.environ.get("JAXEVAL_WALK_SORT", "1") != "0"
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Graph:
-    """A target cloud's Delaunay graph as chunk lists: first [..., M] int32 (the first chunk of each
-    vertex), table [..., C, K] int32 (neighbour indices; M pads), nxt [..., C] int32 (the next chunk
-    of the same vertex, -1: none). Chunk 0 is empty (all padding, no next): masked-out vertices
-    point to it."""
+    """A target cloud's Delaunay graph as chunk lists over renumbered vertices ("slots"): first [..., M]
+    int32 (the first chunk of each slot), table [..., C, K] int32 (neighbour slots; M pads), nxt [..., C]
+    int32 (the next chunk of the same slot, -1: none), order [..., M] int32 (the input index of each slot)
+    and rank [..., M] int32 (the slot of each input index; ``order[rank] == arange(M)``). Chunk 0 is empty
+    (all padding, no next): masked-out vertices point to it. The walks take and return input indices."""
 
     first: jax.Array
     table: jax.Array
     nxt: jax.Array
+    order: jax.Array
+    rank: jax.Array
 
 
 # ----------------------------------------------------------------------------------------------- host
@@ -151,6 +161,27 @@ def neighbours(points: np.ndarray, mask: np.ndarray | None = None):
     return ptr, idx
 
 
+def slot_order(points: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """points [M, 3], mask [M] -> order [M] int64: the valid points along a Morton curve of their bounding
+    box (10 bits per axis; ties and non-finite points in input order), then the others (host numpy)."""
+    p = np.asarray(points, np.float64)
+    m = p.shape[0]
+    ok = np.ones(m, bool) if mask is None else np.asarray(mask, bool).reshape(m)
+    ok = ok & np.all(np.isfinite(p), axis=1)
+    if not ok.any():
+        return np.arange(m)
+    lo, hi = p[ok].min(0), p[ok].max(0)
+    ext = max(float(np.max(hi - lo)), 1e-300)
+    cell = np.where(ok[:, None], np.clip((np.where(ok[:, None], p, lo) - lo) / ext * 1023.0, 0, 1023), 0)
+    cell = cell.astype(np.uint64)
+    code = np.zeros(m, np.uint64)
+    for bit in range(10):
+        for axis in range(3):
+            code |= ((cell[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
+    code = np.where(ok, code, np.uint64(1) << np.uint64(40))
+    return np.argsort(code, kind="stable")
+
+
 def chunks_needed(ptr: np.ndarray, k: int = K_DEFAULT) -> int:
     """Chunks a CSR graph takes (``build``'s C before padding), the empty chunk included."""
     return 1 + int(np.sum(-(-np.diff(ptr) // k)))
@@ -166,16 +197,22 @@ def capacity(m: int, need: int = 0, k: int = K_DEFAULT) -> int:
     return cap
 
 
-def build(points: np.ndarray, mask: np.ndarray | None = None, k: int = K_DEFAULT, cap: int | None = None) -> Graph:
+def build(points: np.ndarray, mask: np.ndarray | None = None, k: int = K_DEFAULT, cap: int | None = None,
+          sort: bool | None = None) -> Graph:
     """The host half: ``points`` [M, 3], ``mask`` [M] -> a numpy ``Graph`` with C = ``cap`` chunks
-    (default ``capacity(M, need)``; a ``cap`` too small raises ValueError)."""
+    (default ``capacity(M, need)``; a ``cap`` too small raises ValueError), its slots along ``slot_order``
+    (``sort``; None: ``SORT``) or in input order."""
     ptr, idx = neighbours(points, mask)
     m = len(ptr) - 1
     need = chunks_needed(ptr, k)
     cap = capacity(m, need, k) if cap is None else int(cap)
     if need > cap:
         raise ValueError(f"the Delaunay graph needs {need} chunks of {k}, capacity {cap}")
-    return _from_csr(ptr, idx, m, k, cap)
+    return _from_csr(ptr, idx, m, k, cap, _order(points, mask, sort))
+
+
+def _order(points, mask, sort):
+    return slot_order(points, mask) if (SORT if sort is None else sort) else None
 
 
 _CACHE: "collections.OrderedDict[bytes, tuple]" = collections.OrderedDict()
@@ -196,7 +233,7 @@ def _cached_neighbours(points, mask):
     return hit
 
 
-def build_many(clouds, masks, k: int = K_DEFAULT, workers: int | None = None) -> Graph:
+def build_many(clouds, masks, k: int = K_DEFAULT, workers: int | None = None, sort: bool | None = None) -> Graph:
     """``build`` for B clouds [B, M, 3] with one common capacity, stacked into [B, ...] numpy leaves.
     Each distinct cloud is triangulated once (the last ``CACHE_SIZE`` distinct clouds are remembered
     by content), on ``workers`` threads (default: all cores; qhull releases the GIL)."""
@@ -214,13 +251,22 @@ def build_many(clouds, masks, k: int = K_DEFAULT, workers: int | None = None) ->
         done = dict(zip(todo, ex.map(lambda i: _cached_neighbours(clouds[i], masks[i]), todo)))
     csr = [done[first[key]] for key in keys]
     cap = capacity(m, max(chunks_needed(p, k) for p, _ in csr), k)
-    graphs = [_from_csr(p, i, m, k, cap) for p, i in csr]
-    return Graph(*(np.stack([getattr(g, f) for g in graphs]) for f in ("first", "table", "nxt")))
+    graphs = [_from_csr(p, i, m, k, cap, _order(clouds[j], masks[j], sort)) for j, (p, i) in enumerate(csr)]
+    return Graph(*(np.stack([getattr(g, f.name) for g in graphs]) for f in dataclasses.fields(Graph)))
 
 
-def _from_csr(ptr, idx, m, k, cap) -> Graph:
-    """CSR neighbours -> chunk lists (chunk 0 the empty chunk, then each vertex's chunks in order)."""
-    deg = np.diff(ptr)
+def _from_csr(ptr, idx, m, k, cap, order=None) -> Graph:
+    """CSR neighbours over input indices -> chunk lists over slots (``order`` [M]: the input index of each
+    slot; None: the identity). Chunk 0 is the empty chunk, then each slot's chunks in slot order; a slot's
+    list keeps its input vertex's neighbour order, so the walk scans the same candidates in the same order."""
+    order = np.arange(m) if order is None else np.asarray(order, np.int64)
+    rank = np.empty(m, np.int64)
+    rank[order] = np.arange(m)
+    deg_in = np.diff(ptr)
+    deg = deg_in[order]
+    seg = np.repeat(ptr[:-1][order] - np.concatenate([[0], np.cumsum(deg)[:-1]]), deg)  # slot list -> input list
+    idx = rank[np.asarray(idx, np.int64)[np.arange(int(deg.sum())) + seg]] if deg.sum() else np.zeros(0, np.int64)
+    ptr = np.concatenate([[0], np.cumsum(deg)])
     nch = -(-deg // k)
     start = 1 + np.concatenate([[0], np.cumsum(nch)[:-1]])
     first = np.where(nch > 0, start, 0).astype(np.int32)
@@ -232,7 +278,7 @@ def _from_csr(ptr, idx, m, k, cap) -> Graph:
     for v in np.flatnonzero(nch > 1):  # few vertices have more than one chunk
         c = np.arange(start[v], start[v] + nch[v] - 1)
         nxt[c] = c + 1
-    return Graph(first=first, table=table, nxt=nxt)
+    return Graph(first=first, table=table, nxt=nxt, order=order.astype(np.int32), rank=rank.astype(np.int32))
 
 
 # --------------------------------------------------------------------------------------------- device
@@ -244,14 +290,19 @@ def _padded(ref):
     return jnp.concatenate([r, jnp.full((1, 3), FAR, jnp.float32)])
 
 
+def _slots(graph: Graph, ref):
+    """ref [M, 3] in input order -> [M + 1, 3] float32 in the graph's slot order, the padding point last."""
+    return _padded(jnp.take(ref, graph.order, axis=0))
+
+
 @jax.jit
 def walk_xla(graph: Graph, ref, query, start, skip=None):
     """The walk as XLA array ops: ref [M, 3], query [Q, 3] metres, start [Q] int32 (any valid vertex),
     skip [Q] bool (optional: lanes that keep ``start`` unwalked) -> (idx [Q] int32, rounds [Q] int32,
     d1 [Q], d2 [Q] float32: the squared distances to ``idx`` and to the nearest of its Delaunay
     neighbours, i.e. the second nearest point; +inf where skipped). Each round scans one chunk of every
-    active query; a chunk's nearest entry wins, ties to the first."""
-    r = _padded(ref)
+    active query; a chunk's nearest entry wins, ties to the first (on slots: ``Graph``)."""
+    r = _slots(graph, ref)
     q = jax.lax.stop_gradient(query).astype(jnp.float32)
     inf = jnp.float32(jnp.inf)
 
@@ -260,7 +311,7 @@ def walk_xla(graph: Graph, ref, query, start, skip=None):
         d = q.reshape(q.shape[:1] + (1,) * (p.ndim - 2) + (3,)) - p
         return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
 
-    cur = start.astype(jnp.int32)
+    cur = graph.rank[start.astype(jnp.int32)]
     act = jnp.ones(q.shape[0], bool) if skip is None else ~skip
     state = (cur, dist(cur[:, None])[:, 0], graph.first[cur], act, jnp.zeros(q.shape[0], jnp.int32),
              jnp.full(q.shape[0], inf))
@@ -280,7 +331,7 @@ def walk_xla(graph: Graph, ref, query, start, skip=None):
         return cur2, jnp.where(better, dbest, dcur), c2, act2, rounds + act.astype(jnp.int32), sec2
 
     cur, dcur, _, _, rounds, sec = jax.lax.while_loop(lambda st: jnp.any(st[3]), body, state)
-    return cur, rounds, dcur, sec
+    return graph.order[cur], rounds, dcur, sec
 
 
 def _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, *, k: int):
@@ -322,17 +373,18 @@ def _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, *, k: int):
     return dist, step
 
 
-def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref,
-            idx_ref, rnd_ref, d1_ref, d2_ref, *, k: int):
-    """One program: block_q queries, each lane walking from s_ref's vertex until it stops (k_ref: 1 keeps
-    the start unwalked); the program runs until its slowest lane stops (``_walker``)."""
+def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, ord_ref, rank_ref, rx_ref, ry_ref,
+            rz_ref, idx_ref, rnd_ref, d1_ref, d2_ref, *, k: int):
+    """One program: block_q queries, each lane walking from s_ref's vertex (an input index, taken to its slot)
+    until it stops (k_ref: 1 keeps the start unwalked); the program runs until its slowest lane stops
+    (``_walker``); the answers go back to input indices."""
     dist, step = _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, k=k)
     q = (qx_ref[...], qy_ref[...], qz_ref[...])
-    cur = s_ref[...]
+    cur = rank_ref[s_ref[...]]
     inf = jnp.full(cur.shape, jnp.inf, jnp.float32)
     state = (cur, dist(q, cur), first_ref[cur], 1 - k_ref[...], jnp.zeros(cur.shape, jnp.int32), inf)
     cur, dcur, _, _, rounds, sec = jax.lax.while_loop(lambda st: jnp.max(st[3]) > 0, lambda st: step(q, st), state)
-    idx_ref[...] = cur
+    idx_ref[...] = ord_ref[cur]
     rnd_ref[...] = rounds
     d1_ref[...] = dcur
     d2_ref[...] = sec
@@ -348,7 +400,7 @@ def walk(graph: Graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, 
     q = jnp.pad(q, ((0, pad), (0, 0)))
     s = jnp.pad(start.astype(jnp.int32), (0, pad))
     kp = jnp.pad(jnp.zeros(n, jnp.int32) if skip is None else skip.astype(jnp.int32), (0, pad))
-    r = _padded(ref)
+    r = _slots(graph, ref)
     m1 = r.shape[0]
     c, k = graph.table.shape
     full = lambda size: pl.BlockSpec((size,), lambda i: (0,))  # noqa: E731
@@ -358,13 +410,14 @@ def walk(graph: Graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, 
     out = pl.pallas_call(
         functools.partial(_kernel, k=k),
         grid=((n + pad) // block_q,),
-        in_specs=[qspec] * 5 + [full(m1 - 1), full(c * k), full(c)] + [full(m1)] * 3,
+        in_specs=[qspec] * 5 + [full(m1 - 1), full(c * k), full(c)] + [full(m1 - 1)] * 2 + [full(m1)] * 3,
         out_specs=(qspec,) * 4,
         out_shape=(i32, i32, f32, f32),
         interpret=interpret,
         name="delaunay_walk",
         **extra,
-    )(q[:, 0], q[:, 1], q[:, 2], s, kp, graph.first, graph.table.reshape(-1), graph.nxt, r[:, 0], r[:, 1], r[:, 2])
+    )(q[:, 0], q[:, 1], q[:, 2], s, kp, graph.first, graph.table.reshape(-1), graph.nxt, graph.order, graph.rank,
+      r[:, 0], r[:, 1], r[:, 2])
     return tuple(x[:n] for x in out)
 
 
@@ -394,7 +447,7 @@ def _moved(x, s):
 
 
 def _sums_kernel(s_ref, xf_ref, sx_ref, sy_ref, sz_ref, cx_ref, cy_ref, cz_ref, w_ref, first_ref, tab_ref, nxt_ref,
-                 rx_ref, ry_ref, rz_ref, idx_ref, out_ref, *, k: int):
+                 ord_ref, rank_ref, rx_ref, ry_ref, rz_ref, idx_ref, out_ref, *, k: int):
     """One program: block_q points of one start (its ``XFORM`` row in xf_ref), moved, walked from s_ref's
     vertices, their sums' partial row in the first 14 lanes of out_ref. Lanes with weight 0 (masked or
     padding points) and every lane of a skipped start keep their start vertex unwalked."""
@@ -402,12 +455,12 @@ def _sums_kernel(s_ref, xf_ref, sx_ref, sy_ref, sz_ref, cx_ref, cy_ref, cz_ref, 
     x = [xf_ref[pl.ds(j, 1)] for j in range(XFORM)]  # [1] each, broadcast against the [block_q] lanes
     q = _moved(x, (sx_ref[...], sy_ref[...], sz_ref[...]))
     w = w_ref[...]
-    cur = s_ref[...]
+    cur = rank_ref[s_ref[...]]  # slots (``Graph``) inside, input indices in and out
     inf = jnp.full(cur.shape, jnp.inf, jnp.float32)
     act = jnp.where((x[15] < 0.5) & (w > 0.0), 1, 0).astype(jnp.int32)
     state = (cur, dist(q, cur), first_ref[cur], act, jnp.zeros(cur.shape, jnp.int32), inf)
     cur, dcur, _, _, rounds, _ = jax.lax.while_loop(lambda st: jnp.max(st[3]) > 0, lambda st: step(q, st), state)
-    idx_ref[...] = cur
+    idx_ref[...] = ord_ref[cur]
     p = (rx_ref[cur] - x[12], ry_ref[cur] - x[13], rz_ref[cur] - x[14])
     terms = sums_terms((cx_ref[...], cy_ref[...], cz_ref[...]), w, p, dcur, rounds.astype(jnp.float32))
     lane = jax.lax.broadcasted_iota(jnp.int32, cur.shape, 0)
@@ -433,7 +486,7 @@ def walk_sums(graph: Graph, ref, src, sc, w, xform, start, *, block_q: int = BLO
     if n % block_q or block_q < SUMS:
         raise ValueError(f"walk_sums: n = {n} must be a multiple of block_q = {block_q} (>= {SUMS})")
     nblk = n // block_q
-    r = _padded(ref)
+    r = _slots(graph, ref)
     m1 = r.shape[0]
     c, k = graph.table.shape
     full = lambda size: pl.BlockSpec((size,), lambda i: (0,))  # noqa: E731
@@ -446,7 +499,7 @@ def walk_sums(graph: Graph, ref, src, sc, w, xform, start, *, block_q: int = BLO
         functools.partial(_sums_kernel, k=k),
         grid=(s_ * nblk,),
         in_specs=[per_start, pl.BlockSpec((None, XFORM), lambda i: (i // nblk, 0))] + [per_point] * 7
-        + [full(m1 - 1), full(c * k), full(c)] + [full(m1)] * 3,
+        + [full(m1 - 1), full(c * k), full(c)] + [full(m1 - 1)] * 2 + [full(m1)] * 3,
         out_specs=(per_start, per_start),
         out_shape=(jax.ShapeDtypeStruct((s_, n), jnp.int32), jax.ShapeDtypeStruct((s_, n), jnp.float32)),
         interpret=interpret,
@@ -454,7 +507,7 @@ def walk_sums(graph: Graph, ref, src, sc, w, xform, start, *, block_q: int = BLO
         **extra,
     )(start.astype(jnp.int32), jax.lax.stop_gradient(xform).astype(jnp.float32), src[:, 0], src[:, 1], src[:, 2],
       sc[:, 0], sc[:, 1], sc[:, 2], w.astype(jnp.float32), graph.first, graph.table.reshape(-1), graph.nxt,
-      r[:, 0], r[:, 1], r[:, 2])
+      graph.order, graph.rank, r[:, 0], r[:, 1], r[:, 2])
     return idx, _sums_rows(out, s_, block_q)
 
 
