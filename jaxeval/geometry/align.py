@@ -727,7 +727,7 @@ def _walk_sums_step(src, tgt, tgt_mask, graph, basis: "MomentBasis", method: str
     src_p = jnp.pad(src.astype(jnp.float32), ((0, pad), (0, 0)))
     sc_p = jnp.pad(basis.sc, ((0, pad), (0, 0)))
     w_p = jnp.pad(basis.w, (0, pad))
-    k = graph.table.shape[-1]
+    k = NW.per_round(graph)
     seed = _walk_seeder(tgt, tgt_mask)
 
     def step(r, t, prev=None, inactive=None):
@@ -750,7 +750,7 @@ def _walk_rows(src, src_mask, tgt, tgt_mask, graph, certify: bool = False, metho
     as ``_bounded_rows``. Each query walks from its previous neighbour; a first search walks from the
     nearest of ``WALK_SEEDS`` farthest-point samples of the target (found by a chunked brute force).
     Queries go in the source cloud's Morton order (``nn_bounded.spatial_order``), so a Pallas program's
-    lanes walk nearby. ``evaluated`` counts chunk scans times the chunk size. ``certify``: ``memo``
+    lanes walk nearby. ``evaluated`` counts the candidates scanned (``nn_walk.per_round``). ``certify``: ``memo``
     (per start, in that order: where each point was last walked [B, n, 3] and its ``nn_walk.margin``
     [B, n]) lets a point that moved less than its margin keep its neighbour unwalked (the same
     neighbour: ``nn_walk.certified``); the points left are compacted, in order, to the front of the
@@ -763,7 +763,9 @@ def _walk_rows(src, src_mask, tgt, tgt_mask, graph, certify: bool = False, metho
     order = None if ordered else NB.spatial_order(src, src_mask)
     inv = None if ordered else jnp.argsort(order)
     perm = (lambda x: x) if ordered else (lambda x: x[:, order])  # noqa: E731  [B, n, ...] into the walk's order
-    k = graph.table.shape[-1]
+    k = NW.per_round(graph)
+    if certify and isinstance(graph, NW.Lists):
+        raise ValueError("certified re-use needs the second nearest distances: a chunk Graph, not nn_walk.Lists")
     seed = _walk_seeder(tgt, tgt_mask)
     w = (src_mask if ordered else src_mask[order]).astype(jnp.float32)
 

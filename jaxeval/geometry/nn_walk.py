@@ -79,6 +79,34 @@ class Graph:
     rank: jax.Array
 
 
+# the other layout (JAXEVAL_WALK_LISTS=1): each slot's whole neighbour list, nearest neighbour first, with a bound
+# per entry that ends a scan early (``Lists``); the walk's answers are the chunk walk's (ties aside).
+LISTS = os.environ.get("JAXEVAL_WALK_LISTS", "0") == "1"
+LIM_SLACK = 1e-5  # an entry's bound |u - v|^2 / 4 shrunk by this (relative) for float32 rounding (``Lists``)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Lists:
+    """A target cloud's Delaunay graph as sorted lists over slots (as ``Graph``'s): slot v's neighbours are
+    nbr[off[v]:off[v + 1]] (off [..., M + 1] int32, nbr [..., E] int32, E a static capacity, M pads), nearest
+    first, and lim [..., E] float32 holds each entry's |u - v|^2 / 4, rounded down by ``LIM_SLACK`` (+inf pads).
+
+    Why a scan may stop: a query q at squared distance dcur from v cannot be nearer to a neighbour u with
+    |u - v| >= 2 |q - v| (triangle inequality: |q - u| >= |u - v| - |q - v| >= |q - v|), so a walk scans
+    v's list only while lim < dcur and takes the nearest of those entries; with the slack, every entry it
+    leaves out is farther from q than v in float32 too (the float32 differences round relative to the
+    difference), so it never leaves out an entry the full scan would have taken. Near the surface, where
+    ICP spends its iterations, that is a few entries instead of ~16 (PERFORMANCE.md "Session 25").
+    order, rank: as ``Graph``'s."""
+
+    off: jax.Array
+    nbr: jax.Array
+    lim: jax.Array
+    order: jax.Array
+    rank: jax.Array
+
+
 # ----------------------------------------------------------------------------------------------- host
 
 
@@ -198,12 +226,19 @@ def capacity(m: int, need: int = 0, k: int = K_DEFAULT) -> int:
 
 
 def build(points: np.ndarray, mask: np.ndarray | None = None, k: int = K_DEFAULT, cap: int | None = None,
-          sort: bool | None = None) -> Graph:
+          sort: bool | None = None, lists: bool | None = None):
     """The host half: ``points`` [M, 3], ``mask`` [M] -> a numpy ``Graph`` with C = ``cap`` chunks
     (default ``capacity(M, need)``; a ``cap`` too small raises ValueError), its slots along ``slot_order``
-    (``sort``; None: ``SORT``) or in input order."""
+    (``sort``; None: ``SORT``) or in input order; with ``lists`` (None: ``LISTS``) a numpy ``Lists``
+    instead (``cap``: its entries E, default ``list_capacity``)."""
     ptr, idx = neighbours(points, mask)
     m = len(ptr) - 1
+    if LISTS if lists is None else lists:
+        need = int(ptr[-1]) + 1
+        cap = list_capacity(m, need) if cap is None else int(cap)
+        if need > cap:
+            raise ValueError(f"the Delaunay lists need {need} entries, capacity {cap}")
+        return _lists_from_csr(ptr, idx, points, cap, _order(points, mask, sort))
     need = chunks_needed(ptr, k)
     cap = capacity(m, need, k) if cap is None else int(cap)
     if need > cap:
@@ -233,7 +268,8 @@ def _cached_neighbours(points, mask):
     return hit
 
 
-def build_many(clouds, masks, k: int = K_DEFAULT, workers: int | None = None, sort: bool | None = None) -> Graph:
+def build_many(clouds, masks, k: int = K_DEFAULT, workers: int | None = None, sort: bool | None = None,
+               lists: bool | None = None):
     """``build`` for B clouds [B, M, 3] with one common capacity, stacked into [B, ...] numpy leaves.
     Each distinct cloud is triangulated once (the last ``CACHE_SIZE`` distinct clouds are remembered
     by content), on ``workers`` threads (default: all cores; qhull releases the GIL)."""
@@ -250,23 +286,66 @@ def build_many(clouds, masks, k: int = K_DEFAULT, workers: int | None = None, so
     with ThreadPoolExecutor(max(1, min(len(todo), workers or os.cpu_count() or 1))) as ex:
         done = dict(zip(todo, ex.map(lambda i: _cached_neighbours(clouds[i], masks[i]), todo)))
     csr = [done[first[key]] for key in keys]
+    if LISTS if lists is None else lists:
+        cap = list_capacity(m, max(int(p[-1]) + 1 for p, _ in csr))
+        graphs = [_lists_from_csr(p, i, clouds[j], cap, _order(clouds[j], masks[j], sort)) for j, (p, i) in enumerate(csr)]
+        return Lists(*(np.stack([getattr(g, f.name) for g in graphs]) for f in dataclasses.fields(Lists)))
     cap = capacity(m, max(chunks_needed(p, k) for p, _ in csr), k)
     graphs = [_from_csr(p, i, m, k, cap, _order(clouds[j], masks[j], sort)) for j, (p, i) in enumerate(csr)]
     return Graph(*(np.stack([getattr(g, f.name) for g in graphs]) for f in dataclasses.fields(Graph)))
+
+
+def _renumber(ptr, idx, m, order):
+    """CSR neighbours over input indices -> (ptr, idx) over slots (slot s: input vertex ``order[s]``; None:
+    the identity), each list in its input vertex's order, and (order, rank) int64."""
+    order = np.arange(m) if order is None else np.asarray(order, np.int64)
+    rank = np.empty(m, np.int64)
+    rank[order] = np.arange(m)
+    deg = np.diff(ptr)[order]
+    seg = np.repeat(ptr[:-1][order] - np.concatenate([[0], np.cumsum(deg)[:-1]]), deg)  # slot list -> input list
+    idx = rank[np.asarray(idx, np.int64)[np.arange(int(deg.sum())) + seg]] if deg.sum() else np.zeros(0, np.int64)
+    return np.concatenate([[0], np.cumsum(deg)]), idx, order, rank
+
+
+def list_capacity(m: int, need: int = 0) -> int:
+    """A static entry capacity for ``Lists`` of ``m`` points: 24 m rounded up to 1,024 (a mean degree of 24;
+    surface samples have ~16), or the next power-of-two multiple of that holding ``need`` entries."""
+    cap = max(1024, -(-(24 * m) // 1024) * 1024)
+    while cap < need:
+        cap *= 2
+    return cap
+
+
+def _lists_from_csr(ptr, idx, points, cap, order=None) -> Lists:
+    """CSR neighbours over input indices -> ``Lists`` over slots: each list sorted by distance to its vertex
+    (ties by slot), the bounds from the float32 coordinates the device will see."""
+    m = len(ptr) - 1
+    ptr, idx, order, rank = _renumber(ptr, idx, m, order)
+    p = np.asarray(points, np.float32).astype(np.float64)[order]
+    owner = np.repeat(np.arange(m), np.diff(ptr))
+    e2 = np.sum((p[idx] - p[owner]) ** 2, axis=1) if len(idx) else np.zeros(0)
+    by = np.lexsort((idx, e2, owner))
+    idx, e2 = idx[by], e2[by]
+    want = e2 / 4.0 * (1.0 - LIM_SLACK)
+    lim = want.astype(np.float32)
+    lim = np.where(lim.astype(np.float64) > want, np.nextafter(lim, np.float32(0)), lim)  # rounded down
+    nbr = np.full(cap, m, np.int32)
+    lims = np.full(cap, np.inf, np.float32)
+    nbr[:len(idx)], lims[:len(idx)] = idx, lim
+    return Lists(off=ptr.astype(np.int32), nbr=nbr, lim=lims, order=order.astype(np.int32), rank=rank.astype(np.int32))
+
+
+def per_round(graph) -> int:
+    """Candidates per counted round of the walk's ``rounds``: the chunk size (``Graph``), 1 (``Lists``: entries)."""
+    return 1 if isinstance(graph, Lists) else graph.table.shape[-1]
 
 
 def _from_csr(ptr, idx, m, k, cap, order=None) -> Graph:
     """CSR neighbours over input indices -> chunk lists over slots (``order`` [M]: the input index of each
     slot; None: the identity). Chunk 0 is the empty chunk, then each slot's chunks in slot order; a slot's
     list keeps its input vertex's neighbour order, so the walk scans the same candidates in the same order."""
-    order = np.arange(m) if order is None else np.asarray(order, np.int64)
-    rank = np.empty(m, np.int64)
-    rank[order] = np.arange(m)
-    deg_in = np.diff(ptr)
-    deg = deg_in[order]
-    seg = np.repeat(ptr[:-1][order] - np.concatenate([[0], np.cumsum(deg)[:-1]]), deg)  # slot list -> input list
-    idx = rank[np.asarray(idx, np.int64)[np.arange(int(deg.sum())) + seg]] if deg.sum() else np.zeros(0, np.int64)
-    ptr = np.concatenate([[0], np.cumsum(deg)])
+    ptr, idx, order, rank = _renumber(ptr, idx, m, order)
+    deg = np.diff(ptr)
     nch = -(-deg // k)
     start = 1 + np.concatenate([[0], np.cumsum(nch)[:-1]])
     first = np.where(nch > 0, start, 0).astype(np.int32)
@@ -296,12 +375,14 @@ def _slots(graph: Graph, ref):
 
 
 @jax.jit
-def walk_xla(graph: Graph, ref, query, start, skip=None):
-    """The walk as XLA array ops: ref [M, 3], query [Q, 3] metres, start [Q] int32 (any valid vertex),
+def walk_xla(graph, ref, query, start, skip=None):
+    """The walk as XLA array ops (``Lists``: ``_walk_lists_xla``): ref [M, 3], query [Q, 3] metres, start [Q] int32 (any valid vertex),
     skip [Q] bool (optional: lanes that keep ``start`` unwalked) -> (idx [Q] int32, rounds [Q] int32,
     d1 [Q], d2 [Q] float32: the squared distances to ``idx`` and to the nearest of its Delaunay
     neighbours, i.e. the second nearest point; +inf where skipped). Each round scans one chunk of every
     active query; a chunk's nearest entry wins, ties to the first (on slots: ``Graph``)."""
+    if isinstance(graph, Lists):
+        return _walk_lists_xla(graph, ref, query, start, skip)
     r = _slots(graph, ref)
     q = jax.lax.stop_gradient(query).astype(jnp.float32)
     inf = jnp.float32(jnp.inf)
@@ -332,6 +413,117 @@ def walk_xla(graph: Graph, ref, query, start, skip=None):
 
     cur, dcur, _, _, rounds, sec = jax.lax.while_loop(lambda st: jnp.any(st[3]), body, state)
     return graph.order[cur], rounds, dcur, sec
+
+
+def _walk_lists_xla(graph: Lists, ref, query, start, skip=None):
+    """``walk_xla`` on ``Lists``: each round takes every active query's list in pieces of ``K_DEFAULT`` entries
+    while some query still has entries with lim < dcur (a prefix: the list is sorted), and moves each query to
+    the nearest of those candidates (ties to the first) when strictly nearer. rounds: the candidates scanned
+    (entries, not chunks); d2: the nearest candidate of the last vertex (+inf: none), the second nearest point
+    or farther (no certificate)."""
+    r = _slots(graph, ref)
+    q = jax.lax.stop_gradient(query).astype(jnp.float32)
+    inf = jnp.float32(jnp.inf)
+    e = graph.nbr.shape[-1]
+    cols = jnp.arange(K_DEFAULT, dtype=jnp.int32)
+
+    def dist(i):
+        p = r[i]
+        d = q.reshape(q.shape[:1] + (1,) * (p.ndim - 2) + (3,)) - p
+        return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
+
+    def candidates(lo, hi, dcur, act, j):  # [Q, K] entry positions of piece j and whether each is a candidate
+        pos = lo[:, None] + j + cols
+        pc = jnp.minimum(pos, e - 1)
+        return pc, act[:, None] & (pos < hi[:, None]) & (graph.lim[pc] < dcur[:, None])
+
+    cur = graph.rank[start.astype(jnp.int32)]
+    act = jnp.ones(q.shape[0], bool) if skip is None else ~skip
+    state = (cur, dist(cur[:, None])[:, 0], act, jnp.zeros(q.shape[0], jnp.int32), jnp.full(q.shape[0], inf))
+
+    def body(st):
+        cur, dcur, act, rounds, sec = st
+        lo, hi = graph.off[cur], graph.off[cur + 1]
+
+        def piece(ps):
+            j, best, bid, cnt = ps
+            pc, scan = candidates(lo, hi, dcur, act, j)
+            ids = graph.nbr[pc]
+            d = jnp.where(scan, dist(ids), inf)
+            k = jnp.argmin(d, axis=1)
+            dk = jnp.take_along_axis(d, k[:, None], 1)[:, 0]
+            nearer = dk < best  # strictly: ties to the earlier piece
+            return (j + K_DEFAULT, jnp.where(nearer, dk, best),
+                    jnp.where(nearer, jnp.take_along_axis(ids, k[:, None], 1)[:, 0], bid),
+                    cnt + jnp.sum(scan, 1, dtype=jnp.int32))
+
+        def more(ps):
+            return jnp.any(candidates(lo, hi, dcur, act, ps[0])[1][:, 0])
+
+        _, best, bid, cnt = jax.lax.while_loop(more, piece, (jnp.int32(0), jnp.full(q.shape[0], inf), cur,
+                                                            jnp.zeros(q.shape[0], jnp.int32)))
+        better = act & (best < dcur)
+        return (jnp.where(better, bid, cur), jnp.where(better, best, dcur), better, rounds + cnt,
+                jnp.where(act & ~better, best, sec))
+
+    cur, dcur, _, rounds, sec = jax.lax.while_loop(lambda st: jnp.any(st[2]), body, state)
+    return graph.order[cur], rounds, dcur, sec
+
+
+def _runner(lists: bool, g_refs, rx_ref, ry_ref, rz_ref, k: int):
+    """(dist, run) over a kernel's refs: ``dist(q, i)`` (``_walker``'s) and ``run(q, cur, act)`` -> (cur, dcur,
+    rounds, sec) [L] each, every lane walked from slot ``cur`` while ``act`` (1) until it stops (the program
+    runs until its slowest lane stops). g_refs: (first, table, nxt) of a ``Graph`` or (off, nbr, lim) of
+    ``Lists``."""
+    if not lists:
+        dist, step = _walker(*g_refs, rx_ref, ry_ref, rz_ref, k=k)
+
+        def run(q, cur, act):
+            inf = jnp.full(cur.shape, jnp.inf, jnp.float32)
+            state = (cur, dist(q, cur), g_refs[0][cur], act, jnp.zeros(cur.shape, jnp.int32), inf)
+            cur, dcur, _, _, rounds, sec = jax.lax.while_loop(lambda st: jnp.max(st[3]) > 0, lambda st: step(q, st),
+                                                              state)
+            return cur, dcur, rounds, sec
+
+        return dist, run
+    off_ref, nbr_ref, lim_ref = g_refs
+    dist = _walker(None, None, None, rx_ref, ry_ref, rz_ref, k=k)[0]
+
+    def run(q, cur, act):
+        """One entry of every lane per trip (lanes do not wait for each other between vertices): a live lane
+        takes its next entry while it is in v's list and lim < dcur, keeping the nearest; at the first entry
+        that is not, it moves to that nearest when strictly nearer than v (and scans the new list), else stops."""
+        inf = jnp.full(cur.shape, jnp.inf, jnp.float32)
+        state = (cur, dist(q, cur), off_ref[cur], off_ref[cur + 1], inf, cur, act, jnp.zeros(cur.shape, jnp.int32), inf)
+
+        def trip(st):
+            cur, dcur, pos, end, best, bid, act, rounds, sec = st
+            live = act > 0
+            u = nbr_ref[pos]
+            scan = live & (pos < end) & (lim_ref[pos] < dcur)
+            d = dist(q, u)
+            nearer = scan & (d < best)
+            best = jnp.where(nearer, d, best)
+            bid = jnp.where(nearer, u, bid)
+            fin = live & ~scan
+            move = fin & (best < dcur)
+            stop = fin & ~move
+            return (jnp.where(move, bid, cur), jnp.where(move, best, dcur),
+                    jnp.where(move, off_ref[bid], jnp.where(scan, pos + 1, pos)), jnp.where(move, off_ref[bid + 1], end),
+                    jnp.where(move, inf, best), bid, jnp.where(stop, 0, act), rounds + jnp.where(scan, 1, 0),
+                    jnp.where(stop, best, sec))
+
+        cur, dcur, _, _, _, _, _, rounds, sec = jax.lax.while_loop(lambda st: jnp.max(st[6]) > 0, trip, state)
+        return cur, dcur, rounds, sec
+
+    return dist, run
+
+
+def _graph_args(graph):
+    """(lists?, the three layout arrays flattened) for a kernel's refs (``_runner``'s g_refs)."""
+    if isinstance(graph, Lists):
+        return True, (graph.off, graph.nbr, graph.lim)
+    return False, (graph.first, graph.table.reshape(-1), graph.nxt)
 
 
 def _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, *, k: int):
@@ -373,17 +565,14 @@ def _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, *, k: int):
     return dist, step
 
 
-def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, ord_ref, rank_ref, rx_ref, ry_ref,
-            rz_ref, idx_ref, rnd_ref, d1_ref, d2_ref, *, k: int):
+def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, g0_ref, g1_ref, g2_ref, ord_ref, rank_ref, rx_ref, ry_ref,
+            rz_ref, idx_ref, rnd_ref, d1_ref, d2_ref, *, k: int, lists: bool):
     """One program: block_q queries, each lane walking from s_ref's vertex (an input index, taken to its slot)
     until it stops (k_ref: 1 keeps the start unwalked); the program runs until its slowest lane stops
     (``_walker``); the answers go back to input indices."""
-    dist, step = _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, k=k)
+    _, run = _runner(lists, (g0_ref, g1_ref, g2_ref), rx_ref, ry_ref, rz_ref, k)
     q = (qx_ref[...], qy_ref[...], qz_ref[...])
-    cur = rank_ref[s_ref[...]]
-    inf = jnp.full(cur.shape, jnp.inf, jnp.float32)
-    state = (cur, dist(q, cur), first_ref[cur], 1 - k_ref[...], jnp.zeros(cur.shape, jnp.int32), inf)
-    cur, dcur, _, _, rounds, sec = jax.lax.while_loop(lambda st: jnp.max(st[3]) > 0, lambda st: step(q, st), state)
+    cur, dcur, rounds, sec = run(q, rank_ref[s_ref[...]], 1 - k_ref[...])
     idx_ref[...] = ord_ref[cur]
     rnd_ref[...] = rounds
     d1_ref[...] = dcur
@@ -391,7 +580,7 @@ def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, first_ref, tab_ref, nxt_ref, o
 
 
 @functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "interpret"))
-def walk(graph: Graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
+def walk(graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
          interpret: bool = False):
     """The walk as one Pallas kernel (``walk_xla``'s arguments and returns, the same values)."""
     q = jax.lax.stop_gradient(query).astype(jnp.float32)
@@ -402,22 +591,21 @@ def walk(graph: Graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, 
     kp = jnp.pad(jnp.zeros(n, jnp.int32) if skip is None else skip.astype(jnp.int32), (0, pad))
     r = _slots(graph, ref)
     m1 = r.shape[0]
-    c, k = graph.table.shape
+    lists, g = _graph_args(graph)
     full = lambda size: pl.BlockSpec((size,), lambda i: (0,))  # noqa: E731
     extra = {} if interpret else {"compiler_params": _compiler_params(num_warps, 1)}
     qspec = pl.BlockSpec((block_q,), lambda i: (i,))
     i32, f32 = (jax.ShapeDtypeStruct((n + pad,), t) for t in (jnp.int32, jnp.float32))
     out = pl.pallas_call(
-        functools.partial(_kernel, k=k),
+        functools.partial(_kernel, k=per_round(graph), lists=lists),
         grid=((n + pad) // block_q,),
-        in_specs=[qspec] * 5 + [full(m1 - 1), full(c * k), full(c)] + [full(m1 - 1)] * 2 + [full(m1)] * 3,
+        in_specs=[qspec] * 5 + [full(x.shape[0]) for x in g] + [full(m1 - 1)] * 2 + [full(m1)] * 3,
         out_specs=(qspec,) * 4,
         out_shape=(i32, i32, f32, f32),
         interpret=interpret,
         name="delaunay_walk",
         **extra,
-    )(q[:, 0], q[:, 1], q[:, 2], s, kp, graph.first, graph.table.reshape(-1), graph.nxt, graph.order, graph.rank,
-      r[:, 0], r[:, 1], r[:, 2])
+    )(q[:, 0], q[:, 1], q[:, 2], s, kp, *g, graph.order, graph.rank, r[:, 0], r[:, 1], r[:, 2])
     return tuple(x[:n] for x in out)
 
 
@@ -446,20 +634,17 @@ def _moved(x, s):
     return tuple(x[3 * i] * s[0] + x[3 * i + 1] * s[1] + x[3 * i + 2] * s[2] + x[9 + i] for i in range(3))
 
 
-def _sums_kernel(s_ref, xf_ref, sx_ref, sy_ref, sz_ref, cx_ref, cy_ref, cz_ref, w_ref, first_ref, tab_ref, nxt_ref,
-                 ord_ref, rank_ref, rx_ref, ry_ref, rz_ref, idx_ref, out_ref, *, k: int):
+def _sums_kernel(s_ref, xf_ref, sx_ref, sy_ref, sz_ref, cx_ref, cy_ref, cz_ref, w_ref, g0_ref, g1_ref, g2_ref,
+                 ord_ref, rank_ref, rx_ref, ry_ref, rz_ref, idx_ref, out_ref, *, k: int, lists: bool):
     """One program: block_q points of one start (its ``XFORM`` row in xf_ref), moved, walked from s_ref's
     vertices, their sums' partial row in the first 14 lanes of out_ref. Lanes with weight 0 (masked or
     padding points) and every lane of a skipped start keep their start vertex unwalked."""
-    dist, step = _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, k=k)
+    _, run = _runner(lists, (g0_ref, g1_ref, g2_ref), rx_ref, ry_ref, rz_ref, k)
     x = [xf_ref[pl.ds(j, 1)] for j in range(XFORM)]  # [1] each, broadcast against the [block_q] lanes
     q = _moved(x, (sx_ref[...], sy_ref[...], sz_ref[...]))
     w = w_ref[...]
-    cur = rank_ref[s_ref[...]]  # slots (``Graph``) inside, input indices in and out
-    inf = jnp.full(cur.shape, jnp.inf, jnp.float32)
     act = jnp.where((x[15] < 0.5) & (w > 0.0), 1, 0).astype(jnp.int32)
-    state = (cur, dist(q, cur), first_ref[cur], act, jnp.zeros(cur.shape, jnp.int32), inf)
-    cur, dcur, _, _, rounds, _ = jax.lax.while_loop(lambda st: jnp.max(st[3]) > 0, lambda st: step(q, st), state)
+    cur, dcur, rounds, _ = run(q, rank_ref[s_ref[...]], act)  # slots (``Graph``) inside, input indices in and out
     idx_ref[...] = ord_ref[cur]
     p = (rx_ref[cur] - x[12], ry_ref[cur] - x[13], rz_ref[cur] - x[14])
     terms = sums_terms((cx_ref[...], cy_ref[...], cz_ref[...]), w, p, dcur, rounds.astype(jnp.float32))
@@ -476,7 +661,7 @@ def _sums_rows(out, s: int, block_q: int):
 
 
 @functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "interpret"))
-def walk_sums(graph: Graph, ref, src, sc, w, xform, start, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
+def walk_sums(graph, ref, src, sc, w, xform, start, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
               interpret: bool = False):
     """The walk with its sums, one Pallas kernel: ref [M, 3] target metres; src [n, 3] source metres, sc
     [n, 3] its weighted centred points w (src - cs), w [n] its weights (0: masked or padding), n a multiple
@@ -488,7 +673,7 @@ def walk_sums(graph: Graph, ref, src, sc, w, xform, start, *, block_q: int = BLO
     nblk = n // block_q
     r = _slots(graph, ref)
     m1 = r.shape[0]
-    c, k = graph.table.shape
+    lists, g = _graph_args(graph)
     full = lambda size: pl.BlockSpec((size,), lambda i: (0,))  # noqa: E731
     per_start = pl.BlockSpec((None, block_q), lambda i: (i // nblk, i % nblk))
     per_point = pl.BlockSpec((block_q,), lambda i: (i % nblk,))
@@ -496,18 +681,17 @@ def walk_sums(graph: Graph, ref, src, sc, w, xform, start, *, block_q: int = BLO
     src = jax.lax.stop_gradient(src).astype(jnp.float32)
     sc = jax.lax.stop_gradient(sc).astype(jnp.float32)
     idx, out = pl.pallas_call(
-        functools.partial(_sums_kernel, k=k),
+        functools.partial(_sums_kernel, k=per_round(graph), lists=lists),
         grid=(s_ * nblk,),
         in_specs=[per_start, pl.BlockSpec((None, XFORM), lambda i: (i // nblk, 0))] + [per_point] * 7
-        + [full(m1 - 1), full(c * k), full(c)] + [full(m1 - 1)] * 2 + [full(m1)] * 3,
+        + [full(x.shape[0]) for x in g] + [full(m1 - 1)] * 2 + [full(m1)] * 3,
         out_specs=(per_start, per_start),
         out_shape=(jax.ShapeDtypeStruct((s_, n), jnp.int32), jax.ShapeDtypeStruct((s_, n), jnp.float32)),
         interpret=interpret,
         name="delaunay_walk_sums",
         **extra,
     )(start.astype(jnp.int32), jax.lax.stop_gradient(xform).astype(jnp.float32), src[:, 0], src[:, 1], src[:, 2],
-      sc[:, 0], sc[:, 1], sc[:, 2], w.astype(jnp.float32), graph.first, graph.table.reshape(-1), graph.nxt,
-      graph.order, graph.rank, r[:, 0], r[:, 1], r[:, 2])
+      sc[:, 0], sc[:, 1], sc[:, 2], w.astype(jnp.float32), *g, graph.order, graph.rank, r[:, 0], r[:, 1], r[:, 2])
     return idx, _sums_rows(out, s_, block_q)
 
 
