@@ -215,7 +215,8 @@ def test_walk_engine_equals_the_brute_force_engine(ycb, monkeypatch):
     (the same neighbours, ties aside), evaluating far fewer candidates; its certified re-use skips most
     points and changes no result bit; traced without a graph it falls back to the brute force. The staged
     step (``JAXEVAL_WALK_MOMENTS=1``, ``JAXEVAL_WALK_SOLVER=horn``) and the sums in the walk
-    (``JAXEVAL_WALK_SUMS=1``) give the same results within rounding. Masked source points (weight 0) are
+    (``JAXEVAL_WALK_SUMS=1``) give the same results within rounding, and the graph as sorted lists with scan
+    bounds (``nn_walk.Lists``) every result bit with fewer candidates. Masked source points (weight 0) are
     not walked, in the default and the sums step: known answers, a source all masked (an invalid item, or
     a launch's filler: ``accuracy.score_batches``) evaluates no candidate and searches no point, and every
     start stops at its first step; with every seventh point masked the winner is the brute force's on the
@@ -230,15 +231,15 @@ def test_walk_engine_equals_the_brute_force_engine(ycb, monkeypatch):
 
     graph = jax.tree_util.tree_map(jnp.asarray, NW.build(np.asarray(tgt), np.ones(400, bool)))
 
-    def program(nn, certify=None, with_graph=True):  # one compile, any source mask
+    def program(nn, certify=None, with_graph=True, layout=None):  # one compile, any source mask
         fn = lambda a, am, b_, gr: A.icp_exhaustive_device(a, am, b_, m, r0, t0, 60, REL_TOL, nn,  # noqa: E731
                                                            block=5, with_stats=True, certify=certify,
                                                            graph=gr if with_graph else None)
         jf = jax.jit(fn)
-        return lambda am=m: jf(src, am, tgt, graph)  # noqa: E731
+        return lambda am=m: jf(src, am, tgt, graph if layout is None else layout)  # noqa: E731
 
-    def run(nn, certify=None, with_graph=True):
-        return program(nn, certify, with_graph)()
+    def run(nn, certify=None, with_graph=True, layout=None):
+        return program(nn, certify, with_graph, layout)()
 
     def weightless(walk_program, brute_program):  # the masked-source known answers (docstring)
         none = walk_program(jnp.zeros(400, bool))
@@ -263,6 +264,15 @@ def test_walk_engine_equals_the_brute_force_engine(ycb, monkeypatch):
     for k in range(4):
         np.testing.assert_array_equal(np.asarray(cert[k]), np.asarray(walk[k]))
     assert float(cert[6]) < 0.7 * queries and float(cert[5]) < candidates
+    # the sorted lists with scan bounds (nn_walk.Lists): the same neighbours, so every result bit, and fewer
+    # candidates; no certificates on them (their d2 is not the second nearest distance)
+    lists = jax.tree_util.tree_map(jnp.asarray, NW.build(np.asarray(tgt), np.ones(400, bool), lists=True))
+    on_lists = run("walk", False, layout=lists)
+    for k in range(4):
+        np.testing.assert_array_equal(np.asarray(on_lists[k]), np.asarray(walk[k]))
+    assert float(on_lists[4]) == queries and float(on_lists[5]) < 0.4 * candidates  # measured 0.25
+    with pytest.raises(ValueError, match="second nearest"):
+        run("walk", True, layout=lists)
     fallback = run("walk", with_graph=False)
     for k in range(4):
         np.testing.assert_array_equal(np.asarray(fallback[k]), np.asarray(brute[k]))

@@ -1,7 +1,8 @@
 """The Delaunay walk (jaxeval.geometry.nn_walk: host graph build, XLA and Pallas walks, certificates) against
 float64 references: scipy's cKDTree on real YCB clouds moving as under ICP, far and on-surface queries, and
 a float64 brute force on degenerate clouds (duplicates, a plane, a line, a handful of points, masks).
-Known answers beside them: a query on a target point returns that point, a cloud of one valid point
+Both layouts (chunk lists, ``Graph``; sorted lists with scan bounds, ``Lists``). Known answers beside them: a
+query on a target point returns that point (``Lists``: scanning no entry), a cloud of one valid point
 returns it, and a graph too large for its capacity is refused."""
 from __future__ import annotations
 
@@ -103,7 +104,60 @@ def test_walk_is_the_nearest_point_on_a_ycb_cloud(mug):
     assert gap(graph.order) < 0.25 * gap(plain.order)
 
 
-def test_walk_sums_kernel_against_xla_and_a_float64_reference(mug):
+def test_lists_walk_is_the_nearest_point_and_scans_fewer_entries(mug):
+    """``Lists`` (whole sorted lists, scans ended by per-entry bounds) on a real YCB cloud: every answer is the
+    float64 tree's nearest valid point and the chunk walk's, the kernel (interpreter) gives the XLA walk's
+    values, and near the surface it scans a fraction of the chunk walk's candidates. Known answers: a
+    query on a target point started there scans no entry; a skipped lane keeps its start."""
+    g, q0 = mug
+    m = np.ones(len(g), bool)
+    m[::11] = False
+    lists, chunks, gd = NW.build(g, m, lists=True), _dev(NW.build(g, m)), jnp.asarray(g)
+    off, nbr, lim = lists.off, lists.nbr, lists.lim
+    valid = np.flatnonzero(m)
+    masked = lists.rank[~m]
+    assert np.all(off[masked + 1] == off[masked]) and not np.isin(masked, nbr[:off[-1]]).any()
+    assert np.all(nbr[off[-1]:] == len(g)) and np.all(np.isinf(lim[off[-1]:]))
+    g64 = g.astype(np.float32).astype(np.float64)[lists.order]
+    for v in lists.rank[valid[::53]]:  # nearest first; each bound at most |u - v|^2 / 4, within the slack
+        e2 = np.sum((g64[nbr[off[v]:off[v + 1]]] - g64[v]) ** 2, -1)
+        assert np.all(np.diff(e2) >= 0)
+        got = lim[off[v]:off[v + 1]].astype(np.float64)
+        assert np.all(got <= e2 / 4 * (1 - NW.LIM_SLACK)) and np.all(got >= e2 / 4 * (1 - 2 * NW.LIM_SLACK))
+    lists = _dev(lists)
+    rng = np.random.default_rng(5)
+    for noise in (1e-3, 5e-3, 0.05):
+        q = (q0 + rng.normal(0, noise, q0.shape)).astype(np.float32)
+        start = valid[rng.integers(0, len(valid), len(q))].astype(np.int32)
+        idx = NW.walk_xla(lists, gd, jnp.asarray(q), jnp.asarray(start))[0]
+        _check(g, m, q, idx)
+        same = np.asarray(idx) == np.asarray(NW.walk_xla(chunks, gd, jnp.asarray(q), jnp.asarray(start))[0])
+        assert same.mean() > 0.999, noise
+        # warm: from the nearest point of where the query was 0.2 mm earlier, as between ICP iterations
+        near = _ref64(g, m, q)[0].astype(np.int32)
+        q2 = (q + rng.normal(0, 2e-4, q.shape)).astype(np.float32)
+        a = NW.walk_xla(lists, gd, jnp.asarray(q2), jnp.asarray(near))
+        b = NW.walk_xla(chunks, gd, jnp.asarray(q2), jnp.asarray(near))
+        _check(g, m, q2, a[0])
+        ratio = float(np.mean(np.asarray(a[1]))) / float(np.mean(np.asarray(b[1])) * NW.per_round(chunks))
+        assert ratio < {1e-3: 0.25, 5e-3: 0.45, 0.05: 0.9}[noise], (noise, ratio)  # measured 0.18, 0.35, 0.69
+    idx, rounds, d1, _ = NW.walk_xla(lists, gd, jnp.asarray(g[valid]), jnp.asarray(valid.astype(np.int32)))
+    np.testing.assert_array_equal(np.asarray(idx), valid)  # known answer: on a point, started there: no entry
+    assert np.all(np.asarray(rounds) == 0) and np.all(np.asarray(d1) == 0)
+    q = (q0[:600] + rng.normal(0, 1e-3, (600, 3))).astype(np.float32)
+    start = valid[rng.integers(0, len(valid), len(q))].astype(np.int32)
+    skip = jnp.asarray(rng.random(len(q)) < 0.3)
+    a = NW.walk(lists, gd, jnp.asarray(q), jnp.asarray(start), skip, block_q=64, interpret=True)
+    b = NW.walk_xla(lists, gd, jnp.asarray(q), jnp.asarray(start), skip)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    sk = np.asarray(skip)
+    np.testing.assert_array_equal(np.asarray(a[0])[sk], start[sk])
+    assert np.all(np.asarray(a[1])[sk] == 0)
+
+
+@pytest.mark.parametrize("lists", [False, True], ids=["chunks", "lists"])
+def test_walk_sums_kernel_against_xla_and_a_float64_reference(mug, lists):
     """``walk_sums`` (the walk with its correspondence sums in one kernel; its interpreter here) gives
     ``walk_sums_xla``'s neighbours and sums, and both are the float64 tree's nearest points and float64 sums
     of the 14 terms (``NW.SUMS``) on a real YCB cloud: start 0 moved by 4 degrees and 3 mm. Known answers:
@@ -127,8 +181,8 @@ def test_walk_sums_kernel_against_xla_and_a_float64_reference(mug):
     xf[1, 15] = 1.0
     rng = np.random.default_rng(3)
     start = np.stack([cKDTree(g).query(src)[1]] * 2 + [rng.integers(0, len(g), n)]).astype(np.int32)
-    args = (_dev(NW.build(g)), jnp.asarray(g), jnp.asarray(src), jnp.asarray(sc), jnp.asarray(w), jnp.asarray(xf),
-            jnp.asarray(start))
+    args = (_dev(NW.build(g, lists=lists)), jnp.asarray(g), jnp.asarray(src), jnp.asarray(sc), jnp.asarray(w),
+            jnp.asarray(xf), jnp.asarray(start))
     idx, sums = NW.walk_sums(*args, interpret=True)
     idx_x, sums_x = NW.walk_sums_xla(*args)
     np.testing.assert_array_equal(np.asarray(idx), np.asarray(idx_x))
@@ -177,8 +231,9 @@ def test_certificates_never_change_the_answer(mug):
             assert ok.mean() < 0.05
 
 
+@pytest.mark.parametrize("lists", [False, True], ids=["chunks", "lists"])
 @pytest.mark.parametrize("case", ["duplicates", "flat", "plane", "slab", "axis", "line", "few", "one", "masked_half"])
-def test_degenerate_clouds(case):
+def test_degenerate_clouds(case, lists):
     rng = np.random.default_rng(2)
     if case == "duplicates":  # a lattice with every point twice: ties everywhere
         g = np.stack(np.meshgrid(*[np.arange(6.0)] * 3), -1).reshape(-1, 3) * 0.01
@@ -210,7 +265,7 @@ def test_degenerate_clouds(case):
         m[3] = True
     if case == "masked_half":
         m[rng.random(len(g)) < 0.5] = False
-    graph = NW.build(g, m)
+    graph = NW.build(g, m, lists=lists)
     q = (g[rng.integers(0, len(g), 500)] + rng.normal(0, 0.02, (500, 3))).astype(np.float32)
     start = np.flatnonzero(m)[rng.integers(0, m.sum(), 500)].astype(np.int32)
     idx = NW.walk_xla(_dev(graph), jnp.asarray(g), jnp.asarray(q), jnp.asarray(start))[0]
@@ -228,6 +283,9 @@ def test_capacity_and_build_many_cache(monkeypatch, mug):
     with pytest.raises(ValueError, match="chunks"):
         NW.build(g, m, cap=need - 1)
     assert NW.capacity(len(g), need) >= need and NW.capacity(len(g), 10 * need) >= 10 * need
+    with pytest.raises(ValueError, match="entries"):
+        NW.build(g, m, cap=int(ptr[-1]), lists=True)  # one pad entry past the last list is needed
+    assert NW.list_capacity(len(g), 10 * int(ptr[-1])) >= 10 * int(ptr[-1])
     calls = []
     real = NW.neighbours
     monkeypatch.setattr(NW, "neighbours", lambda p, mk: calls.append(1) or real(p, mk))
@@ -252,13 +310,16 @@ def test_walk_kernel_lowers_to_triton_for_cuda():
     graph = _dev(NW.build(g, np.ones(300, bool)))
     q, s = jnp.asarray(rng.normal(size=(128, 3)).astype(np.float32)), jnp.zeros(128, jnp.int32)
     fn = jax.jit(lambda gr, r, q, s: NW.walk(gr, r, q, s))
-    text = fn.trace(graph, jnp.asarray(g), q, s).lower(lowering_platforms=("cuda",)).as_text()
-    assert "triton" in text and "delaunay_walk" in text
+    lists = _dev(NW.build(g, np.ones(300, bool), lists=True))
+    for gr in (graph, lists):
+        text = fn.trace(gr, jnp.asarray(g), q, s).lower(lowering_platforms=("cuda",)).as_text()
+        assert "triton" in text and "delaunay_walk" in text
     # the walk with its sums, vmapped over objects as the engine batches it
     b2 = lambda x: jnp.stack([jnp.asarray(x)] * 2)  # noqa: E731
     src = rng.normal(size=(64, 3)).astype(np.float32)
     xf = np.tile(np.r_[np.eye(3).reshape(9), np.zeros(7)].astype(np.float32), (3, 1))
     fn = jax.jit(jax.vmap(lambda gr, r, *a: NW.walk_sums(gr, r, *a)))
-    text = fn.trace(jax.tree_util.tree_map(b2, graph), b2(g), b2(src), b2(src), b2(np.ones(64, np.float32)), b2(xf),
-                    b2(np.zeros((3, 64), np.int32))).lower(lowering_platforms=("cuda",)).as_text()
-    assert "triton" in text and "delaunay_walk_sums" in text
+    for gr in (graph, lists):
+        text = fn.trace(jax.tree_util.tree_map(b2, gr), b2(g), b2(src), b2(src), b2(np.ones(64, np.float32)), b2(xf),
+                        b2(np.zeros((3, 64), np.int32))).lower(lowering_platforms=("cuda",)).as_text()
+        assert "triton" in text and "delaunay_walk_sums" in text
