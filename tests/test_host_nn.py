@@ -200,8 +200,7 @@ def test_delaunay_walk_equals_the_tree_engine_bit_for_bit(shared_data, monkeypat
     certified re-use and seeded searches, ``JAXEVAL_HOST_WALK=0``) on host draws of three real YCB
     meshes (a mug, a bowl, a box: curved, thin-walled, flat faces): every start's float64 RMSE, pose and
     iteration count bit for bit equal, since both give the exact nearest neighbour of every query;
-    the walk ran every seeded query. With scans ended by their bounds (``host_nn.bounded_lists``, the default)
-    and without (``WALK_BOUND`` False), the same bits, the same scans and 42-54% of the distances."""
+    the walk ran every seeded query."""
     import trimesh
 
     from jaxeval.bench import protocol as P
@@ -215,21 +214,17 @@ def test_delaunay_walk_equals_the_tree_engine_bit_for_bit(shared_data, monkeypat
         src = (P.host_draws(mesh, 1200, 2)[0] * np.float32(0.97)).astype(np.float32)
         src, tgt = src - src.mean(0), tgt - tgt.mean(0)
         runs = {}
-        for walk, bound in (("0", True), ("1", False), ("1", True)):
+        for walk in ("0", "1"):
             monkeypatch.setenv("JAXEVAL_HOST_WALK", walk)
-            monkeypatch.setattr(host_nn, "WALK_BOUND", bound)
             st, r64 = {}, []
             out = A.icp_exhaustive_host(src, np.ones(1200, bool), tgt, np.ones(1500, bool), r0, np.zeros((24, 3)),
                                         60, 1e-5, stats=st, rmse64=r64)
-            runs[walk, bound] = (np.asarray(out[0]), np.asarray(out[3]), r64[0], st)
-        (ra, ia, ea, sa), (rf, i_f, ef, sf), (rb, ib, eb, sb) = runs["0", True], runs["1", False], runs["1", True]
-        for e, r, i in ((ef, rf, i_f), (eb, rb, ib)):
-            np.testing.assert_array_equal(ea, e, err_msg=name)
-            np.testing.assert_array_equal(ra, r, err_msg=name)
-            np.testing.assert_array_equal(ia, i, err_msg=name)
+            runs[walk] = (np.asarray(out[0]), np.asarray(out[3]), r64[0], st)
+        (ra, ia, ea, sa), (rb, ib, eb, sb) = runs["0"], runs["1"]
+        np.testing.assert_array_equal(ea, eb, err_msg=name)
+        np.testing.assert_array_equal(ra, rb, err_msg=name)
+        np.testing.assert_array_equal(ia, ib, err_msg=name)
         assert sa["walked"] == 0 and sb["walked"] == sb["queries"] - 24 * 1200 and sb["searched"] == 24 * 1200, name
-        # scans ended by their bounds: the same walks (the same scans), far fewer distances
-        assert sb["scans"] == sf["scans"] and sb["evals"] < 0.65 * sf["evals"], (name, sb["evals"], sf["evals"])  # 0.42-0.54
 
 
 def test_delaunay_walk_from_any_vertex_and_its_fallbacks():
@@ -242,11 +237,6 @@ def test_delaunay_walk_from_any_vertex_and_its_fallbacks():
     assert len(ptr) == 801 and np.diff(ptr).min() >= 4  # every vertex of a 3-D triangulation has >= 4
     pairs = {(a, b) for a in range(800) for b in idx[ptr[a]:ptr[a + 1]]}
     assert all((b, a) in pairs for a, b in pairs)  # the neighbour relation is symmetric
-    bp, bi, bl = host_nn.bounded_lists(ptr, idx, tgt.astype(np.float64))  # nearest first, bounds below |u - v|^2 / 4
-    for a in range(0, 800, 37):
-        np.testing.assert_array_equal(np.sort(bi[bp[a]:bp[a + 1]]), np.sort(idx[ptr[a]:ptr[a + 1]]))
-        e2 = np.sum((tgt[bi[bp[a]:bp[a + 1]]].astype(np.float64) - tgt[a]) ** 2, -1)
-        assert np.all(np.diff(e2) >= 0) and np.all(bl[bp[a]:bp[a + 1]] < e2 / 4) and np.all(bl[bp[a]:bp[a + 1]] > e2 / 4.01)
     knn = host_nn.WarmKNN(tgt, np.ones(800, bool), 2, 300)
     q = rng.normal(size=(2, 300, 3)) * 0.05
     knn.step(q, np.arange(2), np.ones(300, bool), seeded=False)

@@ -34,11 +34,7 @@ climb stopped; at least the k-th nearest distance). Exact by construction:
   Delaunay edge can be missing, and the walk can then stop at a point whose distance exceeds the
   true nearest one's by rounding only (a tie in effect). On the bowl and the mug at 512 x 10,000 a
   walk scans 1.15-1.20 neighbourhoods (~20 distances) on average, where a tree search visits ~20
-  nodes and a quarter of the queries (those far from the surface) needed one. Since session 25 each
-  list is sorted nearest first with a bound per entry (``bounded_lists``): a query at distance a from v
-  is no nearer to a neighbour u with |u - v| >= 2a, so a scan stops at the first such entry; the walk
-  and its answers are unchanged, bit for bit (tested), with fewer distances (``JAXEVAL_HOST_WALK_BOUND=0``:
-  full scans).
+  nodes and a quarter of the queries (those far from the surface) needed one.
 
 The first iteration (no list yet) runs the same search unseeded. Each start's points are searched
 in a spatially coherent order (``query_order``: the source cloud's own k-d leaf order, kept under
@@ -350,12 +346,10 @@ def _step_py(moved, rows, src_valid, order, cache, qref, radius, seeded, tgt, bo
     return cnt_s.sum(), cnt_v.sum()
 
 
-def _descend_py(nb_ptr, nb_idx, nb_lim, pxs, pid, v, qx, qy, qz):
+def _descend_py(nb_ptr, nb_idx, pxs, pid, v, qx, qy, qz):
     """From vertex v, steepest descent in (d2, target index) over the Delaunay neighbours until none is
-    closer: then q lies in the vertex's Voronoi cell, so it is q's nearest point. A scan of v's list
-    (nearest neighbour first, ``bounded_lists``) ends at the first entry whose bound reaches q's squared
-    distance to v: that neighbour and every later one are farther from q than v. -> (its target index,
-    neighbourhood scans, distances evaluated)."""
+    closer: then q lies in the vertex's Voronoi cell, so it is q's nearest point. -> (its target
+    index, neighbourhood scans, distances evaluated)."""
     bd = _pt_d2(pxs, v, qx, qy, qz)
     bj = pid[v]
     scans = 0
@@ -364,12 +358,9 @@ def _descend_py(nb_ptr, nb_idx, nb_lim, pxs, pid, v, qx, qy, qz):
         a0 = nb_ptr[v]
         a1 = nb_ptr[v + 1]
         scans += 1
-        dv = bd
+        evals += a1 - a0
         best = -1
         for a in range(a0, a1):
-            if nb_lim[a] >= dv:
-                break
-            evals += 1
             w = nb_idx[a]
             d = _pt_d2(pxs, w, qx, qy, qz)
             if d < bd or (d == bd and pid[w] < bj):
@@ -384,11 +375,11 @@ def _descend_py(nb_ptr, nb_idx, nb_lim, pxs, pid, v, qx, qy, qz):
 _descend = numba.njit(cache=True, nogil=True)(_descend_py) if AVAILABLE else _descend_py
 
 
-def _walk_py(moved, rows, src_valid, order, cache, nb_ptr, nb_idx, nb_lim, leaf_of, pxs, pid, out):
+def _walk_py(moved, rows, src_valid, order, cache, nb_ptr, nb_idx, leaf_of, pxs, pid, out):
     """The seeded steps with the Delaunay graph (compiled by numba; module docstring, "Delaunay walk").
     moved [L, N, 3] f64, rows [L] i64, src_valid [N], order [N]; cache [S, N, k] i32 (slot 0: the
-    last nearest target index, refreshed in place); nb_ptr [V + 1] / nb_idx / nb_lim: each vertex's Delaunay
-    neighbours and their scan bounds (``bounded_lists``), vertices numbered in the tree's leaf order (pxs [3, V] their coordinates, pid [V] their
+    last nearest target index, refreshed in place); nb_ptr [V + 1] / nb_idx: each vertex's Delaunay
+    neighbours, vertices numbered in the tree's leaf order (pxs [3, V] their coordinates, pid [V] their
     target indices, leaf_of [M] the inverse) -> out [L, N] i32. Returns (neighbourhood scans, distances
     evaluated)."""
     n_l, n = moved.shape[0], moved.shape[1]
@@ -410,7 +401,7 @@ def _walk_py(moved, rows, src_valid, order, cache, nb_ptr, nb_idx, nb_lim, leaf_
             qx = np.float64(moved[ll, i, 0])
             qy = np.float64(moved[ll, i, 1])
             qz = np.float64(moved[ll, i, 2])
-            bj, scans, evals = _descend(nb_ptr, nb_idx, nb_lim, pxs, pid, leaf_of[cache[s, e, 0]], qx, qy, qz)
+            bj, scans, evals = _descend(nb_ptr, nb_idx, pxs, pid, leaf_of[cache[s, e, 0]], qx, qy, qz)
             n_s += scans
             n_e += evals
             cache[s, e, 0] = bj
@@ -418,30 +409,6 @@ def _walk_py(moved, rows, src_valid, order, cache, nb_ptr, nb_idx, nb_lim, leaf_
         cnt_s[c] = n_s
         cnt_e[c] = n_e
     return cnt_s.sum(), cnt_e.sum()
-
-
-# a scan bound |u - v|^2 / 4 shrunk by this (relative; float64 rounding is ~1e-16), so an entry a scan leaves
-# out is farther from the query than v by far more than rounding and can neither win nor tie.
-# JAXEVAL_HOST_WALK_BOUND=0: full scans (sessions 18-24; the same answers, for A/B runs)
-BOUND_SLACK = 1e-9
-WALK_BOUND = os.environ.get("JAXEVAL_HOST_WALK_BOUND", "1") != "0"
-
-
-def bounded_lists(nb_ptr, nb_idx, pts, bound: bool | None = None):
-    """Each vertex's neighbour list sorted nearest first (ties by index) with its scan bounds: (nb_ptr,
-    nb_idx i32, nb_lim f64 |u - v|^2 / 4 * (1 - BOUND_SLACK)). A query q at squared distance d from v is no
-    nearer to a neighbour u with |u - v| >= 2 |q - v| (triangle inequality), so a scan may stop at the first
-    entry with nb_lim >= d; the steepest descent, hence every answer, is unchanged. ``bound`` False (None:
-    ``WALK_BOUND``): bounds of -inf, full scans."""
-    nb_ptr = np.asarray(nb_ptr, np.int64)
-    owner = np.repeat(np.arange(len(nb_ptr) - 1), np.diff(nb_ptr))
-    idx = np.asarray(nb_idx, np.int64)
-    e2 = np.sum((pts[idx] - pts[owner]) ** 2, axis=1) if len(idx) else np.zeros(0)
-    by = np.lexsort((idx, e2, owner))
-    lim = e2[by] / 4.0 * (1.0 - BOUND_SLACK)
-    if not (WALK_BOUND if bound is None else bound):
-        lim = np.full_like(lim, -np.inf)
-    return nb_ptr, np.ascontiguousarray(idx[by], np.int32), np.ascontiguousarray(lim, np.float64)
 
 
 def delaunay_neighbours(pts: np.ndarray):
@@ -678,7 +645,7 @@ class WarmKNN:
         if self.walk is not None:
             leaf_of = np.full(len(self.tgt), -1, np.int32)
             leaf_of[self.tree[-3]] = np.arange(len(self.tree[-3]), dtype=np.int32)
-            self.walk = (*bounded_lists(*self.walk, self.tree[-4]), leaf_of)
+            self.walk = (*self.walk, leaf_of)
         self.seen = np.zeros(n_starts, bool)  # starts searched in the tree once (slot 0 of their lists set)
 
     def step(self, moved, rows, src_valid, seeded: bool = True) -> np.ndarray:
