@@ -147,10 +147,11 @@ def test_lists_walk_is_the_nearest_point_and_scans_fewer_entries(mug):
     q = (q0[:600] + rng.normal(0, 1e-3, (600, 3))).astype(np.float32)
     start = valid[rng.integers(0, len(valid), len(q))].astype(np.int32)
     skip = jnp.asarray(rng.random(len(q)) < 0.3)
-    a = NW.walk(lists, gd, jnp.asarray(q), jnp.asarray(start), skip, block_q=64, interpret=True)
     b = NW.walk_xla(lists, gd, jnp.asarray(q), jnp.asarray(start), skip)
-    for x, y in zip(a, b):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    for prefetch in (True, False):  # the next entry loaded ahead or not: the same states, the same values
+        a = NW.walk(lists, gd, jnp.asarray(q), jnp.asarray(start), skip, block_q=64, interpret=True, prefetch=prefetch)
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     sk = np.asarray(skip)
     np.testing.assert_array_equal(np.asarray(a[0])[sk], start[sk])
     assert np.all(np.asarray(a[1])[sk] == 0)
@@ -314,6 +315,8 @@ def test_walk_kernel_lowers_to_triton_for_cuda():
     for gr in (graph, lists):
         text = fn.trace(gr, jnp.asarray(g), q, s).lower(lowering_platforms=("cuda",)).as_text()
         assert "triton" in text and "delaunay_walk" in text
+    plain = jax.jit(lambda gr, r, q, s: NW.walk(gr, r, q, s, prefetch=False))  # the Lists kernel without its branch
+    assert "triton" in plain.trace(lists, jnp.asarray(g), q, s).lower(lowering_platforms=("cuda",)).as_text()
     # the walk with its sums, vmapped over objects as the engine batches it
     b2 = lambda x: jnp.stack([jnp.asarray(x)] * 2)  # noqa: E731
     src = rng.normal(size=(64, 3)).astype(np.float32)

@@ -83,6 +83,9 @@ class Graph:
 # per entry that ends a scan early (``Lists``); the walk's answers are the chunk walk's (ties aside).
 LISTS = os.environ.get("JAXEVAL_WALK_LISTS", "0") == "1"
 LIM_SLACK = 1e-5  # an entry's bound |u - v|^2 / 4 shrunk by this (relative) for float32 rounding (``Lists``)
+# the Lists kernel loads each lane's next entry beside the current one's coordinates (``_runner``);
+# JAXEVAL_WALK_PREFETCH=0: one entry after the other (the same values, for A/B runs)
+PREFETCH = os.environ.get("JAXEVAL_WALK_PREFETCH", "1") != "0"
 
 
 @jax.tree_util.register_dataclass
@@ -470,7 +473,7 @@ def _walk_lists_xla(graph: Lists, ref, query, start, skip=None):
     return graph.order[cur], rounds, dcur, sec
 
 
-def _runner(lists: bool, g_refs, rx_ref, ry_ref, rz_ref, k: int):
+def _runner(lists: bool, g_refs, rx_ref, ry_ref, rz_ref, k: int, prefetch: bool = True):
     """(dist, run) over a kernel's refs: ``dist(q, i)`` (``_walker``'s) and ``run(q, cur, act)`` -> (cur, dcur,
     rounds, sec) [L] each, every lane walked from slot ``cur`` while ``act`` (1) until it stops (the program
     runs until its slowest lane stops). g_refs: (first, table, nxt) of a ``Graph`` or (off, nbr, lim) of
@@ -516,7 +519,43 @@ def _runner(lists: bool, g_refs, rx_ref, ry_ref, rz_ref, k: int):
         cur, dcur, _, _, _, _, _, rounds, sec = jax.lax.while_loop(lambda st: jnp.max(st[6]) > 0, trip, state)
         return cur, dcur, rounds, sec
 
-    return dist, run
+    def run_prefetched(q, cur, act):
+        """``run``'s walk, each lane's next entry and bound loaded beside the current entry's coordinates (its
+        chain one load deep per trip, not two), and the next list's offsets and first entry only on trips where
+        some lane moves (a branch for the whole program). The same states trip by trip, so the same values."""
+        inf = jnp.full(cur.shape, jnp.inf, jnp.float32)
+        pos = off_ref[cur]
+        state = (cur, dist(q, cur), pos, off_ref[cur + 1], inf, cur, act, jnp.zeros(cur.shape, jnp.int32), inf,
+                 nbr_ref[pos], lim_ref[pos])
+
+        def trip(st):
+            cur, dcur, pos, end, best, bid, act, rounds, sec, u, lim = st
+            live = act > 0
+            scan = live & (pos < end) & (lim < dcur)
+            d = dist(q, u)
+            nxt = jnp.where(scan, pos + 1, pos)
+            u_n, lim_n = nbr_ref[nxt], lim_ref[nxt]
+            nearer = scan & (d < best)
+            best = jnp.where(nearer, d, best)
+            bid = jnp.where(nearer, u, bid)
+            fin = live & ~scan
+            move = fin & (best < dcur)
+            stop = fin & ~move
+
+            def moved(_):
+                p = jnp.where(move, off_ref[bid], nxt)
+                return p, jnp.where(move, off_ref[bid + 1], end), jnp.where(move, nbr_ref[p], u_n), \
+                    jnp.where(move, lim_ref[p], lim_n)
+
+            pos2, end2, u2, lim2 = jax.lax.cond(jnp.max(jnp.where(move, 1, 0)) > 0, moved,
+                                                lambda _: (nxt, end, u_n, lim_n), None)
+            return (jnp.where(move, bid, cur), jnp.where(move, best, dcur), pos2, end2, jnp.where(move, inf, best), bid,
+                    jnp.where(stop, 0, act), rounds + jnp.where(scan, 1, 0), jnp.where(stop, best, sec), u2, lim2)
+
+        cur, dcur, _, _, _, _, _, rounds, sec, _, _ = jax.lax.while_loop(lambda st: jnp.max(st[6]) > 0, trip, state)
+        return cur, dcur, rounds, sec
+
+    return dist, (run_prefetched if prefetch else run)
 
 
 def _graph_args(graph):
@@ -566,11 +605,11 @@ def _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, *, k: int):
 
 
 def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, g0_ref, g1_ref, g2_ref, ord_ref, rank_ref, rx_ref, ry_ref,
-            rz_ref, idx_ref, rnd_ref, d1_ref, d2_ref, *, k: int, lists: bool):
+            rz_ref, idx_ref, rnd_ref, d1_ref, d2_ref, *, k: int, lists: bool, prefetch: bool):
     """One program: block_q queries, each lane walking from s_ref's vertex (an input index, taken to its slot)
     until it stops (k_ref: 1 keeps the start unwalked); the program runs until its slowest lane stops
     (``_walker``); the answers go back to input indices."""
-    _, run = _runner(lists, (g0_ref, g1_ref, g2_ref), rx_ref, ry_ref, rz_ref, k)
+    _, run = _runner(lists, (g0_ref, g1_ref, g2_ref), rx_ref, ry_ref, rz_ref, k, prefetch)
     q = (qx_ref[...], qy_ref[...], qz_ref[...])
     cur, dcur, rounds, sec = run(q, rank_ref[s_ref[...]], 1 - k_ref[...])
     idx_ref[...] = ord_ref[cur]
@@ -579,10 +618,11 @@ def _kernel(qx_ref, qy_ref, qz_ref, s_ref, k_ref, g0_ref, g1_ref, g2_ref, ord_re
     d2_ref[...] = sec
 
 
-@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "interpret"))
+@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "interpret", "prefetch"))
 def walk(graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
-         interpret: bool = False):
-    """The walk as one Pallas kernel (``walk_xla``'s arguments and returns, the same values)."""
+         interpret: bool = False, prefetch: bool | None = None):
+    """The walk as one Pallas kernel (``walk_xla``'s arguments and returns, the same values); ``prefetch``
+    (``Lists`` only; None: ``PREFETCH``): the next entry loaded beside the current one's coordinates."""
     q = jax.lax.stop_gradient(query).astype(jnp.float32)
     n = q.shape[0]
     pad = (-n) % block_q
@@ -597,7 +637,7 @@ def walk(graph, ref, query, start, skip=None, *, block_q: int = BLOCK_Q, num_war
     qspec = pl.BlockSpec((block_q,), lambda i: (i,))
     i32, f32 = (jax.ShapeDtypeStruct((n + pad,), t) for t in (jnp.int32, jnp.float32))
     out = pl.pallas_call(
-        functools.partial(_kernel, k=per_round(graph), lists=lists),
+        functools.partial(_kernel, k=per_round(graph), lists=lists, prefetch=PREFETCH if prefetch is None else prefetch),
         grid=((n + pad) // block_q,),
         in_specs=[qspec] * 5 + [full(x.shape[0]) for x in g] + [full(m1 - 1)] * 2 + [full(m1)] * 3,
         out_specs=(qspec,) * 4,
@@ -635,11 +675,11 @@ def _moved(x, s):
 
 
 def _sums_kernel(s_ref, xf_ref, sx_ref, sy_ref, sz_ref, cx_ref, cy_ref, cz_ref, w_ref, g0_ref, g1_ref, g2_ref,
-                 ord_ref, rank_ref, rx_ref, ry_ref, rz_ref, idx_ref, out_ref, *, k: int, lists: bool):
+                 ord_ref, rank_ref, rx_ref, ry_ref, rz_ref, idx_ref, out_ref, *, k: int, lists: bool, prefetch: bool):
     """One program: block_q points of one start (its ``XFORM`` row in xf_ref), moved, walked from s_ref's
     vertices, their sums' partial row in the first 14 lanes of out_ref. Lanes with weight 0 (masked or
     padding points) and every lane of a skipped start keep their start vertex unwalked."""
-    _, run = _runner(lists, (g0_ref, g1_ref, g2_ref), rx_ref, ry_ref, rz_ref, k)
+    _, run = _runner(lists, (g0_ref, g1_ref, g2_ref), rx_ref, ry_ref, rz_ref, k, prefetch)
     x = [xf_ref[pl.ds(j, 1)] for j in range(XFORM)]  # [1] each, broadcast against the [block_q] lanes
     q = _moved(x, (sx_ref[...], sy_ref[...], sz_ref[...]))
     w = w_ref[...]
@@ -660,9 +700,9 @@ def _sums_rows(out, s: int, block_q: int):
     return jnp.sum(out.reshape(s, -1, block_q)[:, :, :SUMS], 1)
 
 
-@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "interpret"))
+@functools.partial(jax.jit, static_argnames=("block_q", "num_warps", "interpret", "prefetch"))
 def walk_sums(graph, ref, src, sc, w, xform, start, *, block_q: int = BLOCK_Q, num_warps: int = WARPS,
-              interpret: bool = False):
+              interpret: bool = False, prefetch: bool | None = None):
     """The walk with its sums, one Pallas kernel: ref [M, 3] target metres; src [n, 3] source metres, sc
     [n, 3] its weighted centred points w (src - cs), w [n] its weights (0: masked or padding), n a multiple
     of block_q; xform [S, 16] each start's ``XFORM`` row; start [S, n] int32 each point's start vertex ->
@@ -681,7 +721,8 @@ def walk_sums(graph, ref, src, sc, w, xform, start, *, block_q: int = BLOCK_Q, n
     src = jax.lax.stop_gradient(src).astype(jnp.float32)
     sc = jax.lax.stop_gradient(sc).astype(jnp.float32)
     idx, out = pl.pallas_call(
-        functools.partial(_sums_kernel, k=per_round(graph), lists=lists),
+        functools.partial(_sums_kernel, k=per_round(graph), lists=lists,
+                          prefetch=PREFETCH if prefetch is None else prefetch),
         grid=(s_ * nblk,),
         in_specs=[per_start, pl.BlockSpec((None, XFORM), lambda i: (i // nblk, 0))] + [per_point] * 7
         + [full(x.shape[0]) for x in g] + [full(m1 - 1)] * 2 + [full(m1)] * 3,
