@@ -155,6 +155,17 @@ def test_lists_walk_is_the_nearest_point_and_scans_fewer_entries(mug):
     sk = np.asarray(skip)
     np.testing.assert_array_equal(np.asarray(a[0])[sk], start[sk])
     assert np.all(np.asarray(a[1])[sk] == 0)
+    # put: the bounds from the coordinates walked (here the cloud moved 6 m away, where float32 rounds the
+    # moved coordinates coarsely): rising along every list, and the walks exact on those coordinates
+    far = (g + np.float32([3.0, -2.0, 5.0])).astype(np.float32)
+    moved = NW.put(lists, jnp.asarray(far))
+    off, lim = np.asarray(moved.off), np.asarray(moved.lim)
+    assert all(np.all(np.diff(lim[off[v]:off[v + 1]]) >= 0) for v in range(len(g)))
+    np.testing.assert_allclose(np.asarray(NW.put(lists, gd).lim)[:off[-1]], np.asarray(lists.lim)[:off[-1]], rtol=1e-6)
+    q = (q0 + np.float32([3.0, -2.0, 5.0]) + rng.normal(0, 1e-3, q0.shape)).astype(np.float32)
+    start = valid[rng.integers(0, len(valid), len(q))].astype(np.int32)
+    _check(far, m, q, NW.walk_xla(moved, jnp.asarray(far), jnp.asarray(q), jnp.asarray(start))[0])
+    assert NW.put(chunks, gd) is chunks
 
 
 @pytest.mark.parametrize("lists", [False, True], ids=["chunks", "lists"])

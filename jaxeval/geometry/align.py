@@ -863,12 +863,13 @@ PALLAS_CERTIFY = os.environ.get("JAXEVAL_PALLAS_CERTIFY", "0") == "1"
 
 def _walk_graph(tgt, tgt_mask, graph):
     """``graph`` as device arrays, or ``nn_walk.build`` of concrete ``tgt`` (the host builds it for
-    traced callers: ``accuracy.score``)."""
+    traced callers: ``accuracy.score``), put on ``tgt`` (``nn_walk.put``: the bounds of ``Lists``)."""
     from . import nn_walk as NW
 
     if graph is None:
         graph = NW.build(np.asarray(tgt), np.asarray(tgt_mask))
-    return jax.tree_util.tree_map(jnp.asarray, graph)
+    # Lists' scan bounds from the coordinates walked here (the centred target), once per alignment
+    return NW.put(jax.tree_util.tree_map(jnp.asarray, graph), tgt)
 
 
 def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, rel_tol: float,

@@ -93,7 +93,9 @@ PREFETCH = os.environ.get("JAXEVAL_WALK_PREFETCH", "1") != "0"
 class Lists:
     """A target cloud's Delaunay graph as sorted lists over slots (as ``Graph``'s): slot v's neighbours are
     nbr[off[v]:off[v + 1]] (off [..., M + 1] int32, nbr [..., E] int32, E a static capacity, M pads), nearest
-    first, and lim [..., E] float32 holds each entry's |u - v|^2 / 4, rounded down by ``LIM_SLACK`` (+inf pads).
+    first, and lim [..., E] float32 holds each entry's |u - v|^2 / 4, rounded down by ``LIM_SLACK`` (+inf pads),
+    from the coordinates ``build`` was given as float32; a walk on other coordinates (the same cloud moved,
+    e.g. centred) needs its bounds from those: ``put``.
 
     Why a scan may stop: a query q at squared distance dcur from v cannot be nearer to a neighbour u with
     |u - v| >= 2 |q - v| (triangle inequality: |q - u| >= |u - v| - |q - v| >= |q - v|), so a walk scans
@@ -416,6 +418,29 @@ def walk_xla(graph, ref, query, start, skip=None):
 
     cur, dcur, _, _, rounds, sec = jax.lax.while_loop(lambda st: jnp.any(st[3]), body, state)
     return graph.order[cur], rounds, dcur, sec
+
+
+def put(graph, ref):
+    """``graph``'s scan bounds re-derived on the device from ``ref`` [M, 3] metres, the coordinates the walks
+    will take (the engine walks the ground truth centred in float32, not ``build``'s points): each entry's
+    |u - v|^2 / 4 in float32 from those coordinates, shrunk by ``LIM_SLACK``, every list re-sorted by it
+    (ties in ``build``'s order), so the bounds rise along each list and the exactness argument (``Lists``)
+    holds for exactly these coordinates. Once per alignment, as MJX's ``put_model``; a ``Graph`` passes through."""
+    return _put_lists(graph, ref) if isinstance(graph, Lists) else graph
+
+
+@jax.jit
+def _put_lists(graph: Lists, ref) -> Lists:
+    r = _slots(graph, ref)
+    m, e = graph.off.shape[-1] - 1, graph.nbr.shape[-1]
+    ent = jnp.arange(e, dtype=jnp.int32)
+    used = ent < graph.off[m]
+    owner = jnp.clip(jnp.searchsorted(graph.off, ent, side="right").astype(jnp.int32) - 1, 0, m)
+    d = r[graph.nbr] - r[owner]
+    e2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
+    lim = jnp.where(used, e2 * jnp.float32(0.25 * (1.0 - LIM_SLACK)), jnp.inf)
+    _, lim, nbr = jax.lax.sort((jnp.where(used, owner, m + 1), lim, graph.nbr), num_keys=2, is_stable=True)
+    return dataclasses.replace(graph, nbr=nbr, lim=lim)
 
 
 def _walk_lists_xla(graph: Lists, ref, query, start, skip=None):
