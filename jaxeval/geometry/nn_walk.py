@@ -17,7 +17,10 @@ Two halves, as MJX splits ``put_model`` from ``step``:
   twin's list, an exactly coplanar (collinear) cloud gets the Delaunay graph of its 2-D (1-D)
   coordinates in its own plane (line) (a query's nearest point is that of its projection), a nearly
   degenerate one the graph of its joggled points (``_delaunay_edges``), and fewer than 5 distinct
-  points the complete graph. Masked-out points are in no list.
+  points the complete graph. Masked-out points are in no list. The vertices are renumbered along a Morton
+  curve of the target ("slots", ``SORT``) so one program's lanes read nearby memory; the walks take and
+  return input indices. The other layout, ``Lists`` (``LISTS``): each slot's whole list nearest first with
+  a bound per entry that ends a scan early, its bounds put on the walked coordinates by ``put``.
 - **Device** (``walk``, ``walk_xla``; jittable, static shapes): queries [Q, 3] metres, a start vertex
   per query [Q] int32 and optionally lanes to skip [Q] bool -> (idx [Q] int32, rounds [Q] int32: chunks
   scanned, so ``rounds * K`` candidates, d1 and d2 [Q] float32: squared distances to the nearest and
