@@ -532,13 +532,7 @@ def _runner(lists: bool, g_refs, rx_ref, ry_ref, rz_ref, k: int, prefetch: bool 
             live = act > 0
             u = nbr_ref[pos]
             scan = live & (pos < end) & (lim_ref[pos] < dcur)
-            d = dist(q, u)
-            nearer = scan & (d < best)
-            best = jnp.where(nearer, d, best)
-            bid = jnp.where(nearer, u, bid)
-            fin = live & ~scan
-            move = fin & (best < dcur)
-            stop = fin & ~move
+            best, bid, move, stop = _took(live, scan, dist(q, u), u, best, bid, dcur)
             return (jnp.where(move, bid, cur), jnp.where(move, best, dcur),
                     jnp.where(move, off_ref[bid], jnp.where(scan, pos + 1, pos)), jnp.where(move, off_ref[bid + 1], end),
                     jnp.where(move, inf, best), bid, jnp.where(stop, 0, act), rounds + jnp.where(scan, 1, 0),
@@ -563,12 +557,7 @@ def _runner(lists: bool, g_refs, rx_ref, ry_ref, rz_ref, k: int, prefetch: bool 
             d = dist(q, u)
             nxt = jnp.where(scan, pos + 1, pos)
             u_n, lim_n = nbr_ref[nxt], lim_ref[nxt]
-            nearer = scan & (d < best)
-            best = jnp.where(nearer, d, best)
-            bid = jnp.where(nearer, u, bid)
-            fin = live & ~scan
-            move = fin & (best < dcur)
-            stop = fin & ~move
+            best, bid, move, stop = _took(live, scan, d, u, best, bid, dcur)
 
             def moved(_):
                 p = jnp.where(move, off_ref[bid], nxt)
@@ -584,6 +573,18 @@ def _runner(lists: bool, g_refs, rx_ref, ry_ref, rz_ref, k: int, prefetch: bool 
         return cur, dcur, rounds, sec
 
     return dist, (run_prefetched if prefetch else run)
+
+
+def _took(live, scan, d, u, best, bid, dcur):
+    """One trip's bookkeeping of a ``Lists`` walk, all [L]: the entry u at distance d kept when scanned and
+    strictly nearer than the best so far; a live lane not scanning has ended v's list: it moves to its best
+    when strictly nearer than v (dcur), else stops. -> (best, bid, move, stop)."""
+    nearer = scan & (d < best)
+    best = jnp.where(nearer, d, best)
+    bid = jnp.where(nearer, u, bid)
+    fin = live & ~scan
+    move = fin & (best < dcur)
+    return best, bid, move, fin & ~move
 
 
 def _graph_args(graph):
