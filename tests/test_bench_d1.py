@@ -29,6 +29,9 @@ def test_item_slice_keeps_the_samples_and_winners(tmp_path, shared_data, monkeyp
     main(["d1", "--objects", "4", *SMALL, *models, "--out", str(whole)])
     main(["d1", "--objects", "4", "--items", "1:4:2", *SMALL, *models, "--winners-from", str(whole), "--out", str(part)])
     w, p = json.loads(whole.read_text()), json.loads(part.read_text())
+    from jaxeval.geometry import nn_walk as NW
+
+    assert w["walk_layout"] == {"sort": NW.SORT, "lists": NW.LISTS, "prefetch": NW.PREFETCH}  # what the arm ran
     assert [x["object"] for x in p["winners"]] == [w["winners"][k]["object"] for k in (1, 3)]
     assert p["winners_vs"] == {"file": str(whole), "objects": 2, "same_start": 2, "max_abs_rel_gap": 0.0,
                                "over_0p1pct": 0, "rotations": 2, "max_rotation_deg": 0.0, "misses": []}

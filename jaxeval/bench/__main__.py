@@ -432,6 +432,7 @@ def bench_d1(args) -> dict:
               "nn_method": cfg.align.resolved().nn_method, "walk_blocks": [NW.K_DEFAULT, NW.BLOCK_Q, NW.WARPS],
               "points": args.points, "starts": args.starts, "batch": batch, "start_block": cfg.align.block,
               "walk_fit": {**A.walk_fit(), "fused": A.FUSED_FIT},
+              "walk_layout": {"sort": NW.SORT, "lists": NW.LISTS, "prefetch": NW.PREFETCH},
               "unit": "seconds per object", "first_run_s_incl_compile": t_first, "probe_build_s": t_prep,
               "first_run_jax_seconds": jax_s,  # tracing, lowering, compiling (jax.monitoring) within it
               "cd_median": float(np.median(out["cd"])), "samples": args.samples,
