@@ -10,7 +10,10 @@ uncertified points compacted to the front of the launch: ``align._walk_rows``). 
 third arm that walks every lane the engine hands the search (``old``: before session 20, converged
 starts and, under vmap, the blocks of an object whose own loop had ended were walked and discarded).
 
-    python3 jaxeval/bench/device_runs/walk_lanes.py OUT.json [POSITIONS [POINTS STARTS [vmap]]]   # 13,34 10000 64
+    python3 jaxeval/bench/device_runs/walk_lanes.py OUT.json [POSITIONS [POINTS STARTS [vmap|lists]]]   # 13,34 10000 64
+
+``lists``: the chunk walk against ``nn_walk.Lists`` (sorted lists with scan bounds) in each object's launches:
+program trips (``record_trips``), candidates, and every result bit compared.
 """
 from __future__ import annotations
 
@@ -50,6 +53,74 @@ def record(launches: list, walk_all: bool = False):
 
 
 REFILL = (1, 2, 4, 8)  # queries per lane in the refill model
+
+
+def record_trips(launches: list):
+    """Wrap ``nn_walk.search`` so that every launch's per-lane trips [Q] reach ``launches``: for a ``Graph``
+    its chunk scans x K (the kernel's slot trips), for ``Lists`` its entries scanned + 1 + (1 if it moved):
+    a trip per entry and one ending each vertex's scan (walks of two moves or more counted short)."""
+    inner = NW.search
+
+    def search(graph, ref, query, start, skip=None, method="auto"):
+        out = inner(graph, ref, query, start, skip, method)
+        lists = isinstance(graph, NW.Lists)
+        act = jnp.ones(start.shape, bool) if skip is None else ~skip
+        moved = (out[0] != start).astype(jnp.int32)
+        trips = jnp.where(act, out[1] + 1 + moved, 0) if lists else out[1] * NW.per_round(graph)
+
+        def keep(r):
+            r = np.asarray(r)
+            launches.extend(r.reshape(-1, r.shape[-1]))
+
+        jax.debug.callback(keep, trips)
+        return out
+
+    return inner, search
+
+
+def program_trips(launches: list, block_q: int) -> dict:
+    """Totals over launches of per-lane trips [Q]: the sum over ``block_q``-lane programs of their busiest lane."""
+    total = lanes = 0
+    for r in launches:
+        total += int(np.pad(r, (0, (-len(r)) % block_q)).reshape(-1, block_q).max(1).sum())
+        lanes += int(r.sum())
+    return {"launches": len(launches), "program_trips": total, "lane_trips": lanes, "lane_use": lanes / max(total * block_q, 1)}
+
+
+def main_lists(out_path: str, positions: str, points: int, starts: int):
+    """Chunk lists against sorted lists with scan bounds (``nn_walk.Lists``) in the real engine's launches: the
+    program trips a GPU's time would follow if it is bound by trips, and every result bit compared."""
+    items, gt_rank, cfg, drawn = setting(points, starts, 100)
+    rows = []
+    for pos in P.parse_positions(positions, len(items)):
+        src, tgt, r0 = inputs(items, gt_rank, cfg, drawn, pos, starts)
+        m_s, m_t = jnp.ones(len(src), bool), jnp.ones(len(tgt), bool)
+        it = items[pos]
+        outs = {}
+        for layout in ("chunks", "lists"):
+            graph = jax.tree_util.tree_map(jnp.asarray, NW.build(tgt, np.ones(len(tgt), bool), lists=layout == "lists"))
+            launches: list = []
+            inner, NW.search = record_trips(launches)
+            try:
+                out = jax.jit(lambda a, b, g: A.icp_exhaustive_device(
+                    a, m_s, b, m_t, jnp.asarray(r0), jnp.zeros((starts, 3)), 100, cfg.align.rel_tol, "walk",
+                    block=max(1, starts // 8), with_stats=True, graph=g))(jnp.asarray(src), jnp.asarray(tgt), graph)
+                jax.block_until_ready(out)
+            finally:
+                NW.search = inner
+            outs[layout] = out
+            row = {"object": f"{it.object_id}/{it.probe}/{it.seed}", "position": pos, "points": points,
+                   "starts": starts, "layout": layout, "queries": float(out[6]), "candidates": float(out[5]),
+                   "start_iterations": int(np.sum(np.asarray(out[3]))), **program_trips(launches, NW.BLOCK_Q)}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+        rows[-1]["bitwise_equal_to_chunks"] = all(np.array_equal(np.asarray(a), np.asarray(b))
+                                                  for a, b in zip(outs["chunks"][:4], outs["lists"][:4]))
+        rows[-1]["trips_ratio"] = rows[-2]["program_trips"] / max(rows[-1]["program_trips"], 1)
+        print(f"{rows[-1]['object']}: {rows[-1]['trips_ratio']:.2f}x fewer program trips, bitwise equal: "
+              f"{rows[-1]['bitwise_equal_to_chunks']}", flush=True)
+    with open(out_path, "w") as f:
+        json.dump(rows, f, indent=1)
 
 
 def model(launches: list, block_q: int) -> dict:
@@ -147,7 +218,9 @@ def main(out_path: str, positions: str = "13,34", points: int = 10_000, starts: 
 
 
 if __name__ == "__main__":
-    if sys.argv[5:6] == ["vmap"]:
+    if sys.argv[5:6] == ["lists"]:
+        main_lists(sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
+    elif sys.argv[5:6] == ["vmap"]:
         main_vmap(sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
     else:
         main(sys.argv[1], *sys.argv[2:3], *[int(x) for x in sys.argv[3:5]])
