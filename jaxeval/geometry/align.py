@@ -886,9 +886,9 @@ def icp_exhaustive_device(src, src_mask, tgt, tgt_mask, r0, t0, max_iters: int, 
     queries searched) as float32 totals (the candidates only for the bounded search, else -1;
     ``count_bounded``: also for another ``nn_method``, counting what the bounded kernel would evaluate
     on the same queries). With ``nn_method="walk"`` every search walks the target's Delaunay graph
-    (``graph``: an ``nn_walk.Graph`` of ``tgt``, built on the host; None: built here from concrete
-    arrays, and under tracing the search falls back to ``nn.single_method("walk")``), candidates counted
-    as chunk scans times the chunk size; ``certify`` (None: ``WALK_CERTIFY``) skips points whose
+    (``graph``: an ``nn_walk.Graph`` or ``nn_walk.Lists`` of ``tgt``, built on the host; None: built here from
+    concrete arrays, and under tracing the search falls back to ``nn.single_method("walk")``), candidates
+    counted as the walk's scanned entries (``nn_walk.per_round``); ``certify`` (None: ``WALK_CERTIFY``) skips points whose
     neighbour provably did not change (``_walk_rows``). ``walk_fit()`` says whether the walk engine keeps
     each start's ``moments`` and fits from them (``fit_moments``) instead of from its neighbours' coordinates
     (on a GPU by default), whether the walk kernel takes those sums itself (``_walk_sums_step``), and which

@@ -377,9 +377,34 @@ def _padded(ref):
     return jnp.concatenate([r, jnp.full((1, 3), FAR, jnp.float32)])
 
 
-def _slots(graph: Graph, ref):
+def _slots(graph, ref):
     """ref [M, 3] in input order -> [M + 1, 3] float32 in the graph's slot order, the padding point last."""
     return _padded(jnp.take(ref, graph.order, axis=0))
+
+
+def _xla_dist(r, q):
+    """dist(i): i [Q, ...] slots -> squared distances [Q, ...] from each query of q [Q, 3] to r[i] (r [M + 1, 3]
+    in slot order), direct differences as in the kernels."""
+
+    def dist(i):
+        p = r[i]
+        d = q.reshape(q.shape[:1] + (1,) * (p.ndim - 2) + (3,)) - p
+        return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
+
+    return dist
+
+
+def _kernel_dist(rx_ref, ry_ref, rz_ref):
+    """dist(q, i): q three [L] coordinate vectors, i [L] slots -> [L] squared distances to the kernel's slot
+    coordinates (refs), direct differences."""
+
+    def dist(q, i):
+        dx = q[0] - rx_ref[i]
+        dy = q[1] - ry_ref[i]
+        dz = q[2] - rz_ref[i]
+        return dx * dx + dy * dy + dz * dz
+
+    return dist
 
 
 @jax.jit
@@ -394,12 +419,7 @@ def walk_xla(graph, ref, query, start, skip=None):
     r = _slots(graph, ref)
     q = jax.lax.stop_gradient(query).astype(jnp.float32)
     inf = jnp.float32(jnp.inf)
-
-    def dist(i):  # [...] vertex indices -> squared distances to the matching queries
-        p = r[i]
-        d = q.reshape(q.shape[:1] + (1,) * (p.ndim - 2) + (3,)) - p
-        return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
-
+    dist = _xla_dist(r, q)
     cur = graph.rank[start.astype(jnp.int32)]
     act = jnp.ones(q.shape[0], bool) if skip is None else ~skip
     state = (cur, dist(cur[:, None])[:, 0], graph.first[cur], act, jnp.zeros(q.shape[0], jnp.int32),
@@ -455,13 +475,9 @@ def _walk_lists_xla(graph: Lists, ref, query, start, skip=None):
     r = _slots(graph, ref)
     q = jax.lax.stop_gradient(query).astype(jnp.float32)
     inf = jnp.float32(jnp.inf)
+    dist = _xla_dist(r, q)
     e = graph.nbr.shape[-1]
     cols = jnp.arange(K_DEFAULT, dtype=jnp.int32)
-
-    def dist(i):
-        p = r[i]
-        d = q.reshape(q.shape[:1] + (1,) * (p.ndim - 2) + (3,)) - p
-        return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
 
     def candidates(lo, hi, dcur, act, j):  # [Q, K] entry positions of piece j and whether each is a candidate
         pos = lo[:, None] + j + cols
@@ -518,7 +534,7 @@ def _runner(lists: bool, g_refs, rx_ref, ry_ref, rz_ref, k: int, prefetch: bool 
 
         return dist, run
     off_ref, nbr_ref, lim_ref = g_refs
-    dist = _walker(None, None, None, rx_ref, ry_ref, rz_ref, k=k)[0]
+    dist = _kernel_dist(rx_ref, ry_ref, rz_ref)
 
     def run(q, cur, act):
         """One entry of every lane per trip (lanes do not wait for each other between vertices): a live lane
@@ -602,12 +618,7 @@ def _walker(first_ref, tab_ref, nxt_ref, rx_ref, ry_ref, rz_ref, *, k: int):
     ties to the first, and moves the lane when strictly nearer, as in ``walk_xla``. st: (cur, dcur,
     chunk, act, rounds, sec) [L] each. (Session 22 timed an unrolled scan, a chunk's coordinates stored
     beside its indices and lanes refilled with further queries on an H100: none faster, all removed.)"""
-
-    def dist(q, i):
-        dx = q[0] - rx_ref[i]
-        dy = q[1] - ry_ref[i]
-        dz = q[2] - rz_ref[i]
-        return dx * dx + dy * dy + dz * dz
+    dist = _kernel_dist(rx_ref, ry_ref, rz_ref)
 
     def step(q, st):
         cur, dcur, c, act, rounds, sec = st
@@ -766,7 +777,7 @@ def walk_sums(graph, ref, src, sc, w, xform, start, *, block_q: int = BLOCK_Q, n
 
 
 @functools.partial(jax.jit, static_argnames=("block_q",))
-def walk_sums_xla(graph: Graph, ref, src, sc, w, xform, start, *, block_q: int = BLOCK_Q):
+def walk_sums_xla(graph, ref, src, sc, w, xform, start, *, block_q: int = BLOCK_Q):
     """``walk_sums`` as XLA array ops (``walk_xla`` on every start's moved points; CPUs, tests): the same
     arguments and values (its sums are taken in the same blocks of block_q points, then per start)."""
     s_, n = start.shape
@@ -794,12 +805,13 @@ def _dispatch(kernel, xla, method: str, *args):
     return xla(*args)
 
 
-def search(graph: Graph, ref, query, start, skip=None, method: str = "auto"):
-    """``walk`` on a GPU ("auto"), ``walk_xla`` elsewhere (or as ``method`` says: "pallas" | "xla")."""
+def search(graph, ref, query, start, skip=None, method: str = "auto"):
+    """``walk`` on a GPU ("auto"), ``walk_xla`` elsewhere (or as ``method`` says: "pallas" | "xla"); ``graph``: a
+    ``Graph`` or ``Lists``."""
     return _dispatch(walk, walk_xla, method, graph, ref, query, start, skip)
 
 
-def search_sums(graph: Graph, ref, src, sc, w, xform, start, method: str = "auto"):
+def search_sums(graph, ref, src, sc, w, xform, start, method: str = "auto"):
     """``walk_sums`` on a GPU ("auto"), ``walk_sums_xla`` elsewhere (or as ``method`` says: "pallas" | "xla")."""
     return _dispatch(walk_sums, walk_sums_xla, method, graph, ref, src, sc, w, xform, start)
 

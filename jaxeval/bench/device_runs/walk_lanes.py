@@ -13,7 +13,7 @@ starts and, under vmap, the blocks of an object whose own loop had ended were wa
     python3 jaxeval/bench/device_runs/walk_lanes.py OUT.json [POSITIONS [POINTS STARTS [vmap|lists]]]   # 13,34 10000 64
 
 ``lists``: the chunk walk against ``nn_walk.Lists`` (sorted lists with scan bounds) in each object's launches:
-program trips (``record_trips``), candidates, and every result bit compared.
+program trips (``lane_trips``), candidates, and every result bit compared.
 """
 from __future__ import annotations
 
@@ -33,20 +33,26 @@ from jaxeval.geometry import nn_walk as NW  # noqa: E402
 from ref_winners import draw, setting  # noqa: E402  (a sibling script)
 
 
-def record(launches: list, walk_all: bool = False):
-    """Wrap ``nn_walk.search`` so that every launch's chunk scans [Q] reach ``launches`` (host side; one
-    launch per object under vmap). ``walk_all``: the skip mask dropped (only for the plain walk, whose
-    skips are then the inactive starts alone)."""
+def chunk_scans(graph, out, start, skip):
+    """A launch's per-query chunk scans [Q] (``record``'s default ``value``)."""
+    return out[1]
+
+
+def record(launches: list, walk_all: bool = False, value=chunk_scans):
+    """Wrap ``nn_walk.search`` so that every launch's ``value(graph, out, start, skip)`` [Q] (default: its chunk
+    scans) reaches ``launches`` (host side; one launch per object under vmap). ``walk_all``: the skip mask
+    dropped (only for the plain walk, whose skips are then the inactive starts alone)."""
     inner = NW.search
 
     def search(graph, ref, query, start, skip=None, method="auto"):
-        out = inner(graph, ref, query, start, None if walk_all else skip, method)
+        skip = None if walk_all else skip
+        out = inner(graph, ref, query, start, skip, method)
 
         def keep(r):
             r = np.asarray(r)
             launches.extend(r.reshape(-1, r.shape[-1]))
 
-        jax.debug.callback(keep, out[1])
+        jax.debug.callback(keep, value(graph, out, start, skip))
         return out
 
     return inner, search
@@ -55,27 +61,14 @@ def record(launches: list, walk_all: bool = False):
 REFILL = (1, 2, 4, 8)  # queries per lane in the refill model
 
 
-def record_trips(launches: list):
-    """Wrap ``nn_walk.search`` so that every launch's per-lane trips [Q] reach ``launches``: for a ``Graph``
-    its chunk scans x K (the kernel's slot trips), for ``Lists`` its entries scanned + 1 + (1 if it moved):
-    a trip per entry and one ending each vertex's scan (walks of two moves or more counted short)."""
-    inner = NW.search
-
-    def search(graph, ref, query, start, skip=None, method="auto"):
-        out = inner(graph, ref, query, start, skip, method)
-        lists = isinstance(graph, NW.Lists)
-        act = jnp.ones(start.shape, bool) if skip is None else ~skip
-        moved = (out[0] != start).astype(jnp.int32)
-        trips = jnp.where(act, out[1] + 1 + moved, 0) if lists else out[1] * NW.per_round(graph)
-
-        def keep(r):
-            r = np.asarray(r)
-            launches.extend(r.reshape(-1, r.shape[-1]))
-
-        jax.debug.callback(keep, trips)
-        return out
-
-    return inner, search
+def lane_trips(graph, out, start, skip):
+    """A launch's per-lane trips [Q] (``record``'s ``value`` for ``main_lists``): for a ``Graph`` its chunk
+    scans x K (the kernel's slot trips), for ``Lists`` its entries scanned + 1 + (1 if it moved): a trip per
+    entry and one ending each vertex's scan (walks of two moves or more counted short)."""
+    if not isinstance(graph, NW.Lists):
+        return out[1] * NW.per_round(graph)
+    act = jnp.ones(start.shape, bool) if skip is None else ~skip
+    return jnp.where(act, out[1] + 1 + (out[0] != start).astype(jnp.int32), 0)
 
 
 def program_trips(launches: list, block_q: int) -> dict:
@@ -100,7 +93,7 @@ def main_lists(out_path: str, positions: str, points: int, starts: int):
         for layout in ("chunks", "lists"):
             graph = jax.tree_util.tree_map(jnp.asarray, NW.build(tgt, np.ones(len(tgt), bool), lists=layout == "lists"))
             launches: list = []
-            inner, NW.search = record_trips(launches)
+            inner, NW.search = record(launches, value=lane_trips)
             try:
                 out = jax.jit(lambda a, b, g: A.icp_exhaustive_device(
                     a, m_s, b, m_t, jnp.asarray(r0), jnp.zeros((starts, 3)), 100, cfg.align.rel_tol, "walk",
